@@ -1,0 +1,194 @@
+"""The ``dynest`` console command.
+
+Subcommands (only ones that work exist):
+
+``dynest sim``           run the simulated quadrotor as a MAVLink2 endpoint on UDP
+``dynest sim lumped``    print the true lumped parameters of the vehicle presets
+``dynest bench sim``     simulated seconds per wall second with all streams on
+``dynest config``        validate a configuration file and print it with defaults filled in
+
+Every subcommand takes ``--config PATH`` (default: ``./config.yaml`` if present, else the
+built-in defaults). Errors in the configuration are reported with the offending key and exit
+code 2; nothing else is printed as a traceback for input errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from dynest.companion.errors import DynestError
+
+DEFAULT_CONFIG = Path("config.yaml")
+
+
+def _config_path(arg: str | None) -> Path | None:
+    if arg is not None:
+        return Path(arg)
+    return DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else None
+
+
+def _load_sim_config(args: argparse.Namespace):
+    from dynest.tools.sim.config import SimConfig, load_sim_config
+
+    path = _config_path(args.config)
+    cfg = load_sim_config(path) if path is not None else SimConfig()
+    overrides: dict[str, Any] = {}
+    if getattr(args, "seed", None) is not None:
+        overrides["seed"] = args.seed
+    if getattr(args, "time_scale", None) is not None:
+        overrides["time_scale"] = args.time_scale
+    if overrides:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, **overrides)
+    if getattr(args, "preset", None) is not None or getattr(args, "trajectory", None) is not None:
+        cfg = _with_choices(cfg, args)
+    if getattr(args, "peer", None) is not None:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, peer=args.peer))
+    return cfg
+
+
+def _with_choices(cfg, args):
+    import dataclasses
+
+    if args.preset is not None:
+        cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, preset=args.preset))
+    if args.trajectory is not None:
+        cfg = dataclasses.replace(
+            cfg, trajectory=dataclasses.replace(cfg.trajectory, name=args.trajectory)
+        )
+    return cfg
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from dynest.tools.sim.link.run import run_sim
+
+    cfg = _load_sim_config(args)
+    out_dir = Path(args.out) if args.out else None
+    return run_sim(cfg, duration_s=args.duration, out_dir=out_dir)
+
+
+def _cmd_sim_lumped(args: argparse.Namespace) -> int:
+    import yaml
+
+    from dynest.tools.sim.vehicle.check import step_response_check
+    from dynest.tools.sim.vehicle.lumped import true_lumped_parameters
+    from dynest.tools.sim.vehicle.presets import PRESETS, get_preset
+
+    names = [args.preset] if args.preset else sorted(PRESETS)
+    report: dict[str, Any] = {}
+    for name in names:
+        params = get_preset(name)
+        entry = {"lumped": true_lumped_parameters(params).to_mapping()}
+        if args.check:
+            entry["step_response_error"] = step_response_check(params)
+        report[name] = entry
+    if args.json:
+        print(json.dumps(report, indent=None, sort_keys=True))
+    else:
+        print(yaml.safe_dump(report, sort_keys=False), end="")
+    return 0
+
+
+def _cmd_bench_sim(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.sim import bench_sim, format_report
+
+    cfg = _load_sim_config(args)
+    result = bench_sim(cfg, duration_s=args.duration)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    else:
+        print(format_report(result))
+    return 0
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    import yaml
+
+    from dynest.companion.config import to_mapping
+
+    cfg = _load_sim_config(args)
+    path = _config_path(args.config)
+    print(f"# {path if path else 'built-in defaults'}: valid", file=sys.stderr)
+    print(yaml.safe_dump({"sim": to_mapping(cfg)}, sort_keys=False), end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dynest",
+        description="Model-based state estimation with in-flight identification for multirotors.",
+    )
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", metavar="PATH", help="configuration file (default ./config.yaml)")
+
+    def sim_choices(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--preset", help="vehicle preset (see `dynest sim lumped`)")
+        p.add_argument("--trajectory", choices=["hover", "figure_eight", "ramp_z"])
+        p.add_argument("--seed", type=int, help="random seed (overrides sim.seed)")
+        p.add_argument(
+            "--time-scale", type=float, dest="time_scale",
+            help="1 = real time, N = N times faster, 0 = as fast as possible",
+        )
+
+    p_sim = sub.add_parser("sim", help="run the simulated vehicle as a MAVLink2 endpoint on UDP")
+    common(p_sim)
+    sim_choices(p_sim)
+    p_sim.add_argument("--duration", type=float, help="simulated seconds to run (default: until Ctrl-C)")
+    p_sim.add_argument("--peer", help="host:port the vehicle streams to (default sim.mavlink.peer)")
+    p_sim.add_argument("--out", metavar="DIR", help="directory for the ground-truth files")
+    p_sim.set_defaults(func=_cmd_sim)
+    sim_sub = p_sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    p_lumped = sim_sub.add_parser("lumped", help="print the true lumped parameters of the presets")
+    p_lumped.add_argument("--preset", help="one preset (default: all)")
+    p_lumped.add_argument("--check", action="store_true",
+                          help="also check them against step responses of the nonlinear model")
+    p_lumped.add_argument("--json", action="store_true", help="print one JSON object")
+    p_lumped.set_defaults(func=_cmd_sim_lumped)
+
+    p_bench = sub.add_parser("bench", help="benchmarks (print figures; --json for machines)")
+    bench_sub = p_bench.add_subparsers(dest="bench_command", metavar="BENCH", required=True)
+    p_bsim = bench_sub.add_parser("sim", help="simulated seconds per wall second, all streams on")
+    common(p_bsim)
+    sim_choices(p_bsim)
+    p_bsim.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
+    p_bsim.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bsim.set_defaults(func=_cmd_bench_sim)
+
+    p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
+    common(p_cfg)
+    p_cfg.set_defaults(func=_cmd_config)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from importlib.metadata import version
+
+        print(f"dynest {version('dynest')}")
+        return 0
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except DynestError as exc:
+        print(f"dynest: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -75,25 +75,40 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim_lumped(args: argparse.Namespace) -> int:
+    import dataclasses
+
     import yaml
 
     from dynest.tools.sim.vehicle.check import step_response_check
-    from dynest.tools.sim.vehicle.lumped import true_lumped_parameters
     from dynest.tools.sim.vehicle.presets import PRESETS, get_preset
+    from dynest.tools.sim.world import sim_lumped_parameters
 
+    base = _load_sim_config(argparse.Namespace(config=args.config))
     names = [args.preset] if args.preset else sorted(PRESETS)
     report: dict[str, Any] = {}
     for name in names:
-        params = get_preset(name)
-        entry = {"lumped": true_lumped_parameters(params).to_mapping()}
+        cfg = dataclasses.replace(base, vehicle=dataclasses.replace(base.vehicle, preset=name))
+        lumped, note = sim_lumped_parameters(cfg)
+        entry: dict[str, Any] = {"lumped": lumped.to_mapping(), "tau_note": note}
         if args.check:
-            entry["step_response_error"] = step_response_check(params)
+            params = get_preset(name)
+            entry["step_response_check"] = {
+                "what": "normalised RMS error (%) of the nonlinear model's step response vs the "
+                        "lumped SOIPTD/FOIPTD model; wind, motor scatter and battery sag off",
+                "nrmse_percent": _percent(step_response_check(params)),
+                "nrmse_percent_blade_flapping_on": _percent(
+                    step_response_check(params, blade_flapping=True)),
+            }
         report[name] = entry
     if args.json:
-        print(json.dumps(report, indent=None, sort_keys=True))
+        print(json.dumps(report, sort_keys=True))
     else:
-        print(yaml.safe_dump(report, sort_keys=False), end="")
+        print(yaml.safe_dump(report, sort_keys=False, width=100), end="")
     return 0
+
+
+def _percent(errors: dict[str, float]) -> dict[str, float]:
+    return {k: round(100.0 * v, 4) for k, v in errors.items()}
 
 
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
@@ -129,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--config", metavar="PATH", help="configuration file (default ./config.yaml)")
+        p.add_argument(
+            "--config", metavar="PATH", help="configuration file (default ./config.yaml)"
+        )
 
     def sim_choices(p: argparse.ArgumentParser) -> None:
         p.add_argument("--preset", help="vehicle preset (see `dynest sim lumped`)")
@@ -143,7 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_sim = sub.add_parser("sim", help="run the simulated vehicle as a MAVLink2 endpoint on UDP")
     common(p_sim)
     sim_choices(p_sim)
-    p_sim.add_argument("--duration", type=float, help="simulated seconds to run (default: until Ctrl-C)")
+    p_sim.add_argument(
+        "--duration", type=float, help="simulated seconds to run (default: until Ctrl-C)"
+    )
     p_sim.add_argument("--peer", help="host:port the vehicle streams to (default sim.mavlink.peer)")
     p_sim.add_argument("--out", metavar="DIR", help="directory for the ground-truth files")
     p_sim.set_defaults(func=_cmd_sim)
@@ -160,7 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_bsim = bench_sub.add_parser("sim", help="simulated seconds per wall second, all streams on")
     common(p_bsim)
     sim_choices(p_bsim)
-    p_bsim.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
+    p_bsim.add_argument(
+        "--duration", type=float, default=10.0, help="simulated seconds (default 10)"
+    )
     p_bsim.add_argument("--json", action="store_true", help="print one JSON object")
     p_bsim.set_defaults(func=_cmd_bench_sim)
 

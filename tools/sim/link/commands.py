@@ -1,0 +1,446 @@
+"""Incoming MAVLink: commands, setpoints, external position, TIMESYNC.
+
+Every COMMAND_LONG / COMMAND_INT addressed to us is answered with one COMMAND_ACK (to the
+sender's system/component):
+
+=====================================  ============================================
+MAV_CMD_COMPONENT_ARM_DISARM (400)     param1 1 arm / 0 disarm, param2 21196 = force;
+                                       ACCEPTED or FAILED (the FC's refusal reason is
+                                       also sent as STATUSTEXT by the FC)
+MAV_CMD_DO_SET_MODE (176)              param1 must have MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                       param2 = ArduCopter custom mode; ACCEPTED / FAILED
+MAV_CMD_SET_MESSAGE_INTERVAL (511)     param1 message id, param2 us (-1 off, 0 default);
+                                       ACCEPTED, FAILED for a message we cannot stream
+MAV_CMD_GET_MESSAGE_INTERVAL (510)     ACK + MESSAGE_INTERVAL
+MAV_CMD_REQUEST_MESSAGE (512)          ACK + the message (now); FAILED if unknown
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES ACK + AUTOPILOT_VERSION
+anything else                          UNSUPPORTED
+=====================================  ============================================
+
+SET_MODE (11) is answered like ArduPilot does: COMMAND_ACK with ``command = 11``.
+
+Setpoints are forwarded to the FC, which decides whether its mode accepts them (like
+ArduCopter, outside GUIDED they are ignored silently):
+
+- SET_ATTITUDE_TARGET: type_mask bits 1/2/4 ignore body roll/pitch/yaw rate, 64 ignores
+  thrust, 128 ignores the attitude. With the attitude ignored all three rates are required
+  (ArduCopter); with an attitude, given rates are feed-forward (ignored axes 0).
+- SET_POSITION_TARGET_LOCAL_NED: MAV_FRAME_LOCAL_NED only; POSITION_TARGET_TYPEMASK groups
+  (position, velocity, acceleration) are all-or-nothing; FORCE_SET is unsupported;
+  yaw / yaw rate optional.
+- SET_ACTUATOR_CONTROL_TARGET: group 0 (roll, pitch, yaw, thrust in controls[0..3]); NaN
+  leaves that channel to the FC.
+- ODOMETRY (frame LOCAL_FRD or LOCAL_NED, child BODY_FRD: velocity rotated into NED with the
+  message's quaternion, or child LOCAL_NED/LOCAL_FRD: NED velocity) and
+  VISION_POSITION_ESTIMATE (+ the latest VISION_SPEED_ESTIMATE within 100 ms) feed
+  the FC's external-position input. LOCAL_FRD is taken as NED (the sim's local frame starts
+  north-aligned).
+
+Anything non-finite where a value is used, a zero quaternion, a partial type_mask group:
+counted in ``invalid_setpoints_rx`` and dropped. Messages for another system or component
+are counted in ``wrong_target_rx`` and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from dynest.tools.sim.link.codec import mavlink2
+from dynest.tools.sim.link.stats import LinkStats
+from dynest.tools.sim.link.streams import StreamScheduler
+from dynest.tools.sim.link.telemetry import MSG, Telemetry
+
+__all__ = ["InputHandler"]
+
+log = logging.getLogger(__name__)
+M = mavlink2
+
+ARM_FORCE_MAGIC = 21196.0
+_FINITE = math.isfinite
+
+
+def _all_finite(values) -> bool:
+    for v in values:
+        if not _FINITE(v):
+            return False
+    return True
+
+
+def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def _unit_quat(q) -> tuple[float, float, float, float] | None:
+    if len(q) != 4 or not _all_finite(q):
+        return None
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if n < 1e-6:
+        return None
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def _rotate(q, v) -> tuple[float, float, float]:
+    """Body vector ``v`` into NED with q (w, x, y, z)."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    # t = 2 q_vec x v ; v' = v + w t + q_vec x t
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
+
+
+class InputHandler:
+    """Dispatches decoded messages; returns the packets to send back."""
+
+    def __init__(
+        self,
+        world: Any,
+        telemetry: Telemetry,
+        scheduler: StreamScheduler,
+        stats: LinkStats,
+        *,
+        system_id: int,
+        autopilot_component_id: int,
+        mocap_component_id: int,
+        mocap_stream: Any,
+    ) -> None:
+        self.world = world
+        self.tel = telemetry
+        self.sched = scheduler
+        self.stats = stats
+        self.sysid = system_id
+        self.compid = autopilot_component_id
+        self.mocap_compid = mocap_component_id
+        self.mocap_stream = mocap_stream
+        self._vision_speed: tuple[int, tuple[float, float, float]] | None = None
+        self._timesync_sent: dict[int, int] = {}
+        self._logged_errors: set[str] = set()
+        self._handlers = {
+            M.MAVLINK_MSG_ID_COMMAND_LONG: self._command_long,
+            M.MAVLINK_MSG_ID_COMMAND_INT: self._command_int,
+            M.MAVLINK_MSG_ID_SET_MODE: self._set_mode,
+            M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._set_attitude_target,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._set_position_target,
+            M.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET: self._set_actuator_control_target,
+            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
+            M.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE: self._vision_position,
+            M.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE: self._vision_speed_msg,
+            M.MAVLINK_MSG_ID_TIMESYNC: self._timesync,
+            M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+        }
+
+    # -- entry -------------------------------------------------------------------------
+
+    def handle(self, msg: Any) -> list[bytes]:
+        """Apply one decoded message now; never raises."""
+        st = self.stats
+        try:
+            src_sys = msg.get_srcSystem()
+            src_comp = msg.get_srcComponent()
+            name = msg.get_type()
+        except Exception:  # noqa: BLE001
+            st.bad_packets_rx += 1
+            return []
+        st.messages_rx += 1
+        st.rx_by_name[name] = st.rx_by_name.get(name, 0) + 1
+        if src_sys == self.sysid and src_comp in (self.compid, self.mocap_compid):
+            st.own_echo_rx += 1
+            return []
+        ts = getattr(msg, "target_system", None)
+        if ts is not None and ts not in (0, self.sysid):
+            st.wrong_target_rx += 1
+            return []
+        tc = getattr(msg, "target_component", None)
+        if tc is not None and tc not in (0, self.compid, self.mocap_compid):
+            st.wrong_target_rx += 1
+            return []
+        handler = self._handlers.get(msg.get_msgId())
+        if handler is None:
+            st.ignored_rx += 1
+            return []
+        try:
+            return handler(msg) or []
+        except Exception as exc:  # noqa: BLE001 - a bug must not stop the vehicle
+            st.handler_errors += 1
+            key = f"{name}:{type(exc).__name__}"
+            if key not in self._logged_errors:
+                self._logged_errors.add(key)
+                log.warning("error handling %s: %r (logged once)", name, exc, exc_info=True)
+            return []
+
+    # -- commands ----------------------------------------------------------------------
+
+    def _command_long(self, m: Any) -> list[bytes]:
+        params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+        return self._command(m, m.command, params)
+
+    def _command_int(self, m: Any) -> list[bytes]:
+        params = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
+        return self._command(m, m.command, params)
+
+    def _command(self, m: Any, cmd: int, p: tuple[float, ...]) -> list[bytes]:
+        st = self.stats
+        st.commands_rx += 1
+        to_mocap = getattr(m, "target_component", 0) == self.mocap_compid
+        extra: list[bytes] = []
+        if to_mocap:
+            # The mocap bridge only knows its own stream.
+            if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL and _FINITE(p[0]) and int(p[0]) == 138:
+                result = self._set_interval(p)
+            else:
+                result = M.MAV_RESULT_UNSUPPORTED
+        elif cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self._arm_disarm(p)
+        elif cmd == M.MAV_CMD_DO_SET_MODE:
+            result = self._do_set_mode(p[0], p[1])
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(p)
+        elif cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            result, extra = self._get_interval(p)
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            result, extra = self._request_message(p)
+        elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result, extra = M.MAV_RESULT_ACCEPTED, [self.tel.autopilot_version()]
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        if result == M.MAV_RESULT_UNSUPPORTED:
+            st.commands_unsupported += 1
+        elif result != M.MAV_RESULT_ACCEPTED:
+            st.commands_rejected += 1
+        enc = self.tel.mocap if to_mocap else None
+        ack = self.tel.command_ack(
+            cmd, result, m.get_srcSystem(), m.get_srcComponent(), encoder=enc
+        )
+        return [ack, *extra]
+
+    def _arm_disarm(self, p: tuple[float, ...]) -> int:
+        if not (_FINITE(p[0]) and _FINITE(p[1])):
+            return M.MAV_RESULT_DENIED
+        force = abs(p[1] - ARM_FORCE_MAGIC) < 0.5
+        if p[0] == 1.0:
+            ack = self.world.arm(force=force)
+        elif p[0] == 0.0:
+            ack = self.world.disarm(force=force)
+        else:
+            return M.MAV_RESULT_DENIED
+        return M.MAV_RESULT_ACCEPTED if ack else M.MAV_RESULT_FAILED
+
+    def _do_set_mode(self, base_mode: float, custom_mode: float) -> int:
+        if not (_FINITE(base_mode) and _FINITE(custom_mode)):
+            return M.MAV_RESULT_DENIED
+        if not int(base_mode) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return M.MAV_RESULT_UNSUPPORTED
+        ack = self.world.set_mode(int(custom_mode))
+        return M.MAV_RESULT_ACCEPTED if ack else M.MAV_RESULT_FAILED
+
+    def _set_interval(self, p: tuple[float, ...]) -> int:
+        if not (_FINITE(p[0]) and _FINITE(p[1])):
+            return M.MAV_RESULT_DENIED
+        mid = int(p[0])
+        if mid == MSG.ATT_POS_MOCAP:
+            ok = self.mocap_stream.set_interval(p[1])
+        else:
+            ok = self.sched.set_interval(mid, p[1])
+        return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED
+
+    def _get_interval(self, p: tuple[float, ...]) -> tuple[int, list[bytes]]:
+        if not _FINITE(p[0]):
+            return M.MAV_RESULT_DENIED, []
+        mid = int(p[0])
+        if mid == MSG.ATT_POS_MOCAP:
+            iv = self.mocap_stream.interval_us
+        elif self.sched.known(mid):
+            iv = self.sched.interval_us(mid)
+        else:
+            iv = 0  # "not available"
+        return M.MAV_RESULT_ACCEPTED, [self.tel.message_interval(mid, iv)]
+
+    def _request_message(self, p: tuple[float, ...]) -> tuple[int, list[bytes]]:
+        if not _FINITE(p[0]):
+            return M.MAV_RESULT_DENIED, []
+        mid = int(p[0])
+        builder = self.tel.builders.get(mid)
+        if builder is None:
+            return M.MAV_RESULT_FAILED, []
+        pkt = builder()
+        if pkt is None:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED, []
+        return M.MAV_RESULT_ACCEPTED, [pkt]
+
+    def _set_mode(self, m: Any) -> list[bytes]:
+        # SET_MODE has target_system only (checked in handle()).
+        self.stats.commands_rx += 1
+        result = self._do_set_mode(float(m.base_mode), float(m.custom_mode))
+        if result != M.MAV_RESULT_ACCEPTED:
+            self.stats.commands_rejected += 1
+        return [
+            self.tel.command_ack(
+                M.MAVLINK_MSG_ID_SET_MODE, result, m.get_srcSystem(), m.get_srcComponent()
+            )
+        ]
+
+    # -- setpoints ---------------------------------------------------------------------
+
+    def _invalid(self) -> list[bytes]:
+        self.stats.invalid_setpoints_rx += 1
+        return []
+
+    def _set_attitude_target(self, m: Any) -> list[bytes]:
+        tm = int(m.type_mask)
+        q = None
+        if not tm & M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
+            q = _unit_quat(m.q)
+            if q is None:
+                return self._invalid()
+        ign = (
+            bool(tm & M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE),
+            bool(tm & M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE),
+            bool(tm & M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE),
+        )
+        raw = (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate)
+        rates = None
+        if not all(ign):
+            if q is None and any(ign):
+                return self._invalid()  # rate mode needs all three rates
+            vals = tuple(0.0 if i else float(r) for i, r in zip(ign, raw, strict=True))
+            if not _all_finite(vals):
+                return self._invalid()
+            rates = vals
+        thrust = None
+        if not tm & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
+            thrust = float(m.thrust)
+            if not _FINITE(thrust):
+                return self._invalid()
+            thrust = 0.0 if thrust < 0.0 else (1.0 if thrust > 1.0 else thrust)
+        if q is None and rates is None and thrust is None:
+            return self._invalid()
+        self.world.set_attitude_target(q, rates, thrust)
+        self.stats.setpoints_applied += 1
+        return []
+
+    def _set_position_target(self, m: Any) -> list[bytes]:
+        if m.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
+            self.stats.unsupported_frame_rx += 1
+            return []
+        tm = int(m.type_mask)
+        if tm & M.POSITION_TARGET_TYPEMASK_FORCE_SET:
+            return self._invalid()
+
+        def group(bits: int, values: tuple[float, float, float]):
+            masked = tm & bits
+            if masked == bits:
+                return None, True
+            if masked != 0:
+                return None, False
+            vals = (float(values[0]), float(values[1]), float(values[2]))
+            return (vals, True) if _all_finite(vals) else (None, False)
+
+        pos, ok_p = group(0x007, (m.x, m.y, m.z))
+        vel, ok_v = group(0x038, (m.vx, m.vy, m.vz))
+        acc, ok_a = group(0x1C0, (m.afx, m.afy, m.afz))
+        if not (ok_p and ok_v and ok_a):
+            return self._invalid()
+        yaw = None if tm & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE else float(m.yaw)
+        yaw_rate = None if tm & M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else float(m.yaw_rate)
+        if yaw is not None and not _FINITE(yaw):
+            return self._invalid()
+        if yaw_rate is not None and not _FINITE(yaw_rate):
+            return self._invalid()
+        if pos is None and vel is None and acc is None and yaw is None and yaw_rate is None:
+            return self._invalid()
+        self.world.set_position_target(pos, vel, acc, yaw, yaw_rate)
+        self.stats.setpoints_applied += 1
+        return []
+
+    def _set_actuator_control_target(self, m: Any) -> list[bytes]:
+        if m.group_mlx != 0:
+            self.stats.ignored_rx += 1
+            return []
+        controls = tuple(float(c) for c in m.controls[:4])
+        for c in controls:
+            if math.isinf(c):
+                return self._invalid()
+        if all(c != c for c in controls):
+            return self._invalid()  # all NaN: nothing to apply
+        self.world.set_actuator_controls(controls)
+        self.stats.setpoints_applied += 1
+        return []
+
+    # -- external position -------------------------------------------------------------
+
+    def _odometry(self, m: Any) -> list[bytes]:
+        if m.frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
+            self.stats.unsupported_frame_rx += 1
+            return []
+        pos = (float(m.x), float(m.y), float(m.z))
+        if not _all_finite(pos):
+            return self._invalid()
+        q = _unit_quat(m.q)
+        vel = (float(m.vx), float(m.vy), float(m.vz))
+        if not _all_finite(vel):
+            vel = None
+        elif m.child_frame_id == M.MAV_FRAME_BODY_FRD:
+            vel = _rotate(q, vel) if q is not None else None
+        elif m.child_frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
+            self.stats.unsupported_frame_rx += 1
+            return []
+        self.world.set_external_position(pos, vel, q)
+        self.stats.external_positions_applied += 1
+        return []
+
+    def _vision_position(self, m: Any) -> list[bytes]:
+        pos = (float(m.x), float(m.y), float(m.z))
+        if not _all_finite(pos):
+            return self._invalid()
+        eul = (float(m.roll), float(m.pitch), float(m.yaw))
+        q = _quat_from_euler(*eul) if _all_finite(eul) else None
+        vel = None
+        vs = self._vision_speed
+        if vs is not None and self.world.t_us - vs[0] <= 100_000:
+            vel = vs[1]
+        self.world.set_external_position(pos, vel, q)
+        self.stats.external_positions_applied += 1
+        return []
+
+    def _vision_speed_msg(self, m: Any) -> list[bytes]:
+        vel = (float(m.x), float(m.y), float(m.z))
+        if not _all_finite(vel):
+            return self._invalid()
+        self._vision_speed = (self.world.t_us, vel)
+        return []
+
+    # -- time sync, heartbeats ---------------------------------------------------------
+
+    def note_timesync_sent(self, ts1_ns: int) -> None:
+        sent = self._timesync_sent
+        sent[ts1_ns] = self.world.t_us
+        if len(sent) > 8:
+            del sent[next(iter(sent))]
+
+    def _timesync(self, m: Any) -> list[bytes]:
+        if m.tc1 == 0:
+            self.stats.timesync_requests_rx += 1
+            return [self.tel.timesync_reply(int(m.ts1))]
+        self.stats.timesync_responses_rx += 1
+        sent_us = self._timesync_sent.pop(int(m.ts1), None)
+        if sent_us is not None:
+            self.stats.timesync_rtt_us_last = float(self.world.t_us - sent_us)
+        return []
+
+    def _heartbeat(self, m: Any) -> list[bytes]:
+        return []

@@ -1,0 +1,353 @@
+"""One simulated world: vehicle physics, sensors, the FC's estimator and controller.
+
+``World(cfg).step()`` advances one physics tick (``1 / physics_rate_hz``)::
+
+    FC update at t (latest IMU, FC attitude estimate, mocap delivered since the last update)
+      -> actuator delay (ring buffer of FC outputs, round(actuator_delay_s / dt) ticks)
+      -> physics step t -> t + dt -> ground contact -> truth(t + dt)
+      -> IMU sample (when due at imu.rate_hz) -> mocap (delivered now or None)
+      -> FC attitude estimator (on each IMU sample)
+
+Start: airborne and hovering at ``trajectory.start_pos_ned_m`` (rotors at equilibrium,
+battery loaded), attitude estimator converged (true attitude and true gyro bias), the FC's
+position estimate initialised from one noiseless pose at t = 0, armed, LOITER; or AUTO
+flying the configured trajectory (``trajectory.fly_auto``). The FC keeps its configured
+(possibly stale) hover-thrust guess and learns it in flight.
+
+Randomness: ``np.random.default_rng(seed).spawn(4)`` -> vehicle (motor scatter, wind), IMU,
+mocap, spare (reserved), in that fixed order, so changing one module's draws never
+shifts another's. Deterministic for a seed: nothing reads the wall clock.
+
+Ground: with ``ground.enabled``, whenever the vehicle is at or below ``ground.z_ned_m``
+it is held there (position clamped, horizontal velocity and body rates zeroed, downward
+velocity zeroed, attitude levelled keeping the heading) and the truth shows the ground
+reaction (accel 0, alpha 0, specific force ``R^T (0, 0, -g)``), so a disarmed or landed
+vehicle rests and its IMU reads 1 g. Implemented with ``Quadrotor.set_state``.
+
+``lumped``: the true lumped parameters (hover linearisation) with the measurement paths the
+product sees: attitude tau = actuator delay + IMU latency, altitude and lateral tau = actuator
+delay (altitude only) + motion-capture latency; each plus half a physics tick for the
+zero-order hold of the FC output, and the ring buffer's rounding of the actuator delay to
+whole ticks (see :attr:`World.lumped_note`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from dynest.tools.sim.fc.controller import FlightController
+from dynest.tools.sim.fc.hint import hint_from_params
+from dynest.tools.sim.fc.modes import FlightMode
+from dynest.tools.sim.fc.trajectories import make_trajectory
+from dynest.tools.sim.samples import (
+    AttitudeEstimate,
+    ImuSample,
+    MocapSample,
+    VehicleTruth,
+)
+from dynest.tools.sim.sensors.attitude_estimator import AttitudeEstimator
+from dynest.tools.sim.sensors.imu import Imu
+from dynest.tools.sim.sensors.mocap import Mocap
+from dynest.tools.sim.vehicle.dynamics import Quadrotor
+from dynest.tools.sim.vehicle.lumped import (
+    TrueLumpedParameters,
+    hover_point,
+    true_lumped_parameters,
+)
+from dynest.tools.sim.vehicle.params import GRAVITY_M_S2
+from dynest.tools.sim.vehicle.presets import get_preset
+
+__all__ = ["World", "sim_lumped_parameters"]
+
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+def sim_lumped_parameters(cfg) -> tuple[TrueLumpedParameters, str]:
+    """True lumped parameters of the configured world, with the measurement paths the
+    product sees (see the module docstring), and a note saying how tau is made up."""
+    p = get_preset(cfg.vehicle.preset)
+    dt_s = cfg.tick_us * 1e-6
+    delay_ticks = int(round(p.actuator_delay_s / dt_s))
+    zoh = 0.5 * dt_s
+    rounding = delay_ticks * dt_s - p.actuator_delay_s
+    att = cfg.imu.latency_s + zoh + rounding
+    mocap = cfg.mocap.latency_s
+    alt = mocap + zoh + rounding
+    lumped = true_lumped_parameters(
+        p, cfg.vehicle.battery,
+        attitude_latency_s=max(0.0, att),
+        altitude_latency_s=max(0.0, alt),
+        lateral_latency_s=max(0.0, mocap),
+    )
+    note = (
+        f"tau = actuator delay {p.actuator_delay_s * 1e3:.3g} ms "
+        f"(realised as {delay_ticks} ticks of {dt_s * 1e3:.3g} ms) "
+        f"+ measurement latency: attitude {cfg.imu.latency_s * 1e3:.3g} ms (IMU -> FC "
+        f"attitude estimate), altitude/lateral {mocap * 1e3:.3g} ms (motion capture "
+        f"delivery); roll/pitch/altitude also + {zoh * 1e3:.3g} ms zero-order hold of the "
+        f"FC output; lateral x/y has no actuator in its path"
+    )
+    return lumped, note
+
+
+class World:
+    """The simulation state and its one-tick update (see the module docstring)."""
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self.tick_us: int = cfg.tick_us
+        self.dt_s: float = self.tick_us * 1e-6
+        rng_vehicle, rng_imu, rng_mocap, _rng_spare = np.random.default_rng(cfg.seed).spawn(4)
+
+        self.params = get_preset(cfg.vehicle.preset)
+        self.vehicle = Quadrotor(self.params, cfg.vehicle, rng_vehicle)
+        self.imu_model = Imu(cfg.imu, rng_imu)
+        self.mocap_model = Mocap(cfg.mocap, rng_mocap)
+        self.estimator = AttitudeEstimator(cfg.attitude_estimator)
+        hp = hover_point(self.params, cfg.vehicle.battery)
+        self.fc = FlightController(cfg.fc, hint_from_params(self.params, hp.voltage_ratio))
+
+        # actuator delay, whole ticks
+        self.actuator_delay_ticks = int(round(self.params.actuator_delay_s / self.dt_s))
+        self._imu_interval_us = int(round(1e6 / cfg.imu.rate_hz))
+        self._ground = cfg.ground.enabled
+        self._ground_z = cfg.ground.z_ned_m
+        self.on_ground = False
+        self._ground_xy = (0.0, 0.0)
+
+        # energy bookkeeping (BATTERY_STATUS / SYS_STATUS)
+        self.battery_consumed_mah = 0.0
+        self.battery_consumed_hj = 0.0
+        self._soc0 = cfg.vehicle.battery.initial_soc
+        self._capacity_mah = self.params.battery_capacity_ah * 1000.0
+
+        self.lumped, self.lumped_note = sim_lumped_parameters(cfg)
+        self._boot()
+
+    # -- set-up ------------------------------------------------------------------------
+
+    def _boot(self) -> None:
+        cfg = self.cfg
+        tr = cfg.trajectory
+        start = tuple(float(v) for v in tr.start_pos_ned_m)
+        on_ground = self._ground and start[2] >= self._ground_z
+        self.vehicle.reset(start, tr.start_yaw_rad, hover=not on_ground)
+        self.t_us = 0
+        truth = self.vehicle.truth(0)
+        truth = self._ground_contact(truth)
+        self.truth: VehicleTruth = truth
+        hover_u = self.vehicle.hover_command() if not self.on_ground else (0.0, 0.0, 0.0, 0.0)
+        self._delay: deque[tuple[float, float, float, float]] = deque(
+            [tuple(hover_u)] * self.actuator_delay_ticks  # type: ignore[list-item]
+        )
+        self.motor_command: tuple[float, float, float, float] = tuple(hover_u)  # type: ignore[assignment]
+        # IMU and attitude estimator: converged (true attitude, true gyro bias)
+        self.imu: ImuSample = self.imu_model.sample(truth)
+        self._imu_new = True
+        self._next_imu_us = self._imu_interval_us
+        self.estimator.reset(truth.q_ned_from_body, self.imu_model.gyro_bias_frd_rad_s)
+        self.attitude: AttitudeEstimate = self.estimator.update(self.imu, None)
+        self.mocap: MocapSample | None = self.mocap_model.update(truth)  # schedule from t = 0
+        self._mocap_for_fc: MocapSample | None = self.mocap
+        self._mocap_for_est: MocapSample | None = None
+        # FC: position estimate from one noiseless pose at t = 0, then arm in LOITER
+        fc = self.fc
+        boot_pose = MocapSample(0, 0, truth.pos_ned_m, truth.q_ned_from_body)
+        fc.update(0, self.imu, self.attitude, boot_pose)
+        self.boot_messages: list[str] = []
+        if not self.on_ground:
+            fc.set_mode(FlightMode.LOITER)
+            ack = fc.arm()
+            if not ack:
+                ack = fc.arm(force=True)
+            if not ack:  # pragma: no cover - the FC refuses even a forced arm
+                self.boot_messages.append(f"arming at start refused: {ack.reason}")
+            if tr.fly_auto and fc.armed:
+                traj = make_trajectory(tr.name, start, tr.start_yaw_rad, config=tr)
+                ack = fc.start_trajectory(traj, 0)
+                if not ack:
+                    self.boot_messages.append(f"AUTO at start refused: {ack.reason}")
+        self.pop_status_texts()  # boot chatter is not news
+        self._pwm = self._to_pwm(self.motor_command)
+
+    # -- the tick ----------------------------------------------------------------------
+
+    def step(self) -> None:
+        """Advance one physics tick (see the module docstring)."""
+        fc = self.fc
+        t = self.t_us
+        if self._imu_new:
+            u = fc.update(t, self.imu, self.attitude, self._mocap_for_fc)
+            self._mocap_for_fc = None
+            self._imu_new = False
+            self.motor_command = u
+            self._pwm = self._to_pwm(u) if fc.armed else (1000, 1000, 1000, 1000)
+        else:
+            u = self.motor_command
+        d = self._delay
+        if d:
+            d.append(u)
+            applied = d.popleft()
+        else:
+            applied = u
+        self.vehicle.step(applied, self.dt_s)
+        t += self.tick_us
+        self.t_us = t
+        truth = self.vehicle.truth(t)
+        if self._ground:
+            truth = self._ground_contact(truth)
+        self.truth = truth
+        # energy
+        i = truth.battery_current_a
+        self.battery_consumed_mah += i * self.dt_s / 3.6
+        self.battery_consumed_hj += i * truth.battery_voltage_v * self.dt_s * 0.01
+        # sensors
+        if t >= self._next_imu_us:
+            self._next_imu_us += self._imu_interval_us
+            if self._next_imu_us <= t:
+                self._next_imu_us = t + self._imu_interval_us
+            self.imu = self.imu_model.sample(truth)
+            self._imu_new = True
+        m = self.mocap_model.update(truth)
+        self.mocap = m
+        if m is not None:
+            self._mocap_for_fc = m
+            self._mocap_for_est = m
+        if self._imu_new:
+            self.attitude = self.estimator.update(self.imu, self._mocap_for_est)
+            self._mocap_for_est = None
+
+    def _ground_contact(self, truth: VehicleTruth) -> VehicleTruth:
+        pz = truth.pos_ned_m[2]
+        zg = self._ground_z
+        if not self._ground or pz < zg or (pz == zg and truth.vel_ned_m_s[2] < 0.0):
+            self.on_ground = False
+            return truth
+        if not self.on_ground:  # touchdown: the vehicle stays where it landed (friction)
+            self._ground_xy = (truth.pos_ned_m[0], truth.pos_ned_m[1])
+        self.on_ground = True
+        vz = truth.vel_ned_m_s[2]
+        vz = vz if vz < 0.0 else 0.0
+        qw, _, _, qz = truth.q_ned_from_body
+        n = math.sqrt(qw * qw + qz * qz)
+        q = (qw / n, 0.0, 0.0, qz / n) if n > 1e-9 else (1.0, 0.0, 0.0, 0.0)
+        pos = (self._ground_xy[0], self._ground_xy[1], zg)
+        vel = (0.0, 0.0, vz)
+        self.vehicle.set_state(pos_ned_m=pos, vel_ned_m_s=vel, q_ned_from_body=q,
+                               omega_frd_rad_s=_ZERO3)
+        return VehicleTruth(
+            t_us=truth.t_us,
+            pos_ned_m=pos,
+            vel_ned_m_s=vel,
+            accel_ned_m_s2=_ZERO3,
+            q_ned_from_body=q,
+            omega_frd_rad_s=_ZERO3,
+            alpha_frd_rad_s2=_ZERO3,
+            specific_force_frd_m_s2=(0.0, 0.0, -GRAVITY_M_S2),  # level: R^T (0, 0, -g)
+            rotor_speed_rad_s=truth.rotor_speed_rad_s,
+            motor_command=truth.motor_command,
+            battery_voltage_v=truth.battery_voltage_v,
+            battery_current_a=truth.battery_current_a,
+            wind_ned_m_s=truth.wind_ned_m_s,
+        )
+
+    @staticmethod
+    def _to_pwm(u) -> tuple[int, int, int, int]:
+        out = []
+        for c in u:
+            c = 0.0 if not c > 0.0 else (1.0 if c > 1.0 else c)
+            out.append(int(1000.0 + 1000.0 * c + 0.5))
+        return out[0], out[1], out[2], out[3]
+
+    # -- what the link reads -----------------------------------------------------------
+
+    @property
+    def motor_pwm_us(self) -> tuple[int, int, int, int]:
+        """SERVO_OUTPUT_RAW of motors 1-4: 1000 + 1000 u of the FC output; 1000 disarmed."""
+        return self._pwm
+
+    @property
+    def armed(self) -> bool:
+        return self.fc.armed
+
+    @property
+    def mode(self) -> int:
+        return int(self.fc.mode)
+
+    @property
+    def position_estimate(self):
+        """The FC's (pos_ned_m, vel_ned_m_s) estimate, None before it is initialised."""
+        fc = self.fc
+        if not fc.estimator.valid:
+            return None
+        return fc.position_estimate
+
+    @property
+    def external_position_active(self) -> bool:
+        return self.fc.status.position_source_active == "external"
+
+    @property
+    def battery_remaining_pct(self) -> int:
+        soc = self._soc0 - self.battery_consumed_mah / self._capacity_mah
+        return int(round(100.0 * min(1.0, max(0.0, soc))))
+
+    def pop_status_texts(self) -> list[tuple[int, str]]:
+        return [(int(s.severity), s.text) for s in self.fc.pop_status_texts()]
+
+    # -- commands (the link's view of the FC; timestamps = now) ------------------------
+
+    def arm(self, force: bool = False):
+        return self.fc.arm(force=force)
+
+    def disarm(self, force: bool = False):
+        return self.fc.disarm(force=force)
+
+    def set_mode(self, mode: int):
+        return self.fc.set_mode(mode)
+
+    def set_attitude_target(self, q, body_rates, thrust):
+        return self.fc.set_attitude_target(self.t_us, q, body_rates, thrust)
+
+    def set_position_target(self, pos, vel, acc, yaw, yaw_rate):
+        return self.fc.set_position_target(self.t_us, pos, vel, acc, yaw, yaw_rate)
+
+    def set_actuator_controls(self, controls):
+        return self.fc.set_actuator_controls(self.t_us, controls)
+
+    def set_external_position(self, pos, vel, q):
+        return self.fc.set_external_position(self.t_us, pos, vel, q)
+
+    # -- reporting ---------------------------------------------------------------------
+
+    def disturbances(self) -> dict:
+        """The non-idealities switched on in this world (for benches and truth.yaml)."""
+        c = self.cfg
+        v = c.vehicle
+        return {
+            "wind": {
+                "enabled": bool(v.wind.enabled),
+                "mean_ned_m_s": list(v.wind.mean_ned_m_s),
+                "gust_std_m_s": list(v.wind.gust_std_m_s),
+            },
+            "battery_sag": bool(v.battery.enabled),
+            "motor_mismatch_std": float(v.motor_mismatch_std),
+            "blade_flapping": bool(v.blade_flapping),
+            "gyroscopic": bool(v.gyroscopic),
+            "imu_vibration": bool(c.imu.vibration.enabled),
+            "imu_noise": {
+                "accel_noise_density": float(c.imu.accel_noise_density),
+                "gyro_noise_density": float(c.imu.gyro_noise_density),
+                "latency_s": float(c.imu.latency_s),
+            },
+            "mocap": {
+                "enabled": bool(c.mocap.enabled),
+                "rate_hz": float(c.mocap.rate_hz),
+                "latency_s": float(c.mocap.latency_s),
+                "noise_std_m": float(c.mocap.noise_std_m),
+                "dropout_probability": float(c.mocap.dropout_probability),
+            },
+            "actuator_delay_s": float(self.params.actuator_delay_s),
+        }

@@ -107,6 +107,14 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, path: str = "") -
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(value, hints[name], f"{path}.{name}" if path else name)
+    missing = sorted(
+        name for name, f in fields.items()
+        if name not in data
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    )
+    if missing:
+        raise ConfigError(f"{path or '<root>'}: missing required key(s) {missing}")
     try:
         return cls(**kwargs)
     except ConfigError:

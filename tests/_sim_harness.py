@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import math
 from typing import Any
 
 from dynest.tools.sim.config import SimConfig
 from dynest.tools.sim.link.client import MavClient
 from dynest.tools.sim.link.codec import mavlink2 as M
 from dynest.tools.sim.link.endpoint import SimEndpoint
+from dynest.tools.sim.quat import quat_to_euler
 
 GCS_SYS = 255
 GCS_COMP = 190
@@ -120,22 +120,5 @@ class Harness:
         return hbs[-1]
 
 
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
-
-
-def roll_of(q) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-
-
 def att_roll(msg: Any) -> float:
-    return roll_of((msg.q1, msg.q2, msg.q3, msg.q4))
+    return quat_to_euler((msg.q1, msg.q2, msg.q3, msg.q4))[0]

@@ -13,8 +13,8 @@ import pytest
 from dynest.tools.sim.fc.config import FcConfig, HoverThrustConfig
 from dynest.tools.sim.fc.harness import IdealLoop
 from dynest.tools.sim.fc.modes import FlightMode
-from dynest.tools.sim.fc.quat import quat_from_euler, quat_to_euler
 from dynest.tools.sim.fc.trajectories import make_trajectory
+from dynest.tools.sim.quat import quat_from_euler, quat_to_euler
 
 START = (0.0, 0.0, -1.5)
 NAN = float("nan")

@@ -22,14 +22,14 @@ from dynest.tools.sim.fc.controller import FlightController
 from dynest.tools.sim.fc.mixer import LIMIT_RP, LIMIT_UP, LIMIT_YAW, mix_desaturate
 from dynest.tools.sim.fc.modes import Ack, FlightMode
 from dynest.tools.sim.fc.position_estimator import PositionEstimator
-from dynest.tools.sim.fc.quat import (
+from dynest.tools.sim.quat import (
     quat_from_body_z_yaw,
     quat_from_euler,
     quat_mul,
-    quat_rotate,
     quat_to_euler,
     quat_to_rot,
     rot_to_quat,
+    rotate_body_to_ned,
 )
 from dynest.tools.sim.samples import AttitudeEstimate, ImuSample, MocapSample
 from dynest.tools.sim.vehicle import layout
@@ -184,7 +184,7 @@ def test_quaternion_helpers_round_trip():
     assert quat_to_euler(q) == pytest.approx((0.3, -0.2, 1.0))
     assert rot_to_quat(*quat_to_rot(q)) == pytest.approx(q)
     # body x of a 90 deg yaw points east
-    assert quat_rotate(quat_from_euler(0, 0, math.pi / 2), (1, 0, 0)) == pytest.approx(
+    assert rotate_body_to_ned(quat_from_euler(0, 0, math.pi / 2), (1, 0, 0)) == pytest.approx(
         (0, 1, 0), abs=1e-12
     )
     # attitude from body z and yaw: level, heading 0.7

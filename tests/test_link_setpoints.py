@@ -6,9 +6,10 @@ import asyncio
 import math
 
 import pytest
-from _sim_harness import Harness, att_roll, make_config, quat_from_euler
+from _sim_harness import Harness, att_roll, make_config
 
 from dynest.tools.sim.link.codec import mavlink2 as M
+from dynest.tools.sim.quat import quat_from_euler
 
 pytestmark = pytest.mark.udp
 

@@ -18,7 +18,7 @@ from dynest.tools.sim.sensors import (
     Mocap,
     MocapConfig,
 )
-from dynest.tools.sim.sensors._quat import (
+from dynest.tools.sim.quat import (
     quat_angle_between,
     quat_from_euler,
     quat_from_rotvec,

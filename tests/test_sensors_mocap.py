@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from dynest.companion.config import from_mapping, to_mapping
+from dynest.tools.sim.quat import quat_angle_between, quat_from_euler
 from dynest.tools.sim.samples import VehicleTruth
 from dynest.tools.sim.sensors import Mocap, MocapConfig
-from dynest.tools.sim.sensors._quat import quat_angle_between, quat_from_euler
 
 ZERO3 = (0.0, 0.0, 0.0)
 NOISELESS = MocapConfig(noise_std_m=0.0, attitude_noise_std_rad=0.0)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from dynest.tools.sim.quat import quat_to_rot
 from dynest.tools.sim.vehicle.check import ideal_config
 from dynest.tools.sim.vehicle.config import BatteryConfig, VehicleConfig, WindConfig
 from dynest.tools.sim.vehicle.dynamics import Quadrotor
@@ -25,14 +26,7 @@ def _quad(params=SMALL, config=None, seed=0, **overrides) -> Quadrotor:
 
 
 def _rotation(q):
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return np.array(quat_to_rot(q)).reshape(3, 3)
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))

@@ -43,7 +43,8 @@ class AttitudeController:
         ffx: float, ffy: float, ffz: float,
     ) -> tuple[float, float, float]:  # fmt: skip
         """Rate setpoints for attitude ``q`` to reach ``q_sp = s`` (+ feed-forward)."""
-        # q_e = conj(q) * s
+        # q_e = conj(q) * s (per-tick path: quat_mul / quat_conj of dynest.tools.sim.quat
+        # inlined on purpose, on unpacked floats)
         ew = qw * sw + qx * sx + qy * sy + qz * sz
         ex = qw * sx - qx * sw - qy * sz + qz * sy
         ey = qw * sy + qx * sz - qy * sw - qz * sx

@@ -52,8 +52,8 @@ from dynest.tools.sim.fc.modes import (
     StatusText,
 )
 from dynest.tools.sim.fc.position_estimator import PositionEstimator
-from dynest.tools.sim.fc.quat import rot_to_quat
 from dynest.tools.sim.fc.trajectories import Trajectory
+from dynest.tools.sim.quat import quat_yaw, rot_to_quat, wrap_pi
 from dynest.tools.sim.samples import AttitudeEstimate, ImuSample, MocapSample, Quat, Vec3
 
 __all__ = ["FlightController"]
@@ -215,8 +215,7 @@ class FlightController:
         self._ovr_last_us = 0
 
     def _yaw_est(self) -> float:
-        w, x, y, z = self._qw, self._qx, self._qy, self._qz
-        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return quat_yaw((self._qw, self._qx, self._qy, self._qz))
 
     def _text(self, text: str, severity: Severity = Severity.WARNING) -> None:
         if severity <= Severity.WARNING:
@@ -567,6 +566,8 @@ class FlightController:
         self._t_us = t_us
 
         # ---- attitude estimate -> rotation matrix
+        # (per-tick path: normalisation and quat_to_rot of dynest.tools.sim.quat inlined
+        # on purpose, the squares are shared)
         qw, qx, qy, qz = attitude.q_ned_from_body
         nq = qw * qw + qx * qx + qy * qy + qz * qz
         att_ok = 0.5 < nq < 1.5
@@ -900,10 +901,10 @@ class FlightController:
         y = self._yaw_sp + self._yaw_rate_ff * dt
         if self._yaw_integrate:
             self._yaw_goal = y
-        d = (self._yaw_goal - y + math.pi) % (2.0 * math.pi) - math.pi
+        d = wrap_pi(self._yaw_goal - y)
         m = self._yaw_slew * dt
         y += m if d > m else (-m if d < -m else d)
-        y = (y + math.pi) % (2.0 * math.pi) - math.pi
+        y = wrap_pi(y)
         self._yaw_sp = y
         return y
 
@@ -931,6 +932,8 @@ class FlightController:
         zy = -ay / n
         zz = fzu / n
         yaw = self._yaw_slew_step(dt)
+        # Per-tick path: quat_from_body_z_yaw of dynest.tools.sim.quat inlined on purpose
+        # (zz > 0 here, so without its upside-down and degenerate branches).
         sy = math.sin(yaw)
         cy = math.cos(yaw)
         # body x = y_C x body_z with y_C = (-sin, cos, 0) (PX4 bodyzToAttitude)
@@ -961,6 +964,7 @@ class FlightController:
         self, dt: float, wx: float, wy: float, wz: float
     ) -> tuple[float, float, float, float]:
         """Rate mode: advance the attitude target by body rates, leashed to the estimate."""
+        # Per-tick path: the quaternion products of dynest.tools.sim.quat inlined on purpose.
         w, x, y, z = self._qi
         hx, hy, hz = 0.5 * wx * dt, 0.5 * wy * dt, 0.5 * wz * dt
         nw = w - x * hx - y * hy - z * hz

@@ -51,6 +51,7 @@ from dynest.tools.sim.link.codec import mavlink2
 from dynest.tools.sim.link.stats import LinkStats
 from dynest.tools.sim.link.streams import StreamScheduler
 from dynest.tools.sim.link.telemetry import MSG, Telemetry
+from dynest.tools.sim.quat import quat_from_euler, rotate_body_to_ned
 
 __all__ = ["InputHandler"]
 
@@ -68,18 +69,6 @@ def _all_finite(values) -> bool:
     return True
 
 
-def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
-
-
 def _unit_quat(q) -> tuple[float, float, float, float] | None:
     if len(q) != 4 or not _all_finite(q):
         return None
@@ -87,21 +76,6 @@ def _unit_quat(q) -> tuple[float, float, float, float] | None:
     if n < 1e-6:
         return None
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def _rotate(q, v) -> tuple[float, float, float]:
-    """Body vector ``v`` into NED with q (w, x, y, z)."""
-    w, x, y, z = q
-    vx, vy, vz = v
-    # t = 2 q_vec x v ; v' = v + w t + q_vec x t
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (
-        vx + w * tx + (y * tz - z * ty),
-        vy + w * ty + (z * tx - x * tz),
-        vz + w * tz + (x * ty - y * tx),
-    )
 
 
 class InputHandler:
@@ -395,7 +369,7 @@ class InputHandler:
         if not _all_finite(vel):
             vel = None
         elif m.child_frame_id == M.MAV_FRAME_BODY_FRD:
-            vel = _rotate(q, vel) if q is not None else None
+            vel = rotate_body_to_ned(q, vel) if q is not None else None
         elif m.child_frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
             self.stats.unsupported_frame_rx += 1
             return []
@@ -408,7 +382,7 @@ class InputHandler:
         if not _all_finite(pos):
             return self._invalid()
         eul = (float(m.roll), float(m.pitch), float(m.yaw))
-        q = _quat_from_euler(*eul) if _all_finite(eul) else None
+        q = quat_from_euler(*eul) if _all_finite(eul) else None
         vel = None
         vs = self._vision_speed
         if vs is not None and self.world.t_us - vs[0] <= 100_000:

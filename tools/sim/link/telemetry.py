@@ -29,11 +29,11 @@ STATUSTEXT             253     FC status texts (chunked above 50 characters)
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any
 
 from dynest.tools.sim.link.codec import Encoder, mavlink2
+from dynest.tools.sim.quat import quat_to_euler
 
 __all__ = ["Telemetry", "MSG"]
 
@@ -91,15 +91,6 @@ def _u16(v: float) -> int:
 def _i16(v: float) -> int:
     v = int(v)
     return -32768 if v < -32768 else (32767 if v > 32767 else v)
-
-
-def _euler_zyx(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    w, x, y, z = q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    s = 2.0 * (w * y - z * x)
-    pitch = math.asin(-1.0 if s < -1.0 else (1.0 if s > 1.0 else s))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 class Telemetry:
@@ -195,7 +186,7 @@ class Telemetry:
         att = self.world.attitude
         if att is None:
             return None
-        r, p, y = _euler_zyx(att.q_ned_from_body)
+        r, p, y = quat_to_euler(att.q_ned_from_body)
         w = att.omega_frd_rad_s
         return self._pack(
             self.ap.mav.attitude_encode((att.t_us // 1000) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2])

@@ -35,8 +35,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from dynest.tools.sim.quat import quat_from_euler, quat_mul, quat_yaw, rotate_ned_to_body, wrap_pi
 from dynest.tools.sim.samples import AttitudeEstimate, ImuSample, MocapSample
-from dynest.tools.sim.sensors._quat import quat_from_euler, quat_yaw, rotate_ned_to_body, wrap_pi
 
 __all__ = ["AttitudeEstimatorConfig", "AttitudeEstimator"]
 
@@ -271,9 +271,7 @@ class AttitudeEstimator:
                 self._b[2] -= k * ez
                 self._clamp_bias()
         h = 0.5 * delta
-        cw, sz = math.cos(h), math.sin(h)
-        w, x, y, z = self._q
-        q = (cw * w - sz * z, cw * x - sz * y, cw * y + sz * x, cw * z + sz * w)
+        q = quat_mul((math.cos(h), 0.0, 0.0, math.sin(h)), self._q)  # about NED down
         self._q = q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
 
     def _update_accel_reference(self, tm: int, pos: tuple[float, float, float]) -> None:
@@ -383,6 +381,8 @@ class AttitudeEstimator:
                 self._clamp_bias()
 
         if dt > 0.0:
+            # 1 kHz path: quat_from_rotvec, quat_mul and quat_normalize of
+            # dynest.tools.sim.quat inlined on purpose
             w, x, y, z = self._q
             ox = gyr[0] - b[0] + kp * ex
             oy = gyr[1] - b[1] + kp * ey

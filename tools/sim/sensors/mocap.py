@@ -116,7 +116,8 @@ class Mocap:
             qx = v * q0[1] + u * q1[1]
             qy = v * q0[2] + u * q1[2]
             qz = v * q0[3] + u * q1[3]
-        # body-frame attitude noise: q * (1, dtheta / 2), then normalise
+        # body-frame attitude noise: q * (1, dtheta / 2), then normalise (quat_mul and
+        # quat_normalize of dynest.tools.sim.quat inlined on the per-sample path)
         hx, hy, hz = 0.5 * n[3], 0.5 * n[4], 0.5 * n[5]
         w = qw - qx * hx - qy * hy - qz * hz
         x = qx + qw * hx + qy * hz - qz * hy

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynest.tools.sim.sensors._quat import TWO_PI
+from dynest.tools.sim.quat import TWO_PI
 
 __all__ = ["VibrationConfig", "VibrationModel"]
 

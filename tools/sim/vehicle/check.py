@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from dynest.tools.sim.quat import quat_to_euler
 from dynest.tools.sim.vehicle.config import BatteryConfig, VehicleConfig, WindConfig
 from dynest.tools.sim.vehicle.dynamics import Quadrotor
 from dynest.tools.sim.vehicle.layout import PITCH_FACTOR, ROLL_FACTOR
@@ -49,16 +50,6 @@ def ideal_config(
     )
 
 
-def _euler_roll(q: tuple[float, ...]) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-
-
-def _euler_pitch(q: tuple[float, ...]) -> float:
-    w, x, y, z = q
-    return math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-
-
 def _run(
     params: VehicleParams, config: VehicleConfig, loop: str, amplitude: float, n: int, dt: float
 ) -> np.ndarray:
@@ -86,9 +77,9 @@ def _run(
         quad.step(stepped if k >= delay else base, dt)
         t = quad.truth(k)
         if loop == "roll":
-            out[k] = _euler_roll(t.q_ned_from_body)
+            out[k] = quat_to_euler(t.q_ned_from_body)[0]
         elif loop == "pitch":
-            out[k] = _euler_pitch(t.q_ned_from_body)
+            out[k] = quat_to_euler(t.q_ned_from_body)[1]
         elif loop == "altitude":
             out[k] = -t.pos_ned_m[2]
         elif loop == "x":

@@ -272,7 +272,8 @@ class Quadrotor:
     ) -> _Deriv:
         """Time derivative of (v, q, omega) and the specific force (body FRD)."""
         s0, sx, sy, sxx, syy, sxy, pt, ptx, pty, qm, hz, spin = sums
-        # Rotation body -> NED.
+        # Rotation body -> NED (quat_to_rot of dynest.tools.sim.quat, inlined on purpose:
+        # evaluated at every RK4 stage, the products are shared).
         xx = qx * qx
         yy = qy * qy
         zz = qz * qz

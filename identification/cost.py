@@ -1,0 +1,58 @@
+"""The joint cost ``J`` between processes (DNN-MRFT's relative sensitivity).
+
+Each process is normalised at its own distinguishing MRFT (unit gain and frequency, see
+:mod:`~dynest.identification.tuning`), where a class's optimal controller is stored as
+normalised gains ``(kc_n, td_n)``. Applying class ``j``'s controller to process ``i``::
+
+    J(i <- j) = Q(C_j, G_i) / Q*(G_i),     Q*(G_i) = min(Q(C_i, G_i), Q(C_j, G_i))
+    J(i, j)   = max(J(i <- j), J(j <- i))  >= 1, symmetric, J(i, i) = 1
+
+``Q`` is the unit-step ISE (:func:`~dynest.identification.closed_loop.step_ise`). Taking
+``Q*`` as the best of the two known controllers keeps ``J >= 1`` even where the optimiser
+of ``C_i`` stopped short of the true optimum (it never helps by more than that optimiser's
+tolerance). The paper's percentage is ``100 (J - 1)``; key-process sets ask ``J <= 1.10``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dynest.identification.closed_loop import step_ise
+from dynest.identification.tuning import OptimalPd, TuningConfig, horizon, normalise
+
+__all__ = ["directed_cost", "joint_cost", "joint_cost_matrix", "take"]
+
+
+def directed_cost(process, own: OptimalPd, kc_n: NDArray, td_n: NDArray,
+                  config: TuningConfig = TuningConfig()) -> NDArray[np.float64]:  # noqa: B008
+    """``J(i <- j)`` for each process ``i`` of ``process`` under the normalised gains given."""
+    norm, _, _ = normalise(process, config.beta_distinguishing)
+    q = step_ise(norm, kc_n, td_n, config.dt, horizon(norm, config))
+    best = np.minimum(own.ise_n, q)
+    return q / best
+
+
+def take(pd: OptimalPd, idx) -> OptimalPd:
+    """The optimal controllers of a subset of processes (index array or list)."""
+    return OptimalPd(**{k: np.asarray(v)[idx] for k, v in pd.__dict__.items()})
+
+
+def joint_cost(proc_a, pd_a: OptimalPd, proc_b, pd_b: OptimalPd,
+               config: TuningConfig = TuningConfig()) -> NDArray[np.float64]:  # noqa: B008
+    """Symmetric ``J`` between ``proc_a[k]`` and ``proc_b[k]``, elementwise (pairs)."""
+    j_ab = directed_cost(proc_a, pd_a, pd_b.kc_n, pd_b.td_n, config)
+    j_ba = directed_cost(proc_b, pd_b, pd_a.kc_n, pd_a.td_n, config)
+    return np.maximum(j_ab, j_ba)
+
+
+def joint_cost_matrix(process, pd: OptimalPd,
+                      config: TuningConfig = TuningConfig()) -> NDArray[np.float64]:  # noqa: B008
+    """``J`` for every pair of a (small) batch, shape ``(P, P)``."""
+    p = len(process)
+    i, j = (a.ravel() for a in np.meshgrid(np.arange(p), np.arange(p), indexing="ij"))
+    d = directed_cost(process.take(i), take(pd, i), pd.kc_n[j], pd.td_n[j], config)
+    d = d.reshape(p, p)
+    out = np.maximum(d, d.T)
+    np.fill_diagonal(out, 1.0)
+    return out

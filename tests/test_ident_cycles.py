@@ -1,0 +1,91 @@
+"""Steady-cycle detection, features, and clear errors on bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dynest.companion.errors import InputError
+from dynest.identification.cycles import (
+    CycleConfig,
+    CycleError,
+    detect_steady_cycle,
+    network_input,
+    up_switches,
+)
+from dynest.identification.processes import SoiptdBatch
+from dynest.identification.relay import MrftConfig, simulate_mrft
+
+DT = 0.001
+H = 0.1
+
+
+@pytest.fixture(scope="module")
+def run():
+    p = SoiptdBatch.of(146.0, 0.03, 0.25, 0.0035)
+    return simulate_mrft(p, MrftConfig(beta=-0.73, h=H), DT, 3000)
+
+
+def test_steady_cycle_found_quickly(run):
+    y, s = run.y[0], run.sign[0]
+    c = detect_steady_cycle(y, s, DT)
+    up = up_switches(s)
+    assert (c.start, c.stop) == (up[c.cycles_to_steady - 1], up[c.cycles_to_steady])
+    assert c.cycles_to_steady <= 6
+    assert c.seconds_to_steady == pytest.approx(c.stop * DT)
+    assert c.period_s == pytest.approx(np.diff(up)[-1] * DT, rel=0.01)
+    assert c.amplitude == pytest.approx(0.5 * np.ptp(y[up[-2]:up[-1]]), rel=0.02)
+
+
+def test_features_normalised_resampled_and_front_padded(run):
+    y, s, u = run.y[0], run.sign[0], run.u[0]
+    c = detect_steady_cycle(y, s, DT)
+    cfg = CycleConfig(rate_hz=500.0, length=300)
+    x = network_input(y, u, DT, c, H, cfg)
+    n = int(round(c.period_s * 500.0))
+    assert x.shape == (2, 300)
+    assert np.all(x[:, : 300 - n] == 0.0)
+    assert x[0, -n:].max() <= 1.0 + 1e-12 and x[0, -n:].min() >= -1.0 - 1e-12
+    assert x[0, -n:].max() > 0.95 and x[0, -n:].min() < -0.95
+    assert set(np.unique(x[1, -n:])) == {-1.0, 1.0} and x[1, -n] == 1.0
+
+
+def test_too_long_a_cycle_for_the_network(run):
+    c = detect_steady_cycle(run.y[0], run.sign[0], DT)
+    with pytest.raises(CycleError, match="more than the network input"):
+        network_input(run.y[0], run.u[0], DT, c, H, CycleConfig(length=50))
+
+
+def test_too_short(run):
+    with pytest.raises(CycleError, match="too short") as err:
+        detect_steady_cycle(run.y[0, :400], run.sign[0, :400], DT)
+    assert isinstance(err.value, InputError)
+
+
+def test_nan(run):
+    y = run.y[0].copy()
+    y[1234] = np.nan
+    with pytest.raises(CycleError, match="non-finite"):
+        detect_steady_cycle(y, run.sign[0], DT)
+
+
+def test_non_periodic():
+    rng = np.random.default_rng(0)
+    half = rng.integers(20, 200, size=60)  # random switching: no steady period
+    sign = np.concatenate([np.full(n, 1 if i % 2 == 0 else -1) for i, n in enumerate(half)])
+    y = np.cumsum(sign) * DT
+    with pytest.raises(CycleError, match="not periodic"):
+        detect_steady_cycle(y, sign, DT)
+
+
+def test_saturated(run):
+    y = run.y[0]
+    clipped = np.clip(y, None, 0.6 * y[1000:].max())
+    with pytest.raises(CycleError, match="saturated"):
+        detect_steady_cycle(clipped, run.sign[0], DT)
+
+
+def test_tolerances_change_the_verdict(run):
+    loose = detect_steady_cycle(run.y[0], run.sign[0], DT, CycleConfig(steady_cycles=1))
+    strict = detect_steady_cycle(run.y[0], run.sign[0], DT, CycleConfig(steady_cycles=5))
+    assert strict.cycles_to_steady >= loose.cycles_to_steady + 4

@@ -220,7 +220,9 @@ def test_imu_slower_than_the_stream_is_not_duplicated():
             await h.run(1.0)
             t = [m.time_usec for m in h.client.of_type("HIGHRES_IMU")]
             assert abs(len(t) - 500) <= 1 and len(set(t)) == len(t)
-            assert all(b - a == 2000 for a, b in zip(t, t[1:], strict=False))
+            # stamped with the measurement time (1 ms latency): after the boot sample
+            # (t = 0, delivered at 1 ms... the 2 ms tick), every 2 ms
+            assert all(b - a == 2000 for a, b in zip(t[1:], t[2:], strict=False))
             # the servo outputs still come at their own (1 kHz) rate
             assert abs(len(h.client.of_type("SERVO_OUTPUT_RAW")) - 1000) <= 1
 

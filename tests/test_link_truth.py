@@ -41,9 +41,10 @@ def test_truth_written_and_loadable(tmp_path):
     assert tr["battery_voltage_v"].shape == (n,)
     assert np.all(tr["fc_armed"] == 1) and np.all(tr["fc_mode"] == 5)
     assert np.all(np.isfinite(tr["pos_ned_m"]))
-    # the streamed IMU is the recorded IMU
+    # the streamed IMU is the recorded IMU: the row of its delivery tick, stamped in
+    # HIGHRES_IMU with the measurement time (1 ms IMU latency earlier)
     k = int(np.searchsorted(tr["t_us"], 500_000))
-    m = imu[int(tr["t_us"][k])]
+    m = imu[int(tr["t_us"][k]) - 1000]
     assert tr["imu_accel_frd_m_s2"][k][2] == pytest.approx(m.zacc, rel=1e-6)
     # mocap samples at 300 Hz, measured 4 ms before delivery
     assert abs(len(tr["mocap_t_us"]) - 300) <= 3

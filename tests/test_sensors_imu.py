@@ -161,7 +161,7 @@ def test_latency_whole_samples_is_exact(latency_ms):
     tr = _ramp_truths(50)
     for k, x in enumerate(tr):
         s = imu.sample(x)
-        assert s.t_us == x.t_us  # delivery time
+        assert s.t_us == max(0, x.t_us - latency_ms * 1000)  # stamped with the measurement time
         src = tr[max(0, k - latency_ms)]
         assert s.accel_frd_m_s2 == src.specific_force_frd_m_s2
         assert s.gyro_frd_rad_s == src.omega_frd_rad_s

@@ -39,7 +39,11 @@ class VehicleTruth:
 
 @dataclass(slots=True, frozen=True)
 class ImuSample:
-    """One IMU reading as the flight controller sees it (body FRD)."""
+    """One IMU reading as the flight controller sees it (body FRD).
+
+    ``t_us`` is the measurement time (HIGHRES_IMU ``time_usec``); the world delivers the
+    sample ``imu.latency_s`` later.
+    """
 
     t_us: int
     accel_frd_m_s2: Vec3  # specific force + noise + bias + vibration

@@ -60,7 +60,7 @@ TICK_FIELDS: tuple[tuple[str, int, str], ...] = (
     ("battery_voltage_v", 1, "V"),
     ("battery_current_a", 1, "A"),
     ("wind_ned_m_s", 3, "m/s, world NED"),
-    ("imu_accel_frd_m_s2", 3, "m/s^2, body FRD, as streamed in HIGHRES_IMU"),
+    ("imu_accel_frd_m_s2", 3, "m/s^2, body FRD, as streamed in HIGHRES_IMU (row = delivery)"),
     ("imu_gyro_frd_rad_s", 3, "rad/s, body FRD, as streamed in HIGHRES_IMU"),
     ("att_q_ned_from_body", 4, "FC attitude estimate (ATTITUDE_QUATERNION)"),
     ("att_omega_frd_rad_s", 3, "FC body rates (ATTITUDE_QUATERNION)"),

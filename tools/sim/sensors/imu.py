@@ -19,9 +19,10 @@ Conventions:
   ``b += K * sqrt(dt) * n``, so the bias std grows as ``K sqrt(t)``. The turn-on bias is
   drawn once from N(0, ``*_initial_bias_std``^2) per axis.
 - **Latency.** Truth is kept in a short ring buffer; the sample delivered at ``truth.t_us``
-  (its ``t_us``) holds the truth of ``latency_s`` earlier, linearly interpolated between
-  buffered truths when the latency is not a whole number of samples. Before the buffer
-  spans the latency the oldest truth is used.
+  holds the truth of ``latency_s`` earlier (linearly interpolated between buffered truths
+  when the latency is not a whole number of samples) and is stamped with that measurement
+  time, as HIGHRES_IMU ``time_usec`` is. Before the buffer spans the latency (the first
+  ``latency_s`` after boot) the t = 0 measurement is repeated, stamped 0.
 - :meth:`Imu.sample` is called once per IMU sample (every ``1 / rate_hz``); the noise,
   bias walk and body mode are discretised for that period, rotor phases use the actual
   truth time step.
@@ -201,7 +202,11 @@ class Imu:
         )
 
     def sample(self, truth: VehicleTruth) -> ImuSample:
-        """Measure ``truth`` (delayed by ``latency_s``); the sample's ``t_us`` is ``truth.t_us``."""
+        """Measure ``truth`` (delayed by ``latency_s``).
+
+        The sample is delivered now (at ``truth.t_us``) but stamped, as a real FC stamps
+        HIGHRES_IMU, with its measurement time ``truth.t_us - latency``.
+        """
         c = self.config
         t = truth.t_us
         if self._lat_us:
@@ -284,4 +289,5 @@ class Imu:
         q = c.gyro_resolution_rad_s
         if q > 0.0:
             gx, gy, gz = round(gx / q) * q, round(gy / q) * q, round(gz / q) * q
-        return ImuSample(t, (ax, ay, az), (gx, gy, gz), c.temperature_c)
+        t_meas = t - self._lat_us if t >= self._lat_us else 0  # no negative boot time
+        return ImuSample(t_meas, (ax, ay, az), (gx, gy, gz), c.temperature_c)

@@ -5,6 +5,7 @@ Subcommands (only ones that work exist):
 ``dynest sim``           run the simulated quadrotor as a MAVLink2 endpoint on UDP
 ``dynest sim lumped``    print the true lumped parameters of the vehicle presets
 ``dynest bench sim``     simulated seconds per wall second with all streams on
+``dynest bench accuracy`` dynest vs raw / low-pass / kinematic-EKF baselines on the simulator
 ``dynest config``        validate a configuration file and print it with defaults filled in
 
 Every subcommand takes ``--config PATH`` (default: ``./config.yaml`` if present, else the
@@ -123,6 +124,24 @@ def _cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_accuracy(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.accuracy import bench_accuracy, format_report
+
+    cfg = _load_sim_config(argparse.Namespace(config=args.config))
+    result = bench_accuracy(
+        seed=args.seed if args.seed is not None else cfg.seed,
+        scenarios=("figure_eight",) if args.quick else ("figure_eight", "ramp_z"),
+        include_dynest=not args.baselines_only,
+        sensitivity=not (args.quick or args.baselines_only or args.no_sensitivity),
+        base_config=cfg,
+    )
+    if args.json:
+        print(json.dumps(result, sort_keys=True, default=float))
+    else:
+        print(format_report(result))
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     import yaml
 
@@ -184,6 +203,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_bsim.add_argument("--json", action="store_true", help="print one JSON object")
     p_bsim.set_defaults(func=_cmd_bench_sim)
+    p_bacc = bench_sub.add_parser(
+        "accuracy", help="RMSE and lag tables: dynest vs raw, low-pass and kinematic EKF")
+    common(p_bacc)
+    p_bacc.add_argument("--seed", type=int, help="random seed (overrides sim.seed)")
+    p_bacc.add_argument("--quick", action="store_true",
+                        help="figure-eight only, no sensitivity sweep")
+    p_bacc.add_argument("--baselines-only", action="store_true", dest="baselines_only",
+                        help="run without dynest's estimator (its figures are null)")
+    p_bacc.add_argument("--no-sensitivity", action="store_true", dest="no_sensitivity",
+                        help="skip the parameter / Q sensitivity sweep")
+    p_bacc.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bacc.set_defaults(func=_cmd_bench_accuracy)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)

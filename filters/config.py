@@ -1,0 +1,96 @@
+"""``FilterConfig``: every tuning knob of the dynamic filters, validated, frozen.
+
+Buildable by :func:`dynest.companion.config.from_mapping` (simple field types, all with
+defaults), so a ``filters:`` section of ``config.yaml`` only names what it changes.
+
+Process noise is given as continuous-time power spectral densities (PSD, unit^2 / s of the
+driven state's derivative); the discrete covariance is built from them exactly (Van Loan)
+for the nominal step. Measurement noise is 1-sigma per axis. Gates are in sigmas: a sample
+is rejected when ``innov^2 / (gate^2 * S) > 1``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+__all__ = ["FilterConfig"]
+
+
+@dataclass(frozen=True, slots=True)
+class FilterConfig:
+    """Tuning of the RDEKF, TDEKF, their measurement sources and the input handling."""
+
+    # -- timing ---------------------------------------------------------------------------
+    imu_rate_hz: float = 1000.0  # nominal IMU rate: the precomputed discretisation's step
+    max_gap_s: float = 0.1  # longer IMU gaps re-inflate the covariance (counted "gap_reset")
+    history_s: float = 0.3  # TDEKF state history for delayed position fusion
+    position_latency_s: float = 0.0  # extra latency if the source stamps arrival, not capture
+    attitude_max_age_s: float = 0.05  # older attitude samples are rejected ("stale")
+    attitude_input_delay_s: float | None = None  # None: mean of roll/pitch tau_s
+    thrust_input_delay_s: float | None = None  # None: altitude.tau_s
+    # -- RDEKF process noise (PSD) ---------------------------------------------------------
+    rot_angle_psd: float = 1e-6  # attitude error random walk (rad^2/s), incl. gyro-z noise
+    rot_alpha_t_psd: float = 50.0  # thrust-moment noise ((rad/s^2)^2 / s)
+    rot_alpha_dist_psd: float = 200.0  # unmodelled angular-acceleration disturbance
+    rot_alpha_dist_tau_s: float = 0.05  # its correlation time
+    rot_u_bias_psd: float = 1e-6  # differential-command bias random walk (1/s)
+    # -- TDEKF process noise (PSD) ---------------------------------------------------------
+    trans_vel_psd: float = 1e-4  # unmodelled world acceleration ((m/s^2)^2 / s)
+    trans_dist_psd: float = 0.5  # body specific-acceleration disturbance
+    trans_dist_tau_s: float = 0.5  # its correlation time
+    trans_thrust_psd: float = 5.0  # thrust noise on a_T
+    trans_u_bias_psd: float = 1e-6  # collective-command bias random walk (1/s)
+    # -- measurement noise (1 sigma) ------------------------------------------------------
+    gyro_std_rad_s: float = 0.1
+    attitude_std_rad: float = 0.02
+    accel_std_m_s2: float = 0.8
+    position_std_m: float = 0.003  # used when the sample carries no std_m
+    # -- innovation gates (sigmas) ---------------------------------------------------------
+    gyro_gate: float = 5.0
+    attitude_gate: float = 5.0
+    accel_gate: float = 5.0
+    position_gate: float = 5.0
+    # -- initial 1-sigma ------------------------------------------------------------------
+    init_angle_std_rad: float = 0.05
+    init_omega_std_rad_s: float = 0.1
+    init_alpha_std_rad_s2: float = 1.0
+    init_alpha_t_std_rad_s2: float = 1.0
+    init_u_m_bias_std: float = 0.01
+    init_pos_std_m: float = 0.1
+    init_vel_std_m_s: float = 0.1
+    init_dist_std_m_s2: float = 0.3
+    init_thrust_std_m_s2: float = 0.5
+    init_u_t_bias_std: float = 0.02
+    # -- orientation source ---------------------------------------------------------------
+    orientation_source: Literal["autopilot", "mahony"] = "autopilot"
+    mahony_kp: float = 1.0
+    mahony_ki: float = 0.05
+    mahony_decimation: int = 10  # fuse the Mahony attitude every n-th IMU sample
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                continue
+            if not math.isfinite(v):
+                raise ValueError(f"{f.name} must be finite, got {v!r}")
+            nonneg = f.name in ("position_latency_s", "mahony_ki")
+            if nonneg and v < 0.0:
+                raise ValueError(f"{f.name} must be >= 0, got {v!r}")
+            if not nonneg and v <= 0.0:
+                raise ValueError(f"{f.name} must be > 0, got {v!r}")
+        for name in ("attitude_input_delay_s", "thrust_input_delay_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be None or in [0, 1] s, got {v!r}")
+        if self.max_gap_s * self.imu_rate_hz < 2.0:
+            raise ValueError("max_gap_s must cover at least two nominal IMU steps")
+        if self.history_s * self.imu_rate_hz < 4.0:
+            raise ValueError("history_s must cover at least four nominal IMU steps")
+
+    @property
+    def imu_dt_s(self) -> float:
+        return 1.0 / self.imu_rate_hz

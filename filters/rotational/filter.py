@@ -1,0 +1,116 @@
+"""RDEKF: state, covariance and the sequence predict -> gyro -> attitude (paper Sec. III).
+
+The mean is ``q`` (plain floats) plus the kinetic 8-vector ``xk`` (layout
+:class:`~dynest.filters.layout.Rot`, kinetic index = error index - ``Rot.KIN0``); ``P`` is
+the 11x11 error-state covariance. Step sizes other than the nominal one (IMU gaps) get
+their own exact discretisation, cached.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynest.filters.config import FilterConfig
+from dynest.filters.layout import Rot
+from dynest.filters.quat import Quat, qexp_mul, rotmat
+from dynest.filters.rotational.attitude import fuse_attitude
+from dynest.filters.rotational.gyro import fuse_gyro
+from dynest.filters.rotational.model import RotationalModel
+from dynest.filters.rotational.predict import predict
+from dynest.filters.status import AidSourceStatus
+from dynest.filters.update import ScalarFuser
+from dynest.identification.parameters import VehicleModel
+
+__all__ = ["RotationalFilter"]
+
+
+class RotationalFilter:
+    """The rotational dynamic EKF (see the module docstring)."""
+
+    def __init__(self, vehicle: VehicleModel, cfg: FilterConfig, q0: Quat = (1.0, 0.0, 0.0, 0.0)):
+        self.vehicle = vehicle
+        self.cfg = cfg
+        self._models: dict[int, RotationalModel] = {}
+        self.q: Quat = q0
+        self.omega_z = 0.0
+        self.xk = np.zeros(Rot.N_KIN)
+        self.xu = np.zeros(Rot.N_KIN + 2)
+        self.dx = np.zeros(Rot.N)
+        self.n_since_sym = 0
+        self.work = np.zeros((Rot.N, Rot.N))
+        self.fuser = ScalarFuser(Rot.N)
+        self.r_gyro = cfg.gyro_std_rad_s**2
+        self.r_att = cfg.attitude_std_rad**2
+        self.gate_gyro = cfg.gyro_gate
+        self.gate_att = cfg.attitude_gate
+        self.status_gyro = AidSourceStatus("gyro")
+        self.status_attitude = AidSourceStatus("attitude")
+        self.P = np.diag(self.initial_variances())
+        self.set_step(int(round(cfg.imu_dt_s * 1e6)))
+
+    def initial_variances(self) -> np.ndarray:
+        c = self.cfg
+        v = np.zeros(Rot.N)
+        v[Rot.THETA] = c.init_angle_std_rad**2
+        v[Rot.OMEGA] = c.init_omega_std_rad_s**2
+        v[Rot.ALPHA] = c.init_alpha_std_rad_s2**2
+        v[Rot.ALPHA_T] = c.init_alpha_t_std_rad_s2**2
+        v[Rot.U_BIAS] = c.init_u_m_bias_std**2
+        return v
+
+    def set_step(self, dt_us: int) -> None:
+        """Select (building and caching if new) the discretisation for ``dt_us``."""
+        m = self._models.get(dt_us)
+        if m is None:
+            if len(self._models) > 16:
+                self._models.clear()
+            m = RotationalModel.build(self.vehicle, self.cfg, dt_us * 1e-6)
+            self._models[dt_us] = m
+        self.model = m
+        self.F = m.F0.copy()
+        self.phi_gamma = np.hstack([m.Phi_kin, m.Gamma_kin])
+
+    def predict(self, dt_us: int, u_roll: float, u_pitch: float, gyro_z: float) -> None:
+        if dt_us != int(round(self.model.dt_s * 1e6)):
+            self.set_step(dt_us)
+        predict(self, u_roll, u_pitch, gyro_z)
+
+    def fuse_gyro(self, t_us: int, gx: float, gy: float) -> bool:
+        return fuse_gyro(self, t_us, gx, gy)
+
+    def fuse_attitude(self, t_us: int, q: Quat) -> bool:
+        return fuse_attitude(self, t_us, q)
+
+    def inject(self) -> None:
+        """Move the accumulated error-state correction ``dx`` into the mean and zero it."""
+        dx = self.dx
+        rx, ry, rz = dx[Rot.THETA].tolist()
+        self.q = qexp_mul(self.q, rx, ry, rz)
+        self.xk += dx[Rot.KIN]
+        dx.fill(0.0)
+
+    def symmetrise(self) -> None:
+        """``P <- (P + P^T) / 2`` (bit-exact symmetry; the predict calls it periodically)."""
+        P, T = self.P, self.work
+        np.add(P, P.T, out=T)
+        np.multiply(T, 0.5, out=P)
+        self.n_since_sym = 0
+
+    def inflate(self) -> None:
+        """Add the initial covariance (after a long gap): the old state is no longer trusted."""
+        self.P[np.diag_indices(Rot.N)] += self.initial_variances()
+
+    # -- read-outs -------------------------------------------------------------------------
+    @property
+    def omega(self) -> tuple[float, float, float]:
+        return (float(self.xk[Rot.OMEGA_X - Rot.KIN0]), float(self.xk[Rot.OMEGA_Y - Rot.KIN0]),
+                self.omega_z)
+
+    @property
+    def alpha(self) -> tuple[float, float, float]:
+        return (float(self.xk[Rot.ALPHA_X - Rot.KIN0]), float(self.xk[Rot.ALPHA_Y - Rot.KIN0]),
+                0.0)
+
+    @property
+    def R(self) -> tuple[tuple[float, float, float], ...]:  # noqa: N802 - the paper's symbol
+        return rotmat(self.q)

@@ -1,0 +1,125 @@
+"""Bad input: NaN, inf, duplicated, backwards and gapped timestamps.
+
+Given a running estimator, when a bad sample arrives, then it is rejected or handled with a
+counter for its reason, the estimate stays finite and both covariances stay positive
+definite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.filters import DynamicEstimator
+from test_filters_jacobians import MODEL
+
+G = 9.80665
+
+
+def _finite(e) -> bool:
+    vals = [v for f in e.__slots__ if f != "t_us" for v in getattr(e, f)]
+    return all(math.isfinite(v) for v in vals)
+
+
+def _pd(est: DynamicEstimator) -> None:
+    for P in est.covariances():
+        assert np.array_equal(P, P.T)
+        np.linalg.cholesky(P)
+
+
+def _hover(est: DynamicEstimator, t0: int, n: int, dt: int = 1000):
+    rng = np.random.default_rng(t0)
+    e = None
+    for k in range(n):
+        t = t0 + k * dt
+        est.push_command(CommandSample(t, 0.474, 0.0, 0.0, 0.0))
+        e = est.push_imu(ImuSample(t, tuple(rng.normal(0, 0.2, 3) + (0, 0, -G)),
+                                   tuple(rng.normal(0, 0.02, 3))))
+        if k % 10 == 0:
+            est.push_attitude(AttitudeSample(t, (1.0, 0.0, 0.0, 0.0)))
+        if k % 100 == 0:
+            est.push_position(PositionSample(t - 4000, (0.0, 0.0, -1.5)))
+    return e, t0 + n * dt
+
+
+@pytest.fixture
+def est():
+    e = DynamicEstimator(MODEL)
+    _hover(e, 1000, 300)
+    return e
+
+
+NAN, INF = math.nan, math.inf
+
+
+@pytest.mark.parametrize("bad", [NAN, INF, -INF])
+def test_non_finite_samples_are_rejected(est, bad):
+    t = est._t_us + 1000
+    assert est.push_imu(ImuSample(t, (0.0, bad, -G), (0.0, 0.0, 0.0))) is None
+    assert est.push_imu(ImuSample(t, (0.0, 0.0, -G), (bad, 0.0, 0.0))) is None
+    est.push_command(CommandSample(t, bad, 0.0, 0.0, 0.0))
+    est.push_attitude(AttitudeSample(t, (bad, 0.0, 0.0, 0.0)))
+    est.push_position(PositionSample(t, (0.0, bad, 0.0)))
+    r = est.rejections
+    assert r["imu_non_finite"] == 2
+    assert r["command_non_finite"] == 1
+    assert r["attitude_non_finite"] == 1
+    assert r["position_non_finite"] == 1
+    e, _ = _hover(est, t, 50)
+    assert _finite(e)
+    _pd(est)
+
+
+def test_duplicated_and_backwards_timestamps(est):
+    t = est._t_us
+    good = ImuSample(t, (0.0, 0.0, -G), (0.0, 0.0, 0.0))
+    assert est.push_imu(good) is None  # duplicate of the last tick
+    assert est.push_imu(ImuSample(t - 5000, (0.0, 0.0, -G), (0.0, 0.0, 0.0))) is None
+    est.push_command(CommandSample(t - 1000, 0.5, 0.0, 0.0, 0.0))
+    est.push_command(CommandSample(t - 1000, 0.5, 0.0, 0.0, 0.0))
+    assert est.rejections["imu_duplicate"] == 1
+    assert est.rejections["imu_backwards"] == 1
+    assert est.rejections["command_backwards"] + est.rejections["command_duplicate"] == 2
+    e, _ = _hover(est, t + 1000, 50)
+    assert _finite(e)
+    _pd(est)
+
+
+@pytest.mark.parametrize("gap_us", [3_000, 40_000, 2_000_000])
+def test_gapped_timestamps(est, gap_us):
+    t = est._t_us + gap_us
+    e, _ = _hover(est, t, 100)
+    key = "imu_gap_reset" if gap_us > 100_000 else "imu_gap"
+    assert est.rejections[key] == 1
+    assert _finite(e)
+    assert abs(e.pos_ned_m[2] + 1.5) < 0.2
+    _pd(est)
+
+
+def test_position_outlier_is_gated_and_recorded(est):
+    t = est._t_us
+    est.push_position(PositionSample(t - 2000, (5.0, 0.0, -1.5)))
+    st = est.status["position"]
+    assert st.rejected and not st.fused
+    assert st.test_ratio[0] > 1.0
+    assert est.rejections["position_gate"] == 1
+    _pd(est)
+
+
+def test_position_too_old_is_rejected(est):
+    est.push_position(PositionSample(est._t_us - 10_000_000, (0.0, 0.0, -1.5)))
+    assert est.rejections["position_too_old"] == 1
+
+
+def test_status_records_are_filled(est):
+    st = est.status
+    assert set(st) == {"gyro", "attitude", "accel", "position"}
+    for name, s in st.items():
+        assert s.n_fused > 0, name
+        assert s.time_last_fuse_us is not None
+        assert len(s.innovation) == len(s.test_ratio) == len(s.innovation_variance)
+        assert all(v > 0.0 for v in s.innovation_variance)
+        assert all(0.0 <= r <= 1.0 for r in s.test_ratio)

@@ -33,8 +33,11 @@ class FilterConfig:
     thrust_input_delay_s: float | None = None  # None: altitude.tau_s
     # -- RDEKF process noise (PSD) ---------------------------------------------------------
     rot_angle_psd: float = 1e-6  # attitude error random walk (rad^2/s), incl. gyro-z noise
-    rot_alpha_t_psd: float = 50.0  # thrust-moment noise ((rad/s^2)^2 / s)
-    rot_alpha_dist_psd: float = 200.0  # unmodelled angular-acceleration disturbance
+    # RDEKF Q: weighted toward the command-driven model so the ~7 Hz airframe mode on the
+    # gyro is attenuated (omega RMSE 0.054 -> 0.039 rad/s on the bench); smaller Q lowers the
+    # RMSE further (0.031 at 0.5 / 1.0) but the model then leads the truth by ~6 ms
+    rot_alpha_t_psd: float = 5.0  # thrust-moment noise ((rad/s^2)^2 / s)
+    rot_alpha_dist_psd: float = 10.0  # unmodelled angular-acceleration disturbance
     rot_alpha_dist_tau_s: float = 0.05  # its correlation time
     rot_u_bias_psd: float = 1e-6  # differential-command bias random walk (1/s)
     # -- TDEKF process noise (PSD) ---------------------------------------------------------
@@ -47,7 +50,7 @@ class FilterConfig:
     gyro_std_rad_s: float = 0.1
     attitude_std_rad: float = 0.02
     accel_std_m_s2: float = 0.8
-    position_std_m: float = 0.003  # used when the sample carries no std_m
+    position_std_m: float = 0.001  # used when the sample carries no std_m (mocap class)
     # -- innovation gates (sigmas) ---------------------------------------------------------
     gyro_gate: float = 5.0
     attitude_gate: float = 5.0

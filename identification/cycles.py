@@ -9,9 +9,11 @@ the relative tolerances. The last of those cycles is extracted and normalised:
 * relay output: divided by ``h``;
 
 then resampled (linear interpolation) to ``rate_hz`` and zero-padded at the front to
-``length`` samples. Every malformed input (too short, non-periodic, saturated, NaN) raises
-:class:`CycleError`, an :class:`~dynest.companion.errors.InputError`, whose message says
-which.
+``length`` samples (the original DNN-MRFT input), or, with ``per_cycle``, resampled to exactly
+``length`` samples over the one cycle (a time-scale-free input: the key-process sets are
+classes of time-scale-free shapes, and the time scale comes from the measured period).
+Every malformed input (too short, non-periodic, saturated, NaN) raises :class:`CycleError`,
+an :class:`~dynest.companion.errors.InputError`, whose message says which.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ class CycleConfig:
     rate_hz: float = 1000.0  # network input rate
     length: int = 2000  # network input length (samples per channel)
     saturation_fraction: float = 0.05  # share of a cycle pinned at max or min = saturated
+    per_cycle: bool = False  # True: `length` samples over exactly one cycle, no padding
 
     def __post_init__(self) -> None:
         if self.steady_cycles < 1 or self.skip_cycles < 0 or self.length < 2:
@@ -143,6 +146,7 @@ def network_input(y: ArrayLike, u: ArrayLike, dt_s: float, cycle: SteadyCycle, h
     """Normalised, resampled, front-zero-padded features, shape ``(2, length)``.
 
     Row 0 the process output, row 1 the relay output, as the classifier consumes them.
+    With ``config.per_cycle`` the cycle fills all ``length`` samples (``rate_hz`` unused).
     """
     y = np.asarray(y, dtype=float)[cycle.start:cycle.stop]
     u = np.asarray(u, dtype=float)[cycle.start:cycle.stop]
@@ -150,14 +154,19 @@ def network_input(y: ArrayLike, u: ArrayLike, dt_s: float, cycle: SteadyCycle, h
         raise CycleError("non-finite samples in the cycle")
     if not h > 0:
         raise CycleError(f"h must be > 0, got {h!r}")
-    n = int(round(cycle.period_s * config.rate_hz))
+    if config.per_cycle:
+        n = config.length
+        step_s = cycle.period_s / n
+    else:
+        n = int(round(cycle.period_s * config.rate_hz))
+        step_s = 1.0 / config.rate_hz
     if n > config.length:
         raise CycleError(f"cycle of {cycle.period_s:.3f} s needs {n} samples at "
                          f"{config.rate_hz:g} Hz, more than the network input ({config.length})")
     if n < 2:
         raise CycleError(f"cycle of {cycle.period_s:.4f} s is shorter than two input samples")
     t_src = np.arange(y.size) * dt_s
-    t_dst = np.arange(n) / config.rate_hz
+    t_dst = np.arange(n) * step_s
     out = np.zeros((2, config.length))
     out[0, -n:] = (np.interp(t_dst, t_src, y) - cycle.centre) / cycle.amplitude
     # the relay is piecewise constant: take the held value, no interpolation across a switch

@@ -6,7 +6,9 @@ Subcommands (only ones that work exist):
 ``dynest sim lumped``    print the true lumped parameters of the vehicle presets
 ``dynest bench sim``     simulated seconds per wall second with all streams on
 ``dynest bench accuracy`` dynest vs raw / low-pass / kinematic-EKF baselines on the simulator
+``dynest bench filters`` microseconds per filter tick, against filterpy's EKF on the same model
 ``dynest config``        validate a configuration file and print it with defaults filled in
+``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
 
 Every subcommand takes ``--config PATH`` (default: ``./config.yaml`` if present, else the
 built-in defaults). Errors in the configuration are reported with the offending key and exit
@@ -142,6 +144,17 @@ def _cmd_bench_accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_filters(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.filters import bench_filters, format_report
+
+    result = bench_filters(ticks=args.ticks)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    else:
+        print(format_report(result))
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     import yaml
 
@@ -151,6 +164,21 @@ def _cmd_config(args: argparse.Namespace) -> int:
     path = _config_path(args.config)
     print(f"# {path if path else 'built-in defaults'}: valid", file=sys.stderr)
     print(yaml.safe_dump({"sim": to_mapping(cfg)}, sort_keys=False), end="")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    try:
+        import onnx  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise DynestError(
+            f"training needs the optional 'train' extra ({exc.name} is missing): "
+            "pip install -e '.[train]'"
+        ) from exc
+    from dynest.tools.train.run import run_training
+
+    run_training(args.out, quick=args.quick, cache_dir=args.cache)
     return 0
 
 
@@ -215,10 +243,23 @@ def build_parser() -> argparse.ArgumentParser:
                         help="skip the parameter / Q sensitivity sweep")
     p_bacc.add_argument("--json", action="store_true", help="print one JSON object")
     p_bacc.set_defaults(func=_cmd_bench_accuracy)
+    p_bflt = bench_sub.add_parser(
+        "filters", help="microseconds per filter tick, against filterpy's EKF on the same model")
+    p_bflt.add_argument("--ticks", type=int, default=20000, help="timed ticks (default 20000)")
+    p_bflt.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bflt.set_defaults(func=_cmd_bench_filters)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)
     p_cfg.set_defaults(func=_cmd_config)
+
+    p_train = sub.add_parser("train", help="train the identification classifiers (extra: train)")
+    p_train.add_argument("--quick", action="store_true", help="small smoke run (minutes)")
+    p_train.add_argument("--out", metavar="DIR",
+                         help="output directory (default: the package's identification/models)")
+    p_train.add_argument("--cache", metavar="DIR",
+                         help="key-set cache (default ~/.cache/dynest/keysets)")
+    p_train.set_defaults(func=_cmd_train)
     return parser
 
 

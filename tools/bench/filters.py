@@ -1,0 +1,493 @@
+"""``dynest bench filters``: the cost of one filter tick, against filterpy and plain numpy.
+
+One run, one recorded simulator flight (:func:`~dynest.tools.bench.scenario.record_scenario`,
+figure-eight then hover, every disturbance on, 1 kHz IMU), the simulator's true lumped
+parameters (``VehicleModel.from_simulator_truth(sim_lumped_parameters(SimConfig()))``) and
+the default :class:`~dynest.filters.config.FilterConfig`. Per IMU sample, in this order and
+each timed on its own with ``time.perf_counter_ns``:
+
+``both``
+    :meth:`DynamicEstimator.push_imu` (validation, delayed commands, RDEKF predict + gyro,
+    TDEKF predict + accel + history, the Estimate) of an estimator fed the whole replay:
+    commands, the autopilot's attitude and the motion-capture positions are pushed, untimed,
+    as they arrive (position fixes are fused by ``push_position`` when they come in).
+``rdekf``
+    ``RotationalFilter.predict`` + ``fuse_gyro`` + the rotation matrix ``R`` handed to the
+    TDEKF, on a second pair of filters (attitude fused untimed as it arrives).
+``tdekf``
+    ``TranslationalFilter.predict`` + ``fuse_accel`` + ``end_tick`` (the history the delayed
+    position fusion needs) on that pair, no position (so the baselines below see the same).
+``filterpy``
+    :class:`filterpy.kalman.ExtendedKalmanFilter` running the same TDEKF: 11 states, the
+    TDEKF's own discrete transition ``F`` and input (from
+    :func:`dynest.filters.translational.predict.step_blocks`, exactly what the TDEKF
+    multiplies by), the same ``Q``, the same 3-row accelerometer model and Jacobian
+    (:func:`dynest.filters.translational.accel.set_accel_rows`, equal to
+    :func:`~dynest.filters.translational.model.accel_h`), the same ``R``, through the
+    standard API: ``F``, ``Q``, ``B`` set, ``predict(u)``, ``update(z, HJacobian, Hx)``.
+    Its tick is the model preparation (``model_prep``: writing ``F``, the input and ``H`` in
+    preallocated arrays, as the TDEKF does) plus the two calls. Same inputs as ``tdekf``
+    every tick (the RDEKF's ``R``, the delayed collective command, the accelerometer).
+``numpy_dense``
+    The textbook dense EKF in plain numpy on the same model (``F P F^T + Q``, ``S^-1``,
+    Joseph form), plus the same ``model_prep``: orientation only.
+
+The TDEKF, filterpy and the dense EKF compute the same estimate (``tests/test_bench_filters``
+checks state and covariance to 1e-9; the TDEKF's block/sequential scalar updates equal the
+batch update for the diagonal accelerometer R); ``agreement`` reports how far they ended
+apart in this run. Numbers are microseconds per tick of a 1 kHz IMU stream in CPython (one
+thread, garbage collector on, after ``warmup`` untimed ticks); ``synthetic_hover`` repeats
+the rdekf / tdekf / both figures with :func:`dynest.filters.timing.time_ticks` (seeded
+hover + noise) as a cross-check.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import platform
+import time
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+import numpy as np
+
+__all__ = ["TARGETS", "TdekfModelFunctions", "bench_filters", "format_report",
+           "lumped_vehicle_model"]
+
+TARGETS = {  # issue 3, "Benchmarks"
+    "tick_us_median_max": 40.0,  # both filters, median per tick, CI machine class
+    "filterpy_ratio_min": 2.0,  # filterpy EKF median / dynest TDEKF median
+}
+NOTE = ("microseconds per tick of a 1 kHz IMU stream, CPython, one thread, "
+        "time.perf_counter_ns around each tick's calls; median / p99 over the timed ticks "
+        "after the warm-up")
+
+_ENV_PREFIXES = ("OPENBLAS", "OMP_", "MKL_", "BLIS_", "VECLIB_", "NUMEXPR_")
+
+
+def lumped_vehicle_model(sim_config=None):
+    """The simulator's true lumped parameters as the product's :class:`VehicleModel`."""
+    from dynest.identification.parameters import VehicleModel
+    from dynest.tools.sim.config import SimConfig
+    from dynest.tools.sim.world import sim_lumped_parameters
+
+    lumped, _ = sim_lumped_parameters(sim_config if sim_config is not None else SimConfig())
+    return VehicleModel.from_simulator_truth(lumped.to_mapping())
+
+
+class TdekfModelFunctions:
+    """The TDEKF's model as a generic EKF takes it: ``F``, input ``u``, ``Q``, ``H(x)``, ``h(x)``.
+
+    Everything comes from the TDEKF's own functions, evaluated on a private
+    :class:`TranslationalFilter` used only as the holder of the discretisation (its
+    ``model``, thrust integrals, ``dt_dist``): :func:`step_blocks` gives the rows of the
+    rotation-dependent p/v block (``F[v, v:] = [I 0] + W``, ``F[p, v:] = dt [I 0] + dt/2 W``,
+    :mod:`dynest.filters.translational.predict`), the model gives the exact thrust chain and
+    the disturbance decay, :func:`set_accel_rows` the accelerometer rows. :meth:`step`
+    rewrites the preallocated arrays in place (so ``kf.F`` can be this ``F``), the same work
+    the TDEKF's predict does to build its ``F``.
+    """
+
+    def __init__(self, vehicle, cfg, hover_command: float) -> None:
+        from dynest.filters.layout import Trans
+        from dynest.filters.translational.accel import set_accel_rows
+        from dynest.filters.translational.filter import TranslationalFilter
+        from dynest.filters.translational.model import accel_h
+        from dynest.filters.translational.predict import step_blocks
+
+        self._step_blocks, self._set_accel_rows = step_blocks, set_accel_rows
+        self._probe = p = TranslationalFilter(vehicle, cfg, hover_command)
+        m = p.model
+        n = Trans.N
+        self.n = n
+        self.dt_s = m.dt_s
+        self._v0 = v0 = Trans.VEL.start
+        self._v1 = Trans.VEL.stop
+        self.Q = np.array(m.Q, dtype=float)
+        self.R_acc = cfg.accel_std_m_s2**2 * np.eye(3)
+        self.F = np.eye(n)
+        self.F[Trans.DIST, Trans.DIST] = m.dist_decay * np.eye(3)
+        self.F[Trans.THRUST, Trans.THRUST] = m.Phi_thrust
+        self._Fp = self.F[:v0, v0:]
+        self._Fv = self.F[v0:self._v1, v0:]
+        self._W = np.zeros((3, n - v0))
+        self._Wf = self._W.reshape(-1)
+        self._base_v = np.zeros((3, n - v0))
+        self._base_v[:, :3] = np.eye(3)
+        self._base_p = m.dt_s * self._base_v
+        self._half_dt = 0.5 * m.dt_s
+        g = np.asarray(m.Gamma_thrust, dtype=float)
+        self._gamma = (float(g[0, 0]), float(g[0, 1]), float(g[1, 0]), float(g[1, 1]))
+        self.u = np.zeros(n)
+        # set_accel_rows writes the R-dependent entries of the probe's H; the rest from accel_h
+        p.H[:] = accel_h(vehicle, np.eye(3))
+        self.H = p.H
+
+    def step(self, R: tuple[tuple[float, float, float], ...], u_t: float) -> None:
+        """Write ``F``, ``u`` and ``H`` for one step with rotation ``R`` and command ``u_t``."""
+        p = self._probe
+        W, gv = self._step_blocks(p, R, u_t)
+        self._Wf[:] = W
+        np.add(self._W, self._base_v, out=self._Fv)
+        np.multiply(self._W, self._half_dt, out=self._Fp)
+        self._Fp += self._base_p
+        hd = self._half_dt
+        g0, g1, g2 = gv
+        gu0, g10, gu1, g11 = self._gamma
+        self.u[:] = (hd * g0, hd * g1, hd * g2, g0, g1, g2, 0.0, 0.0, 0.0,
+                     gu0 * u_t + g10, gu1 * u_t + g11)
+        self._set_accel_rows(p, R)
+
+    def hjacobian(self, x: np.ndarray) -> np.ndarray:
+        """``dh/dx``: the accelerometer model is linear in ``x`` for the step's ``R``."""
+        return self.H
+
+    def hx(self, x: np.ndarray) -> np.ndarray:
+        return self.H @ x
+
+
+def make_filterpy_ekf(mf: TdekfModelFunctions, x0: np.ndarray, P0: np.ndarray):
+    """filterpy's EKF set up with the TDEKF model (``F`` shared with ``mf``, ``B = I``)."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    kf = ExtendedKalmanFilter(dim_x=mf.n, dim_z=3)
+    kf.x = np.array(x0, dtype=float)
+    kf.P = np.array(P0, dtype=float)
+    kf.F = mf.F
+    kf.B = np.eye(mf.n)
+    kf.Q = mf.Q
+    kf.R = mf.R_acc
+    return kf
+
+
+class DenseEkf:
+    """A plain-numpy dense EKF (predict + batch update, Joseph form): the textbook cost."""
+
+    def __init__(self, mf: TdekfModelFunctions, x0: np.ndarray, P0: np.ndarray) -> None:
+        self.mf = mf
+        self.x = np.array(x0, dtype=float)
+        self.P = np.array(P0, dtype=float)
+        self._I = np.eye(mf.n)
+
+    def tick(self, z: np.ndarray) -> None:
+        mf = self.mf
+        F, H, Rm = mf.F, mf.H, mf.R_acc
+        x = F @ self.x + mf.u
+        P = F @ self.P @ F.T + mf.Q
+        PHt = P @ H.T
+        K = PHt @ np.linalg.inv(H @ PHt + Rm)
+        x = x + K @ (z - H @ x)
+        IKH = self._I - K @ H
+        self.P = IKH @ P @ IKH.T + K @ Rm @ K.T
+        self.x = x
+
+
+def _stats(ns) -> dict[str, float]:
+    a = np.asarray(ns, dtype=float) * 1e-3
+    return {"median_us": round(float(np.median(a)), 3),
+            "p99_us": round(float(np.percentile(a, 99)), 3),
+            "mean_us": round(float(a.mean()), 3)}
+
+
+def _pkg_version(name: str) -> str | None:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def machine_info() -> dict[str, Any]:
+    return {
+        "python": platform.python_version(),
+        "python_implementation": platform.python_implementation(),
+        "numpy": np.__version__,
+        "scipy": _pkg_version("scipy"),
+        "filterpy": _pkg_version("filterpy"),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or None,
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "blas_env": {k: v for k, v in sorted(os.environ.items()) if k.startswith(_ENV_PREFIXES)},
+    }
+
+
+def _event_order(rec) -> tuple[list[int], list[int]]:
+    """Arrival order of the streams (ties: IMU, command, attitude, position)."""
+    n = (len(rec.imu_t_us), len(rec.cmd_t_us), len(rec.att_t_us), len(rec.pos_t_us))
+    arrival = np.concatenate([rec.imu_t_us, rec.cmd_t_us, rec.att_arrival_us,
+                              rec.pos_arrival_us])
+    kind = np.concatenate([np.full(k, i, dtype=np.int64) for i, k in enumerate(n)])
+    index = np.concatenate([np.arange(k, dtype=np.int64) for k in n])
+    order = np.lexsort((index, kind, arrival))
+    return kind[order].tolist(), index[order].tolist()
+
+
+def _delayed(cmd_t: np.ndarray, t: np.ndarray, tau_s: float) -> np.ndarray:
+    """Index of the command in force at ``t - tau`` (-1: none yet)."""
+    return np.searchsorted(cmd_t, t - int(round(tau_s * 1e6)), side="right") - 1
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(np.asarray(a, dtype=float) - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def _agreement(kf, dense: DenseEkf, trans) -> dict[str, float]:
+    return {"filterpy_x": _rel(kf.x, trans.x), "filterpy_P": _rel(kf.P, trans.P),
+            "numpy_x": _rel(dense.x, trans.x), "numpy_P": _rel(dense.P, trans.P)}
+
+
+def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
+                  synthetic_check: bool = True) -> dict[str, Any]:
+    """Run the benchmark (see the module docstring); returns a JSON-ready dict."""
+    from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+    from dynest.filters.config import FilterConfig
+    from dynest.filters.estimator import DynamicEstimator
+    from dynest.filters.rotational.filter import RotationalFilter
+    from dynest.filters.translational.filter import TranslationalFilter
+    from dynest.tools.bench.scenario import ScenarioSpec, record_scenario
+
+    if ticks < 1 or warmup < 0:
+        raise ValueError(f"ticks must be >= 1 and warmup >= 0, got {ticks!r}, {warmup!r}")
+    model = lumped_vehicle_model()
+    cfg = FilterConfig()
+    spec = ScenarioSpec("figure_eight", 300.0, seed=seed,
+                        duration_s=(ticks + warmup + 3) * cfg.imu_dt_s)
+    rec = record_scenario(spec)
+    n_imu = len(rec.imu_t_us)
+    n_run = min(n_imu - 1, ticks + warmup)
+    nominal_us = int(round(cfg.imu_dt_s * 1e6))
+    if not np.all(np.diff(rec.imu_t_us[: n_run + 1]) == nominal_us):
+        raise RuntimeError("the recorded IMU stream is not at the nominal rate; the baselines "
+                           "are set up for the nominal step only")
+    hover = model.hover_command if model.hover_command is not None else 0.5
+
+    # -- samples, built before any clock runs -------------------------------------------------
+    imu_t = rec.imu_t_us
+    acc = rec.imu_accel
+    gyr = rec.imu_gyro
+    imu = [ImuSample(int(t), tuple(a), tuple(g)) for t, a, g in
+           zip(imu_t.tolist(), acc.tolist(), gyr.tolist(), strict=True)]
+    streams = (
+        imu,
+        [CommandSample(int(t), *c) for t, c in zip(rec.cmd_t_us.tolist(), rec.cmd.tolist(),
+                                                   strict=True)],
+        [AttitudeSample(int(t), tuple(q)) for t, q in zip(rec.att_t_us.tolist(),
+                                                         rec.att_q.tolist(), strict=True)],
+        [PositionSample(int(t), tuple(p)) for t, p in zip(rec.pos_t_us.tolist(),
+                                                         rec.pos.tolist(), strict=True)],
+    )
+    kinds, idx = _event_order(rec)
+    # delayed commands for the bare filters (as the estimator: held over the step, at its middle)
+    tau_rp = cfg.attitude_input_delay_s
+    if tau_rp is None:
+        tau_rp = 0.5 * (model.roll.tau_s + model.pitch.tau_s)
+    tau_t = cfg.thrust_input_delay_s if cfg.thrust_input_delay_s is not None \
+        else model.altitude.tau_s
+    mid = np.empty(n_imu, dtype=np.int64)
+    mid[0] = imu_t[0]
+    mid[1:] = imu_t[:-1] + (np.diff(imu_t) >> 1)
+    k_rp = _delayed(rec.cmd_t_us, mid, tau_rp).tolist()
+    k_t = _delayed(rec.cmd_t_us, mid, tau_t).tolist()
+    cmd_l = rec.cmd.tolist()
+    acc_t = [tuple(a) for a in acc.tolist()]
+    acc_rows = [np.array(a) for a in acc.tolist()]
+    gyr_l = gyr.tolist()
+    t_l = imu_t.tolist()
+    att_arr, att_t = rec.att_arrival_us.tolist(), rec.att_t_us.tolist()
+    att_q = [tuple(float(v) / math.sqrt(sum(w * w for w in q)) for v in q)
+             for q in rec.att_q.tolist()]
+
+    # -- the filters --------------------------------------------------------------------------
+    est = DynamicEstimator(model, cfg)
+    rot = RotationalFilter(model, cfg)
+    trans = TranslationalFilter(model, cfg, hover)
+    if att_q:
+        rot.q = att_q[0]
+    mf = TdekfModelFunctions(model, cfg, hover)
+    kf = make_filterpy_ekf(mf, trans.x, trans.P)
+    dense = DenseEkf(mf, trans.x, trans.P)
+
+    names = ("both", "rdekf", "tdekf", "model_prep", "filterpy_calls", "numpy_calls")
+    ns: dict[str, list[int]] = {k: [] for k in names}
+    perf = time.perf_counter_ns
+    push = (est.push_imu, est.push_command, est.push_attitude, est.push_position)
+    ev = 0
+    n_ev = len(kinds)
+    ia = 1  # attitude sample 0 initialised rot.q
+    agree_tick, agree = 0, _agreement(kf, dense, trans)
+    gc.collect()
+    for k in range(n_run + 1):
+        t = t_l[k]
+        # the estimator: everything that arrived before this IMU sample, untimed
+        while ev < n_ev and not (kinds[ev] == 0 and idx[ev] == k):
+            kk = kinds[ev]
+            if kk == 0:
+                raise AssertionError("IMU samples out of order")  # pragma: no cover
+            push[kk](streams[kk][idx[ev]])
+            ev += 1
+        ev += 1
+        t0 = perf()
+        push[0](imu[k])
+        t1 = perf()
+        if k == 0:
+            continue
+        # the bare filters and the baselines, same inputs
+        while ia < len(att_arr) and att_arr[ia] <= t:
+            rot.fuse_attitude(att_t[ia], att_q[ia])
+            ia += 1
+        dt_us = t - t_l[k - 1]
+        j = k_rp[k]
+        u_r, u_p = (cmd_l[j][1], cmd_l[j][2]) if j >= 0 else (0.0, 0.0)
+        j = k_t[k]
+        u_t = cmd_l[j][0] if j >= 0 else hover
+        g = gyr_l[k]
+        a = acc_t[k]
+        z = acc_rows[k]
+        t2 = perf()
+        rot.predict(dt_us, u_r, u_p, g[2])
+        rot.fuse_gyro(t, g[0], g[1])
+        R = rot.R
+        t3 = perf()
+        trans.predict(dt_us, R, u_t)
+        trans.fuse_accel(t, R, a)
+        trans.end_tick(t)
+        t4 = perf()
+        mf.step(R, u_t)
+        t5 = perf()
+        kf.predict(u=mf.u)
+        kf.update(z, mf.hjacobian, mf.hx)
+        t6 = perf()
+        dense.tick(z)
+        t7 = perf()
+        if agree_tick == k - 1 and trans.status_accel.n_rejected == 0:
+            agree_tick = k  # untimed: how far apart while every accel sample was fused
+            agree = _agreement(kf, dense, trans)
+        if k > warmup:
+            ns["both"].append(t1 - t0)
+            ns["rdekf"].append(t3 - t2)
+            ns["tdekf"].append(t4 - t3)
+            ns["model_prep"].append(t5 - t4)
+            ns["filterpy_calls"].append(t6 - t5)
+            ns["numpy_calls"].append(t7 - t6)
+    prep = np.asarray(ns["model_prep"])
+    ns["filterpy_tdekf"] = (prep + np.asarray(ns["filterpy_calls"])).tolist()
+    ns["numpy_dense"] = (prep + np.asarray(ns["numpy_calls"])).tolist()
+    st = {k: _stats(v) for k, v in ns.items()}
+
+    tdekf_med = st["tdekf"]["median_us"]
+    fp_med = st["filterpy_tdekf"]["median_us"]
+    out: dict[str, Any] = {
+        "note": NOTE,
+        "ticks": len(ns["both"]),
+        "warmup_ticks": warmup,
+        "seed": seed,
+        "imu_rate_hz": cfg.imu_rate_hz,
+        "inputs": {
+            "source": "record_scenario (simulator, every disturbance on)",
+            "trajectory": spec.trajectory,
+            "trajectory_duration_s": rec.trajectory_duration_s,
+            "recorded_s": rec.duration_s,
+            "mocap_rate_hz": spec.mocap_rate_hz,
+            "what_follows_the_trajectory": "hover at the end point",
+        },
+        "tick_us_median": st["both"]["median_us"],
+        "tick_us_p99": st["both"]["p99_us"],
+        "tick_us_mean": st["both"]["mean_us"],
+        "rdekf_us_median": st["rdekf"]["median_us"],
+        "rdekf_us_p99": st["rdekf"]["p99_us"],
+        "tdekf_us_median": tdekf_med,
+        "tdekf_us_p99": st["tdekf"]["p99_us"],
+        "filterpy_tdekf_us_median": fp_med,
+        "filterpy_tdekf_us_p99": st["filterpy_tdekf"]["p99_us"],
+        "filterpy_ratio": round(fp_med / tdekf_med, 3) if tdekf_med > 0 else None,
+        "filterpy_calls_us_median": st["filterpy_calls"]["median_us"],
+        "filterpy_ratio_calls_only": (round(st["filterpy_calls"]["median_us"] / tdekf_med, 3)
+                                      if tdekf_med > 0 else None),
+        "model_prep_us_median": st["model_prep"]["median_us"],
+        "numpy_dense_us_median": st["numpy_dense"]["median_us"],
+        "numpy_dense_us_p99": st["numpy_dense"]["p99_us"],
+        "numpy_ratio": (round(st["numpy_dense"]["median_us"] / tdekf_med, 3)
+                        if tdekf_med > 0 else None),
+        "stats_us": st,
+        "agreement": {
+            "what": "max |a - b| / max |b|, b = dynest TDEKF, after the last tick (warm-up "
+                    "included) before the TDEKF's accelerometer gate first rejected a sample "
+                    "(the baselines have no gate; from there on the estimates differ)",
+            "ticks_compared": agree_tick,
+            **agree,
+            "filterpy_vs_numpy_x_end": _rel(kf.x, dense.x),
+            "filterpy_vs_numpy_P_end": _rel(kf.P, dense.P),
+            "tdekf_accel_rejected_ticks": trans.status_accel.n_rejected,
+            "tdekf_end_x_rel_diff_filterpy": _rel(kf.x, trans.x),
+        },
+        "targets": dict(TARGETS),
+        "meets": {
+            "tick_us_median": st["both"]["median_us"] <= TARGETS["tick_us_median_max"],
+            "filterpy_ratio": (fp_med / tdekf_med >= TARGETS["filterpy_ratio_min"]
+                               if tdekf_med > 0 else False),
+        },
+        "machine": machine_info(),
+    }
+    if synthetic_check:
+        from dynest.filters.timing import time_ticks
+
+        out["synthetic_hover"] = {
+            "what": "dynest.filters.timing.time_ticks (seeded hover + noise), same run",
+            **{k: {kk: round(vv, 3) for kk, vv in v.items()}
+               for k, v in time_ticks(ticks, model, cfg, seed=seed).items()},
+        }
+    return out
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """Human-readable summary of :func:`bench_filters`'s dict."""
+    s = result["stats_us"]
+    tg = result["targets"]
+    me = result["meets"]
+
+    def row(label: str, key: str) -> str:
+        v = s[key]
+        return (f"  {label:<28} median {v['median_us']:7.1f}   p99 {v['p99_us']:7.1f}   "
+                f"mean {v['mean_us']:7.1f}")
+
+    inp = result["inputs"]
+    lines = [
+        f"filter tick cost: {result['ticks']} ticks after {result['warmup_ticks']} warm-up, "
+        f"{inp['trajectory']} ({inp['trajectory_duration_s']:g} s) then hover, seed "
+        f"{result['seed']}",
+        f"  ({result['note']})",
+        row("both (push_imu)", "both"),
+        row("RDEKF (predict+gyro)", "rdekf"),
+        row("TDEKF (predict+accel+hist)", "tdekf"),
+        row("filterpy EKF, same TDEKF", "filterpy_tdekf"),
+        row("  of which model prep", "model_prep"),
+        row("numpy dense EKF, same", "numpy_dense"),
+        f"filterpy / TDEKF          {result['filterpy_ratio']:.2f}x "
+        f"(calls only, model prep excluded: {result['filterpy_ratio_calls_only']:.2f}x); "
+        f"numpy dense / TDEKF {result['numpy_ratio']:.2f}x",
+        f"targets                   both <= {tg['tick_us_median_max']:g} us median: "
+        f"{'met' if me['tick_us_median'] else 'MISSED'}; filterpy ratio >= "
+        f"{tg['filterpy_ratio_min']:g}: {'met' if me['filterpy_ratio'] else 'MISSED'}",
+    ]
+    ag = result["agreement"]
+    lines.append(f"agreement with the TDEKF   filterpy x {ag['filterpy_x']:.1e}, "
+                 f"P {ag['filterpy_P']:.1e}; numpy x {ag['numpy_x']:.1e}, "
+                 f"P {ag['numpy_P']:.1e} after {ag['ticks_compared']} ticks"
+                 + (f" (the TDEKF's accel gate rejected {ag['tdekf_accel_rejected_ticks']} "
+                    "samples later; the baselines have no gate)"
+                    if ag["tdekf_accel_rejected_ticks"] else ", no sample gated"))
+    sh = result.get("synthetic_hover")
+    if sh:
+        lines.append("synthetic hover (filters.timing.time_ticks): "
+                     + ", ".join(f"{k} {sh[k]['median_us']:.1f} / {sh[k]['p99_us']:.1f}"
+                                 for k in ("rdekf", "tdekf", "both")) + " us median / p99")
+    m = result["machine"]
+    blas = ", ".join(f"{k}={v}" for k, v in m["blas_env"].items()) or "no BLAS env vars set"
+    lines.append(f"Python {m['python']} ({m['python_implementation']}), numpy {m['numpy']}, "
+                 f"filterpy {m['filterpy']}, {m['cpu_count']} CPUs (load {m['load_avg_1min']}), "
+                 f"{blas}")
+    return "\n".join(lines)

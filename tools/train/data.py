@@ -1,0 +1,247 @@
+"""Training data: simulated MRFT cycles of random processes of a box, labelled by ``J``.
+
+Numpy only (no torch). For one key-process set:
+
+1. processes: half uniform over the box, half near a random key process (each time constant
+   times ``exp(N(0, near_key_spread))`` and a common log-uniform time scale, clipped to the
+   box), all unit gain;
+2. labels: the optimal PD of every process and ``J`` to every key process
+   (:func:`~dynest.identification.keyset.cross_cost`): the class of a process is its nearest
+   key by ``J``, and the whole ``J`` row is kept for soft targets and the J-accuracy;
+3. cycles: the batched MRFT (:func:`~dynest.identification.relay.simulate_mrft`) on each
+   process, scaled to a describing-function amplitude of 1 (the loop is linear and the
+   features amplitude-normalised, so the drawn ``K`` and ``h`` only set units), with a
+   constant input bias ``|b| <= bias_max h`` (two-sided; the relay's bias compensation on),
+   white measurement noise (two-sided, ``2 sigma`` up to ``noise_max`` of the amplitude), the
+   relay's peak band at ``peak_band`` of the amplitude, and a sample-rate error: the loop
+   runs at ``dt (1 + jitter)`` while the features are computed with the nominal ``dt``. A
+   run whose steady period is off the ideal MRFT period by more than ``period_check`` (the
+   relay locked onto a noise-driven chatter cycle) is dropped, never labelled;
+4. features: :func:`~dynest.identification.cycles.detect_steady_cycle` and
+   ``cycles_per_run`` successive steady cycles, each through
+   :func:`~dynest.identification.cycles.network_input` (the run-time path exactly).
+
+Processes are split into training and held-out sets (by process, never by cycle).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dynest.identification.cycles import (
+    CycleConfig,
+    CycleError,
+    SteadyCycle,
+    detect_steady_cycle,
+    network_input,
+    up_switches,
+)
+from dynest.identification.keyset import (
+    FoiptdBox,
+    KeySet,
+    SoiptdBox,
+    cross_cost,
+    sorted_optimal_pd,
+)
+from dynest.identification.processes import FoiptdBatch, SoiptdBatch, mrft_point
+from dynest.identification.relay import MrftConfig, simulate_mrft
+from dynest.identification.tuning import TuningConfig
+
+__all__ = ["DataConfig", "CycleSet", "default_features", "draw_processes", "generate"]
+
+
+def default_features() -> CycleConfig:
+    """The classifier's input: 2 x 200 samples over one steady cycle; tolerances that noise
+    of 10 % of the amplitude still passes."""
+    return CycleConfig(steady_cycles=2, period_tolerance=0.08, amplitude_tolerance=0.15,
+                       skip_cycles=4, length=200, per_cycle=True)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Data generation; every range is drawn uniformly unless said otherwise."""
+
+    processes: int = 8000  # per box, training + held out
+    holdout_fraction: float = 0.2
+    near_key_fraction: float = 0.5
+    near_key_spread: float = 0.25  # log-normal sigma per time constant around a key
+    gain_range: tuple[float, float] = (10.0, 500.0)  # log-uniform
+    h_range: tuple[float, float] = (0.04, 0.1)
+    bias_max: float = 0.5  # |input bias| <= bias_max * h
+    # 2 sigma of the output noise, fraction of the amplitude. 0.10 (the original's) is not
+    # reachable: see `peak_band`; at 0.04 the shape information survives (held-out metrics)
+    noise_max: float = 0.02
+    # the relay's peak_noise_band as a fraction of the oscillation amplitude. Without it the
+    # MRFT under output noise locks onto a hold-off-driven chatter cycle (period ~ 2 holdoff):
+    # 78 % of runs at 2 % noise; 0.2 keeps all runs at the MRFT period up to sigma = 2 %
+    peak_band: float = 0.1
+    period_check: float = 0.25  # drop runs whose period is off the ideal MRFT's by more
+    dt_s: float = 0.001  # nominal sample time of the relay loop
+    jitter: float = 0.02  # true sample time within dt (1 +/- jitter)
+    jitter_groups: int = 4
+    cycles_per_run: int = 3  # steady cycles taken from each simulated run
+    chunk: int = 500  # processes simulated together
+    seed: int = 0
+    features: CycleConfig = field(default_factory=default_features)
+    # beta replaced by the key set's. Bias compensation on: an uncompensated duty cycle of
+    # up to +/-0.5 h changes the cycle shape far more than the classes do
+    relay: MrftConfig = field(default_factory=lambda: MrftConfig(bias_compensation=True))
+
+    def __post_init__(self) -> None:
+        if self.processes < 2 or not 0 < self.holdout_fraction < 1:
+            raise ValueError("processes >= 2 and 0 < holdout_fraction < 1 required")
+        if not (0 <= self.bias_max < 1 and 0 <= self.noise_max < 1 and 0 <= self.jitter < 0.5):
+            raise ValueError("bias_max, noise_max in [0, 1), jitter in [0, 0.5) required")
+
+
+@dataclass(frozen=True)
+class CycleSet:
+    """Features ``x (M, 2, L)`` of ``M`` cycles from ``N`` processes, with ``J (N, K)``."""
+
+    x: NDArray[np.float32]
+    process: NDArray[np.int64]  # which process each cycle came from
+    period_s: NDArray[np.float64]  # measured period of each cycle (nominal sample time)
+    j: NDArray[np.float64]  # J of every process to every key
+    holdout: NDArray[np.bool_]  # per process
+    processes: SoiptdBatch | FoiptdBatch  # unit gain
+    gain: NDArray[np.float64]  # per process
+    failed: int  # runs that gave no steady cycle (dropped)
+    seconds: float
+
+    @property
+    def label(self) -> NDArray[np.int64]:
+        """Nearest key by ``J``, per cycle."""
+        return np.argmin(self.j, axis=1)[self.process]
+
+    def split(self, holdout: bool) -> NDArray[np.int64]:
+        """Indices of the training (``False``) or held-out (``True``) cycles."""
+        return np.nonzero(self.holdout[self.process] == holdout)[0]
+
+
+def draw_processes(keys: KeySet, n: int, rng: np.random.Generator, cfg: DataConfig):
+    """``n`` unit-gain processes of the key set's box, half uniform, half near keys."""
+    box = keys.box
+    n_near = int(round(cfg.near_key_fraction * n))
+    uniform = box.sample(n - n_near, rng)
+    pick = rng.integers(0, len(keys), n_near)
+    scale = np.exp(rng.uniform(-math.log(3.0), math.log(3.0), n_near))
+    kp = keys.processes.take(pick)
+
+    def jiggle(t: NDArray, bounds: tuple[float, float]) -> NDArray:
+        return np.clip(t * scale * np.exp(rng.normal(0.0, cfg.near_key_spread, n_near)),
+                       *bounds)
+
+    if isinstance(box, SoiptdBox):
+        t1, t2 = jiggle(kp.T1, box.T1_s), jiggle(kp.T2, box.T2_s)
+        near = SoiptdBatch.of(1.0, np.minimum(t1, t2), np.maximum(t1, t2),
+                              jiggle(kp.tau, box.tau_s))
+        return SoiptdBatch(*(np.concatenate([getattr(uniform, a), getattr(near, a)])
+                             for a in ("K", "T1", "T2", "tau")))
+    assert isinstance(box, FoiptdBox)
+    near = FoiptdBatch.of(1.0, jiggle(kp.T, box.T_s), jiggle(kp.tau, box.tau_s))
+    return FoiptdBatch(*(np.concatenate([getattr(uniform, a), getattr(near, a)])
+                         for a in ("K", "T", "tau")))
+
+
+def _with_gain(p, gain: NDArray):
+    if isinstance(p, SoiptdBatch):
+        return SoiptdBatch.of(gain, p.T1, p.T2, p.tau)
+    return FoiptdBatch.of(gain, p.T, p.tau)
+
+
+def steady_cycles(y: NDArray, sign: NDArray, dt_s: float, cfg: CycleConfig, count: int
+                  ) -> list[SteadyCycle]:
+    """The first steady cycle and up to ``count - 1`` complete cycles after it."""
+    first = detect_steady_cycle(y, sign, dt_s, cfg)
+    up = up_switches(sign)
+    k0 = int(np.searchsorted(up, first.start))
+    out = [first]
+    for k in range(k0 + 1, min(k0 + count, len(up) - 1)):
+        a, b = int(up[k]), int(up[k + 1])
+        seg = y[a:b]
+        out.append(SteadyCycle(
+            start=a, stop=b, period_s=(b - a) * dt_s, amplitude=float(0.5 * np.ptp(seg)),
+            centre=float(0.5 * (seg.max() + seg.min())), cycles_to_steady=k + 1,
+            seconds_to_steady=b * dt_s, periods_s=first.periods_s, amplitudes=first.amplitudes))
+    return out
+
+
+def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
+             tuning: TuningConfig | None = None,
+             progress: Callable[[str], None] | None = None) -> CycleSet:
+    """Simulated, labelled MRFT cycles for the key set ``keys`` (deterministic for a seed)."""
+    say = progress or (lambda _msg: None)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(cfg.seed)
+    tuning = tuning or TuningConfig(beta_distinguishing=keys.beta)
+    procs = draw_processes(keys, cfg.processes, rng, cfg)
+    n = len(procs)
+    pd = sorted_optimal_pd(procs, tuning)
+    j = cross_cost(procs, pd, keys.processes, keys.pd, tuning)
+    say(f"[{keys.kind}] {n} processes labelled by J ({time.perf_counter() - t0:.1f} s)")
+
+    gain = np.exp(rng.uniform(*np.log(cfg.gain_range), n))
+    h = rng.uniform(*cfg.h_range, n)
+    bias = rng.uniform(-cfg.bias_max, cfg.bias_max, n) * h
+    noise_frac = rng.uniform(0.0, cfg.noise_max, n) / 2.0  # sigma
+    group = rng.integers(0, max(cfg.jitter_groups, 1), n)
+    jit = rng.uniform(-cfg.jitter, cfg.jitter, max(cfg.jitter_groups, 1))
+    relay = MrftConfig(**{**_fields(cfg.relay), "beta": keys.beta, "h": 1.0,
+                          "peak_noise_band": cfg.peak_band})
+    w0, mag = mrft_point(procs, keys.beta)
+    period = 2 * np.pi / w0
+    # the loop is linear and the features are amplitude-normalised, so (K, h) only set the
+    # scale: simulate at unit relay amplitude with the gain that gives a describing-function
+    # amplitude of 1, which makes the relay's peak band and the noise fractions of it
+    phys_h = _with_gain(procs, np.pi / (4.0 * mag))
+    a_df = np.ones(n)
+    need = cfg.features.skip_cycles + cfg.features.steady_cycles + cfg.cycles_per_run + 4
+    order = np.lexsort((period, group))
+    xs: list[NDArray] = []
+    owner: list[int] = []
+    periods: list[float] = []
+    failed = 0
+    done = 0
+    for g in np.unique(group):
+        members = order[group[order] == g]
+        dt_true = cfg.dt_s * (1.0 + jit[g])
+        for s in range(0, members.size, cfg.chunk):
+            idx = members[s:s + cfg.chunk]
+            n_samples = int(math.ceil(need * 1.3 * period[idx].max() / dt_true))
+            trace = simulate_mrft(phys_h.take(idx), relay, dt_true, n_samples,
+                                  input_bias=bias[idx] / h[idx],
+                                  noise_std=noise_frac[idx] * a_df[idx], rng=rng)
+            for row, p in enumerate(idx):
+                try:
+                    cyc = steady_cycles(trace.y[row], trace.sign[row], cfg.dt_s, cfg.features,
+                                        cfg.cycles_per_run)
+                    ratio = cyc[0].period_s * (1.0 + jit[g]) / period[p]
+                    if abs(ratio - 1.0) > cfg.period_check:
+                        raise CycleError(f"period {ratio:.2f} x the MRFT's (relay chatter)")
+                    feats = [network_input(trace.y[row], trace.u[row], cfg.dt_s, c, 1.0,
+                                           cfg.features) for c in cyc]
+                except CycleError:
+                    failed += 1
+                    continue
+                xs.extend(feats)
+                owner.extend([int(p)] * len(feats))
+                periods.extend(c.period_s for c in cyc)
+            done += idx.size
+            say(f"[{keys.kind}] simulated {done}/{n} runs, {len(xs)} cycles, {failed} failed "
+                f"({time.perf_counter() - t0:.1f} s)")
+    holdout = np.zeros(n, dtype=bool)
+    holdout[rng.permutation(n)[: int(round(cfg.holdout_fraction * n))]] = True
+    return CycleSet(x=np.asarray(xs, dtype=np.float32), process=np.asarray(owner, dtype=np.int64),
+                    period_s=np.asarray(periods, dtype=float),
+                    j=j, holdout=holdout, processes=procs, gain=gain, failed=failed,
+                    seconds=time.perf_counter() - t0)
+
+
+def _fields(cfg) -> dict:
+    return {f: getattr(cfg, f) for f in cfg.__dataclass_fields__}

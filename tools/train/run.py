@@ -1,0 +1,188 @@
+"""``dynest train``: key sets -> simulated cycles -> network -> ONNX + manifest, per box."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from dynest.identification.keyset import FoiptdBox, KeySet, KeySetConfig, SoiptdBox, build_keyset
+from dynest.identification.processes import SoiptdBatch
+from dynest.tools.train.data import CycleSet, DataConfig, generate
+from dynest.tools.train.model import NetConfig, evaluate, export_onnx, predict, soft_targets, train
+
+__all__ = ["MANIFEST_FORMAT", "TrainPlan", "run_training", "class_table"]
+
+MANIFEST_FORMAT = "dynest-classifier/1"
+PACKAGE_MODELS = Path(__file__).resolve().parents[2] / "identification" / "models"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainPlan:
+    keyset: KeySetConfig = dataclasses.field(default_factory=KeySetConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    net: NetConfig = dataclasses.field(default_factory=NetConfig)
+    boxes: tuple = (SoiptdBox(), FoiptdBox())
+
+    @classmethod
+    def quick(cls) -> TrainPlan:
+        """Minutes-scale smoke run: small dense sample, few processes and epochs."""
+        return cls(keyset=KeySetConfig(dense_draws=3000, grid_cells=10, verify_samples=100,
+                                       verify_rounds=1, beta_probe_samples=16),
+                   data=DataConfig(processes=300), net=NetConfig(epochs=10))
+
+
+def class_table(keys: KeySet) -> list[dict]:
+    """One entry per class: unit-gain representative, normalised model, optimal PD."""
+    pd, p = keys.pd, keys.processes
+    w = pd.w_d_rad_s
+    rows = []
+    for i in range(len(keys)):
+        if isinstance(p, SoiptdBatch):
+            model = {"T_prop_s": float(p.T1[i]), "T_drag_s": float(p.T2[i]),
+                     "tau_s": float(p.tau[i])}
+            norm = {"T_prop": float(p.T1[i] * w[i]), "T_drag": float(p.T2[i] * w[i]),
+                    "tau": float(p.tau[i] * w[i])}
+        else:
+            model = {"T_s": float(p.T[i]), "tau_s": float(p.tau[i])}
+            norm = {"T": float(p.T[i] * w[i]), "tau": float(p.tau[i] * w[i])}
+        rows.append({
+            "class": i, "model_unit_gain": model, "model_normalised": norm,
+            "w_d_rad_s": float(w[i]), "mag_d": float(pd.mag_d[i]),
+            "controller": {"kc_n": float(pd.kc_n[i]), "td_n": float(pd.td_n[i]),
+                           "kc": float(pd.kc[i]), "td_s": float(pd.td_s[i]),
+                           "beta": float(pd.beta[i]),
+                           "phase_margin_deg": float(math.degrees(pd.phase_margin_rad[i]))},
+        })
+    return rows
+
+
+def _versions() -> dict[str, str]:
+    import onnx
+    import torch
+
+    from importlib.metadata import version
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "torch": torch.__version__, "onnx": onnx.__version__,
+            "onnxruntime": version("onnxruntime"), "dynest": version("dynest")}
+
+
+def _onnx_check(path: Path, x: np.ndarray, prob_torch: np.ndarray) -> dict[str, float]:
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    prob = sess.run(None, {"cycle": x})[0]
+    one = x[:1]
+    for _ in range(20):
+        sess.run(None, {"cycle": one})
+    t0 = time.perf_counter()
+    reps = 200
+    for _ in range(reps):
+        sess.run(None, {"cycle": one})
+    return {"max_abs_diff_vs_torch": float(np.max(np.abs(prob - prob_torch))),
+            "inference_ms_per_cycle": 1e3 * (time.perf_counter() - t0) / reps}
+
+
+def _per_run(prob: np.ndarray, process: np.ndarray, j: np.ndarray, j_max: float) -> dict:
+    """Metrics when the probabilities of a run's successive steady cycles are multiplied
+    (mean log-probability): how a run-time classifier combines the cycles it has."""
+    runs, inv = np.unique(process, return_inverse=True)
+    logp = np.zeros((runs.size, prob.shape[1]))
+    np.add.at(logp, inv, np.log(np.maximum(prob, 1e-12)))
+    return evaluate(logp, j[runs], j_max)
+
+
+def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
+              say: Callable[[str], None]) -> dict:
+    t0 = time.perf_counter()
+    keys = build_keyset(box, plan.keyset, cache_dir=cache_dir, progress=say)
+    say(f"[{box.kind}] {len(keys)} classes, coverage {keys.coverage['within_fraction']:.3f}")
+    t_keys = time.perf_counter() - t0
+    if len(keys) < 2:
+        note = (f"[{box.kind}] key set has {len(keys)} class(es): the box is degenerate for "
+                "this relay (bare FOIPTD normalised at its MRFT); no network trained or "
+                "shipped. The lateral loop needs the set built on the cascade with the closed "
+                "inner loop (future work).")
+        say(note)
+        return {"kind": box.kind, "classes": len(keys), "shipped": False, "reason": note,
+                "keyset": keys.summary()}
+    data: CycleSet = generate(keys, plan.data, progress=say)
+    tr, ho = data.split(False), data.split(True)
+    targets = soft_targets(data.j[data.process], plan.net.temperature)
+    jrows = data.j[data.process]
+
+    def validate(net) -> str:
+        m = evaluate(predict(net, data.x[ho]), jrows[ho], plan.keyset.j_max)
+        return f"held-out accuracy {m['accuracy']:.3f}, J-accuracy {m['j_accuracy']:.3f}"
+
+    t1 = time.perf_counter()
+    net = train(data.x[tr], targets[tr], plan.net, progress=lambda m: say(f"[{box.kind}] {m}"),
+                validate=validate)
+    t_train = time.perf_counter() - t1
+    prob_ho = predict(net, data.x[ho])
+    metrics = {"train": evaluate(predict(net, data.x[tr]), jrows[tr], plan.keyset.j_max),
+               "held_out": evaluate(prob_ho, jrows[ho], plan.keyset.j_max),
+               "held_out_per_run": _per_run(prob_ho, data.process[ho], data.j, plan.keyset.j_max)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = out_dir / f"{box.kind}.onnx"
+    export_onnx(net, data.x.shape[1:], onnx_path)
+    check = _onnx_check(onnx_path, data.x[ho], prob_ho)
+    held = {"x": data.x[ho[:64]], "label": data.label[ho[:64]], "j": jrows[ho[:64]]}
+    np.savez_compressed(out_dir / f"{box.kind}_heldout_sample.npz", **held)
+    feats = data.features if hasattr(data, "features") else plan.data.features
+    manifest = {
+        "format": MANIFEST_FORMAT, "kind": box.kind, "model_file": onnx_path.name,
+        "beta": keys.beta, "j_max": plan.keyset.j_max,
+        "input": {"name": "cycle", "shape": [2, int(data.x.shape[2])], "dtype": "float32",
+                  "rows": ["process output (centred, / half peak-to-peak)",
+                           "relay output / h"]},
+        "output": {"name": "probabilities", "classes": len(keys)},
+        "features": dataclasses.asdict(feats),
+        "relay": {**dataclasses.asdict(plan.data.relay), "beta": keys.beta,
+                  "peak_noise_band": None,
+                  "peak_noise_band_fraction_of_amplitude": plan.data.peak_band},
+        "sample_rate_hz": 1.0 / plan.data.dt_s,
+        "training_ranges": {"box": keys.summary()["box"],
+                            "gain": list(plan.data.gain_range), "h": list(plan.data.h_range),
+                            "bias_max_h": plan.data.bias_max, "noise_max": plan.data.noise_max,
+                            "sample_time_jitter": plan.data.jitter},
+        "classes": class_table(keys),
+        "keyset": {"classes": len(keys), "coverage": keys.coverage, "build_s": keys.build_s,
+                   "j_keys": np.where(np.isfinite(keys.j_keys), keys.j_keys, 1e9).tolist()},
+        "seed": {"data": plan.data.seed, "net": plan.net.seed, "keyset": plan.keyset.seed},
+        "network": dataclasses.asdict(plan.net),
+        "versions": _versions(),
+        "metrics": {**metrics, **check,
+                    "cycles": {"train": int(tr.size), "held_out": int(ho.size),
+                               "failed_runs": data.failed},
+                    "seconds": {"keyset": round(t_keys, 1), "data": round(data.seconds, 1),
+                                "train": round(t_train, 1),
+                                "total": round(time.perf_counter() - t0, 1)}},
+    }
+    manifest = json.loads(json.dumps(manifest, default=str))
+    (out_dir / f"{box.kind}.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False),
+                                              encoding="utf-8")
+    say(f"[{box.kind}] held out: accuracy {metrics['held_out']['accuracy']:.3f}, J-accuracy "
+        f"{metrics['held_out']['j_accuracy']:.3f}; {check['inference_ms_per_cycle']:.3f} ms "
+        f"per cycle; wrote {onnx_path}")
+    return manifest
+
+
+def run_training(out_dir: str | Path | None = None, *, quick: bool = False,
+                 cache_dir: str | Path | None = None,
+                 progress: Callable[[str], None] = print) -> list[dict]:
+    """Train every box of the plan; ONNX models and manifests into ``out_dir``
+    (default: the package's ``identification/models``)."""
+    plan = TrainPlan.quick() if quick else TrainPlan()
+    out = Path(out_dir) if out_dir is not None else PACKAGE_MODELS
+    cache = (Path(cache_dir) if cache_dir is not None
+             else Path.home() / ".cache" / "dynest" / "keysets")
+    return [train_box(box, plan, out, cache, progress) for box in plan.boxes]

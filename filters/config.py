@@ -56,6 +56,14 @@ class FilterConfig:
     attitude_gate: float = 5.0
     accel_gate: float = 5.0
     position_gate: float = 5.0
+    # -- position reset on a gate lock-out (as EKF2's reset on a fusion timeout) --------------
+    # An overconfident filter (e.g. low process noise, slow fixes) can reject every fix and
+    # never recover. After ``position_reset_timeout_s`` of continuous gate rejections (and at
+    # least ``position_reset_min_rejections`` of them, so one outlier after a dropout cannot
+    # trigger it) the position is reset to the fix, its velocity variance inflated by
+    # ``init_vel_std_m_s**2``; counted in the position status' ``reset_counter``.
+    position_reset_timeout_s: float = 0.5
+    position_reset_min_rejections: int = 3
     # -- initial 1-sigma ------------------------------------------------------------------
     init_angle_std_rad: float = 0.05
     init_omega_std_rad_s: float = 0.1

@@ -10,7 +10,10 @@ Attitude samples from the autopilot are fused when pushed (``push_attitude``); p
 fixes are fused at their measurement time (``t_us - position_latency_s``) as soon as the
 filter has reached it. Bad input never reaches the filters: each reason has a counter in
 :attr:`DynamicEstimator.rejections` (non-finite values, duplicated or backwards
-timestamps, stale or too-old samples, IMU gaps).
+timestamps, stale or too-old samples, IMU gaps). A position gate lock-out (every fix
+rejected for ``position_reset_timeout_s``) resets the TDEKF position to the fix
+(:mod:`dynest.filters.translational.position`), counted as ``rejections["position_reset"]``
+and in :attr:`DynamicEstimator.reset_counter` (ODOMETRY ``reset_counter``).
 """
 
 from __future__ import annotations
@@ -18,14 +21,14 @@ from __future__ import annotations
 import math
 from collections import Counter, deque
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
 from dynest.filters.config import FilterConfig
 from dynest.filters.delay import DelayLine
-from dynest.filters.layout import Trans
+from dynest.filters.layout import Rot, Trans
 from dynest.filters.orientation import MahonyOrientation
 from dynest.filters.quat import qnormalize
 from dynest.filters.rotational.filter import RotationalFilter
@@ -37,6 +40,7 @@ from dynest.identification.parameters import VehicleModel
 __all__ = ["DynamicEstimator", "Estimate"]
 
 _isfinite = math.isfinite
+_object_new = object.__new__
 
 
 @dataclass(slots=True, frozen=True)
@@ -53,6 +57,33 @@ class Estimate:
     specific_force_frd_m_s2: tuple[float, float, float]
     pos_var_ned_m2: tuple[float, float, float]
     vel_var_ned_m2_s2: tuple[float, float, float]
+
+
+# _estimate unpacks the state vectors in layout order
+assert (Trans.POS_N, Trans.VEL_N, Trans.DIST_X, Trans.A_T, Trans.N) == (0, 3, 6, 9, 11)
+assert (Rot.OMEGA_X, Rot.OMEGA_Y, Rot.ALPHA_X, Rot.ALPHA_Y, Rot.KIN0, Rot.N_KIN) == (
+    3, 4, 5, 6, 3, 8)
+
+(_S_T, _S_Q, _S_W, _S_AL, _S_P, _S_V, _S_A, _S_F, _S_PV, _S_VV) = (
+    Estimate.__dict__[f.name].__set__ for f in fields(Estimate))
+
+
+def _new_estimate(t, q, w, al, p, v, a, sf, pv, vv) -> Estimate:
+    """``Estimate(...)`` (positional, field order) through the slot descriptors: the same
+    frozen object, without the frozen ``__init__``'s per-field ``object.__setattr__`` (half
+    the cost; hot path)."""
+    e = _object_new(Estimate)
+    _S_T(e, t)
+    _S_Q(e, q)
+    _S_W(e, w)
+    _S_AL(e, al)
+    _S_P(e, p)
+    _S_V(e, v)
+    _S_A(e, a)
+    _S_F(e, sf)
+    _S_PV(e, pv)
+    _S_VV(e, vv)
+    return e
 
 
 class DynamicEstimator:
@@ -168,11 +199,18 @@ class DynamicEstimator:
             self._fuse_due_positions(self._t_us)
 
     def push_imu(self, s: ImuSample) -> Estimate | None:
-        """Predict both filters to ``s.t_us`` and fuse gyro and accelerometer."""
+        """Predict both filters to ``s.t_us`` and fuse gyro and accelerometer.
+
+        The hot path (see ``python -m dynest.filters.timing``): the sample's values should be
+        plain Python floats (as decoded MAVLink gives them); numpy scalars would make every
+        float operation of both filters several times slower.
+        """
         a = s.accel_frd_m_s2
         g = s.gyro_frd_rad_s
-        if not (_isfinite(a[0]) and _isfinite(a[1]) and _isfinite(a[2])
-                and _isfinite(g[0]) and _isfinite(g[1]) and _isfinite(g[2])):
+        a0, a1, a2 = a
+        g0, g1, g2 = g
+        if not (_isfinite(a0) and _isfinite(a1) and _isfinite(a2)
+                and _isfinite(g0) and _isfinite(g1) and _isfinite(g2)):
             self.rejections["imu_non_finite"] += 1
             return None
         t = s.t_us
@@ -196,17 +234,20 @@ class DynamicEstimator:
             self.rejections["imu_gap"] += 1
         mid = t0 + (dt_us >> 1)
         c = self._rot_cmd.at(mid)
-        u_r, u_p = (c[1], c[2]) if c is not None else (0.0, 0.0)
+        if c is not None:
+            _, u_r, u_p = c
+        else:
+            u_r = u_p = 0.0
         c = self._thr_cmd.at(mid)
         trans, rot = self.trans, self.rot
-        u_t = c[0] if c is not None else float(trans.x[Trans.U_BIAS])
-        rot.predict(dt_us, u_r, u_p, g[2])
-        R = rot.R
+        u_t = c[0] if c is not None else trans.x.item(Trans.U_BIAS)
+        rot.predict(dt_us, u_r, u_p, g2)
+        R = rot.R_pred
         trans.predict(dt_us, R, u_t)
         if long_gap:
             rot.inflate()
             trans.inflate()
-        rot.fuse_gyro(t, g[0], g[1])
+        rot.fuse_gyro(t, g0, g1)
         trans.fuse_accel(t, R, a)
         trans.end_tick(t)
         self._t_us = t
@@ -246,25 +287,27 @@ class DynamicEstimator:
         rot, trans = self.rot, self.trans
         if R is None:
             R = rot.R
-        fx, fy, fz = trans.specific_force().tolist()
-        x = trans.x.tolist()
-        pv = trans.P.diagonal().tolist()
-        r0, r1, r2 = R
-        est = Estimate(
-            t_us=t,
-            q_ned_from_body=rot.q,
-            omega_frd_rad_s=rot.omega,
-            alpha_frd_rad_s2=rot.alpha,
-            pos_ned_m=(x[0], x[1], x[2]),
-            vel_ned_m_s=(x[3], x[4], x[5]),
-            accel_ned_m_s2=(
-                r0[0] * fx + r0[1] * fy + r0[2] * fz,
-                r1[0] * fx + r1[1] * fy + r1[2] * fz,
-                r2[0] * fx + r2[1] * fy + r2[2] * fz + GRAVITY_M_S2,
-            ),
-            specific_force_frd_m_s2=(fx, fy, fz),
-            pos_var_ned_m2=(pv[0], pv[1], pv[2]),
-            vel_var_ned_m2_s2=(pv[3], pv[4], pv[5]),
+        p0, p1, p2, v0, v1, v2, d0, d1, d2, a_t, _ = trans.x.tolist()
+        h0, h1, h2, h3, h4, h5, h6, h7, h8 = trans.hv  # a_bs = H x (TDEKF accel rows)
+        fx = h0 * v0 + h1 * v1 + h2 * v2 + d0
+        fy = h3 * v0 + h4 * v1 + h5 * v2 + d1
+        fz = h6 * v0 + h7 * v1 + h8 * v2 + d2 - a_t
+        pv = trans.pdiag.tolist()
+        w0, w1, al0, al1, _, _, _, _ = rot.xk.tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        est = _new_estimate(
+            t,
+            rot.q,
+            (w0, w1, rot.omega_z),
+            (al0, al1, 0.0),
+            (p0, p1, p2),
+            (v0, v1, v2),
+            (r00 * fx + r01 * fy + r02 * fz,
+             r10 * fx + r11 * fy + r12 * fz,
+             r20 * fx + r21 * fy + r22 * fz + GRAVITY_M_S2),
+            (fx, fy, fz),
+            (pv[0], pv[1], pv[2]),
+            (pv[3], pv[4], pv[5]),
         )
         self._last = est
         return est
@@ -273,6 +316,11 @@ class DynamicEstimator:
     def status(self) -> Mapping[str, AidSourceStatus]:
         """Latest fusion record per source: gyro, attitude, accel, position."""
         return self._status
+
+    @property
+    def reset_counter(self) -> int:
+        """Discontinuities of the published state: position resets after a gate lock-out."""
+        return self.trans.status_position.reset_counter
 
     @property
     def estimate(self) -> Estimate | None:

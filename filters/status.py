@@ -2,9 +2,17 @@
 
 :func:`fill_status` is the one helper that fills it: per axis the observation, its variance,
 the innovation (observation - prediction), the innovation variance ``S`` and the test
-ratio ``innov^2 / (gate^2 S)``. A ratio above 1 or any non-finite value rejects the whole
-sample (all axes), as EKF2 does for multi-axis sources; ``fused`` is set by the caller
-after the update actually ran, with ``time_last_fuse_us``.
+ratio ``innov^2 / (gate^2 S)``. A ratio above 1 or any non-finite value marks the sample
+``rejected``: the attitude and the position then fuse no axis, as EKF2 does for multi-axis
+sources; the gyro and the accelerometer fall back to per-axis sequential updates (each
+axis gated on its own), ``rejected`` if any axis was. ``fused`` is set by the caller after
+an update actually ran, with ``time_last_fuse_us``.
+
+``consecutive_rejected`` / ``time_first_rejected_us`` describe the current streak of
+rejected samples (reset by a passing one); a source that resets its state after a long
+streak (the TDEKF position, see :mod:`dynest.filters.translational.position`) counts it in
+``reset_counter`` with ``time_last_reset_us`` and ``reset_reason`` (the product publishes the
+counter as ODOMETRY ``reset_counter``).
 """
 
 from __future__ import annotations
@@ -31,6 +39,11 @@ class AidSourceStatus:
     time_last_fuse_us: int | None = None
     n_fused: int = 0
     n_rejected: int = 0
+    consecutive_rejected: int = 0
+    time_first_rejected_us: int | None = None
+    reset_counter: int = 0
+    time_last_reset_us: int | None = None
+    reset_reason: str | None = None
 
 
 def test_ratio(innov: float, innov_var: float, gate: float) -> float:
@@ -64,8 +77,13 @@ def fill_status(
     st.test_ratio = tuple(ratios)
     st.rejected = not ok
     st.fused = False
-    if not ok:
+    if ok:
+        st.consecutive_rejected = 0
+    else:
         st.n_rejected += 1
+        if not st.consecutive_rejected:
+            st.time_first_rejected_us = t_us
+        st.consecutive_rejected += 1
     return ok
 
 

@@ -1,8 +1,9 @@
 """Tick-cost measurement of the dynamic filters (the basis of ``dynest bench filters``).
 
 :func:`time_ticks` feeds a synthetic hover (seeded noise) sample by sample and times, per
-tick, the RDEKF alone (predict + gyro), the TDEKF alone (predict + accel + history) and the
-whole :meth:`DynamicEstimator.push_imu` (both filters, delayed commands, the Estimate).
+tick, the RDEKF alone (predict, which leaves the ``R`` handed to the TDEKF, + gyro), the
+TDEKF alone (predict + accel + history) and the whole :meth:`DynamicEstimator.push_imu`
+(both filters, delayed commands, the Estimate).
 Wall-clock timing lives here, outside the filters, which never read a clock.
 """
 
@@ -37,29 +38,30 @@ def time_ticks(
     est = DynamicEstimator(model, config)
     dt_us = int(round(est.config.imu_dt_s * 1e6))
     hover = model.hover_command or 0.5
-    g = 9.80665
-    acc = rng.normal(0.0, 0.3, (n + 1, 3))
-    gyr = rng.normal(0.0, 0.05, (n + 1, 3))
+    # plain Python floats, as the product's samples carry (decoded MAVLink): numpy scalars
+    # would make every float operation of the hot path several times slower
+    acc = (rng.normal(0.0, 0.3, (n + 1, 3)) + (0.0, 0.0, -9.80665)).tolist()
+    gyr = rng.normal(0.0, 0.05, (n + 1, 3)).tolist()
     both: list[int] = []
     perf = time.perf_counter_ns
     for k in range(n + 1):
         t = 1_000 + k * dt_us
-        est.push_command(CommandSample(t, hover, 0.01 * gyr[k, 0], 0.01 * gyr[k, 1], 0.0))
-        s = ImuSample(t, (acc[k, 0], acc[k, 1], acc[k, 2] - g), (gyr[k, 0], gyr[k, 1], gyr[k, 2]))
+        est.push_command(CommandSample(t, hover, 0.01 * gyr[k][0], 0.01 * gyr[k][1], 0.0))
+        s = ImuSample(t, tuple(acc[k]), tuple(gyr[k]))
         t0 = perf()
         est.push_imu(s)
         both.append(perf() - t0)
     rot, trans = est.rot, est.trans
-    R = rot.R
     r_ns: list[int] = []
     t_ns: list[int] = []
     t = 1_000 + (n + 1) * dt_us
     for k in range(n):
         t += dt_us
-        g0, g1, g2 = gyr[k].tolist()
-        a_ = (float(acc[k, 0]), float(acc[k, 1]), float(acc[k, 2] - g))
+        g0, g1, g2 = gyr[k]
+        a_ = tuple(acc[k])
         t0 = perf()
         rot.predict(dt_us, 0.0, 0.0, g2)
+        R = rot.R_pred
         rot.fuse_gyro(t, g0, g1)
         t1 = perf()
         trans.predict(dt_us, R, hover)

@@ -123,3 +123,40 @@ def test_status_records_are_filled(est):
         assert len(s.innovation) == len(s.test_ratio) == len(s.innovation_variance)
         assert all(v > 0.0 for v in s.innovation_variance)
         assert all(0.0 <= r <= 1.0 for r in s.test_ratio)
+
+
+def test_sustained_position_offset_resets_after_the_rejection_timeout(est):
+    # given a running estimator, when the fixes jump by 2 m (a re-origined mocap frame) and
+    # stay there, then they are gated until the timeout and the position is then reset to
+    # them (counted), after which they fuse again; a single outlier never resets
+    st = est.status["position"]
+    timeout_us = int(est.config.position_reset_timeout_s * 1e6)
+    rng = np.random.default_rng(5)
+    t = est._t_us
+    first_jump = t + 1000
+    for k in range(1, 1201):
+        t = est._t_us + 1000
+        est.push_command(CommandSample(t, 0.474, 0.0, 0.0, 0.0))
+        e = est.push_imu(ImuSample(t, tuple(rng.normal(0, 0.2, 3) + (0, 0, -G)),
+                                   tuple(rng.normal(0, 0.02, 3))))
+        if k % 10 == 0:
+            est.push_attitude(AttitudeSample(t, (1.0, 0.0, 0.0, 0.0)))
+        if k % 100 == 0:
+            est.push_position(PositionSample(t - 4000, (2.0, 0.0, -1.5)))
+            if st.reset_counter == 0:
+                assert st.rejected and t - 4000 - first_jump < timeout_us + 200_000
+    assert st.reset_counter == 1 == est.reset_counter
+    assert est.rejections["position_reset"] == 1
+    assert st.reset_reason == "gate_timeout"
+    assert st.fused and not st.rejected  # fusing again in the new frame
+    assert abs(e.pos_ned_m[0] - 2.0) < 0.05 and abs(e.pos_ned_m[2] + 1.5) < 0.05
+    assert _finite(e)
+    _pd(est)
+
+
+def test_single_position_outlier_does_not_reset(est):
+    est.push_position(PositionSample(est._t_us - 2000, (5.0, 0.0, -1.5)))
+    _hover(est, est._t_us + 1000, 1500)
+    st = est.status["position"]
+    assert st.reset_counter == 0 and est.rejections["position_gate"] == 1
+    assert st.fused and st.consecutive_rejected == 0

@@ -6,15 +6,20 @@ Scenarios, given / when / then:
   measurement update disabled, tracks the true rate, angular acceleration, velocity and
   inertial acceleration over a short horizon of the figure-eight;
 - 10 Hz motion capture with 1 kHz output: no jump at the position fusions;
+- gate lock-out (regression): with the process noise scaled by 0.1 and 10 Hz fixes the
+  filter used to become overconfident, reject every fix and never recover (position error
+  ~metres); now a rejection timeout resets the position to the fix, the error stays bounded;
 - figure-eight with all disturbances on: prints the RMSE (the issue's targets guide tuning;
   not asserted here beyond sanity).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-from _filters_sim import filter_config, rmse, run, sim_config, true_model
+from _filters_sim import arrays, filter_config, rmse, run, sim_config, true_model
 from dynest.filters import DynamicEstimator
 from dynest.filters.layout import Trans
 
@@ -51,6 +56,42 @@ def test_10hz_position_with_1khz_output_is_smooth():
     dv = np.abs(np.diff(v, axis=0)).max()
     print("max velocity step (m/s):", dv)
     assert dv < 0.05
+
+
+def _q_scaled(fcfg, factor: float):
+    psd = {f.name: getattr(fcfg, f.name) * factor for f in dataclasses.fields(fcfg)
+           if f.name.endswith("_psd")}
+    return dataclasses.replace(fcfg, **psd)
+
+
+def _current_rejection_streak_s(est) -> float:
+    st = est.status["position"]
+    if not st.consecutive_rejected or st.time_first_rejected_us is None:
+        return 0.0
+    return (st.timestamp_us - st.time_first_rejected_us) * 1e-6
+
+
+def test_position_gate_lockout_with_low_process_noise_at_10hz_resets_and_stays_bounded():
+    # given Q x 0.1 and 10 Hz motion capture on the figure-eight (all disturbances on)
+    cfg = sim_config("figure_eight", mocap_rate_hz=10.0)
+    fcfg = _q_scaled(filter_config(cfg), 0.1)
+    # when run for 4 s
+    ests, truths, est = run(cfg, 4.0, fcfg)
+    # then the position error stays bounded and the gate either never locked or was reset
+    e, t = arrays(ests, truths, "pos_ned_m")
+    err = np.linalg.norm(e - t, axis=1)[500:]  # after the first fix has settled
+    st = est.status["position"]
+    print("max / final position error (m):", err.max(), err[-1], "resets:", st.reset_counter,
+          "rejections:", dict(est.rejections))
+    assert err.max() < 0.3 and err[-1] < 0.05
+    timeout = fcfg.position_reset_timeout_s
+    assert st.reset_counter >= 1 or st.n_rejected == 0
+    assert est.rejections["position_reset"] == st.reset_counter == est.reset_counter
+    if st.reset_counter:
+        assert st.reset_reason == "gate_timeout" and st.time_last_reset_us is not None
+    assert _current_rejection_streak_s(est) < timeout + 0.2  # not locked at the end
+    for P in est.covariances():
+        np.linalg.cholesky(P)
 
 
 def test_figure_eight_accuracy_report():

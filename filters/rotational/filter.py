@@ -40,13 +40,34 @@ class RotationalFilter:
         self.work = np.zeros((Rot.N, Rot.N))
         self.fuser = ScalarFuser(Rot.N)
         self.r_gyro = cfg.gyro_std_rad_s**2
+        self.r2_gyro = (self.r_gyro, self.r_gyro)
         self.r_att = cfg.attitude_std_rad**2
         self.gate_gyro = cfg.gyro_gate
         self.gate_att = cfg.attitude_gate
         self.status_gyro = AidSourceStatus("gyro")
         self.status_attitude = AidSourceStatus("attitude")
         self.P = np.diag(self.initial_variances())
+        self.gyro_G = np.zeros((3, 2))
+        self.gyro_Y3 = np.zeros((3, Rot.N))
+        self.R_pred = rotmat(q0)
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
+        self._bind()
+
+    def _bind(self) -> None:
+        """(Re)build the views into the buffers (also after ``copy.deepcopy``)."""
+        self.P_omega = self.P[Rot.OMEGA]  # rows = columns (P symmetric)
+        Y3 = self.gyro_Y3
+        self.gyro_G_flat = self.gyro_G.reshape(-1)
+        self.gyro_Y = Y3[:2]
+        self.gyro_Y_T = self.gyro_Y.T
+        self.gyro_dtheta = Y3[2, Rot.THETA]
+        self.gyro_dkin = Y3[2, Rot.KIN]
+        self.F_T = self.F.T
+        self.F_att = self.F[Rot.THETA, Rot.THETA]
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind()
 
     def initial_variances(self) -> np.ndarray:
         c = self.cfg
@@ -67,11 +88,14 @@ class RotationalFilter:
             m = RotationalModel.build(self.vehicle, self.cfg, dt_us * 1e-6)
             self._models[dt_us] = m
         self.model = m
+        self.dt_us = dt_us
         self.F = m.F0.copy()
+        self.F_T = self.F.T
+        self.F_att = self.F[Rot.THETA, Rot.THETA]
         self.phi_gamma = np.hstack([m.Phi_kin, m.Gamma_kin])
 
     def predict(self, dt_us: int, u_roll: float, u_pitch: float, gyro_z: float) -> None:
-        if dt_us != int(round(self.model.dt_s * 1e6)):
+        if dt_us != self.dt_us:
             self.set_step(dt_us)
         predict(self, u_roll, u_pitch, gyro_z)
 

@@ -30,14 +30,18 @@ _V0, _V1 = Trans.VEL.start, Trans.VEL.stop
 
 
 def set_accel_rows(f: TranslationalFilter, R: tuple[tuple[float, float, float], ...]) -> None:
-    """Write the ``R``-dependent entries of the three rows ``h_j`` into ``f.H``."""
+    """Write the ``R``-dependent entries of the three rows ``h_j`` into ``f.H``.
+
+    (:func:`.predict.step_model` writes the same values for the step's ``R``.)
+    """
     dx, dy, dz = f.model.drag
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    f.H[:, _V0:_V1] = (
-        (-dx * r00, -dx * r10, -dx * r20),
-        (-dy * r01, -dy * r11, -dy * r21),
-        (-dz * r02, -dz * r12, -dz * r22),
-    )
+    a0, a1, a2 = -dx * r00, -dx * r10, -dx * r20
+    b0, b1, b2 = -dy * r01, -dy * r11, -dy * r21
+    c0, c1, c2 = -dz * r02, -dz * r12, -dz * r22
+    f.Hv[:] = ((a0, a1, a2), (b0, b1, b2), (c0, c1, c2))
+    f.hv = (a0, a1, a2, b0, b1, b2, c0, c1, c2)
+    f.rows_R = R
 
 
 def _fuse_sequential(f: TranslationalFilter, t_us: int, z: tuple[float, float, float]) -> int:
@@ -84,51 +88,68 @@ def _fuse_sequential(f: TranslationalFilter, t_us: int, z: tuple[float, float, f
     return n
 
 
-def _inv3_sym(a: float, b: float, c: float, d: float, e: float, g: float):
-    """Inverse of the symmetric [[a, b, c], [b, d, e], [c, e, g]] (row-major tuple)."""
-    A = d * g - e * e
-    B = c * e - b * g
-    C = b * e - c * d
-    det = a * A + b * B + c * C
-    i = 1.0 / det
-    D = (a * g - c * c) * i
-    E = (b * c - a * e) * i
-    G = (a * d - b * b) * i
-    A, B, C = A * i, B * i, C * i
-    return ((A, B, C), (B, D, E), (C, E, G))
-
-
 def fuse_accel(f: TranslationalFilter, t_us: int, z: tuple[float, float, float]) -> int:
     """Fuse one accelerometer sample (rows must be set); returns the number of axes fused.
 
     When all three prior innovations pass their gates, the three axes are fused as one
     block: for the diagonal R this is the same update as three sequential scalar ones
-    (``P - C S^-1 C^T``, the Joseph form for the optimal gain) at a third of the numpy
-    calls, which dominate the cost in CPython. If any axis fails its gate, the passing
-    axes are fused sequentially (:func:`_fuse_sequential`).
+    (``P - C S^-1 C^T``, the Joseph form for the optimal gain) in a few large products,
+    which matters in CPython where each numpy call costs about as much as an 11x11 product.
+    With ``Px = [P; x^T]``, ``C = P H^T``::
+
+        [C; (H x)^T] = Px H^T,   [S - R; (H x)^T] = [[H, 0], [0, 1]] [C; (H x)^T],
+        K^T = S^-1 C^T,          Px -= [C; -nu^T] K^T    (P -= C S^-1 C^T, x += K nu)
+
+    If any axis fails its gate, the passing axes are fused sequentially
+    (:func:`_fuse_sequential`).
     """
-    P, x, H, r, gate = f.P, f.x, f.H, f.r_acc, f.gate_acc
-    C = f.acc_C
-    np.dot(P, f.H_T, out=C)  # P H^T, 11 x 3
-    (s00, s01, s02), (_, s11, s12), (_, _, s22) = (H @ C).tolist()
+    r, gate = f.r_acc, f.gate_acc
+    Cx = f.Cx
+    np.dot(f.Px, f.H_T, out=Cx)  # [P H^T; (H x)^T]
+    (s00, s01, s02), (_, s11, s12), (_, _, s22), (h0, h1, h2) = (
+        np.dot(f.Ha, Cx, out=f.S4).tolist())
     s00 += r
     s11 += r
     s22 += r
-    h0, h1, h2 = (H @ x).tolist()
-    v0, v1, v2 = z[0] - h0, z[1] - h1, z[2] - h2
+    z0, z1, z2 = z
+    v0, v1, v2 = z0 - h0, z1 - h1, z2 - h2
     g2 = gate * gate
     if not (v0 * v0 <= g2 * s00 and v1 * v1 <= g2 * s11 and v2 * v2 <= g2 * s22):
         return _fuse_sequential(f, t_us, z)
     slot = f.head
-    K = f.ring_Kb[slot]
-    np.dot(C, f.acc_Sinv_buf(_inv3_sym(s00, s01, s02, s11, s12, s22)), out=K)
-    x += K @ (v0, v1, v2)
-    P -= K @ C.T
-    f.ring_Hb[slot] = H
+    Kt = f.ring_Kt[slot]
+    # S^-1 (symmetric; _inv3_sym inlined), written flat
+    i00 = s11 * s22 - s12 * s12
+    i01 = s02 * s12 - s01 * s22
+    i02 = s01 * s12 - s02 * s11
+    det = 1.0 / (s00 * i00 + s01 * i01 + s02 * i02)
+    i00 *= det
+    i01 *= det
+    i02 *= det
+    i11 = (s00 * s22 - s02 * s02) * det
+    i12 = (s01 * s02 - s00 * s12) * det
+    i22 = (s00 * s11 - s01 * s01) * det
+    f.sinv_flat[:] = (i00, i01, i02, i01, i11, i12, i02, i12, i22)
+    np.dot(f.sinv, f.C_T, out=Kt)  # K^T = S^-1 C^T
+    Cx[Trans.N] = (-v0, -v1, -v2)
+    O12 = f.O12
+    np.dot(Cx, Kt, out=O12)
+    f.Px -= O12
+    f.ring_Hb[slot] = f.H
     f.ring_block[slot] = True
     f.ring_nk[slot] = 3
     f.n_acc_updates = 3
+    # status (the passing case of status.fill_status, inlined)
     st = f.status_accel
-    fill_status(st, t_us, z, (r, r, r), (v0, v1, v2), (s00, s11, s22), gate)
-    mark_fused(st, t_us)
+    st.timestamp_us = t_us
+    st.observation = z
+    st.observation_variance = f.r3_acc
+    st.innovation = (v0, v1, v2)
+    st.innovation_variance = (s00, s11, s22)
+    st.test_ratio = (v0 * v0 / (g2 * s00), v1 * v1 / (g2 * s11), v2 * v2 / (g2 * s22))
+    st.rejected = False
+    st.fused = True
+    st.consecutive_rejected = 0
+    st.time_last_fuse_us = t_us
+    st.n_fused += 1
     return 3

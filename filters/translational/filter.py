@@ -1,9 +1,9 @@
 """TDEKF: state, covariance, history ring, and predict -> accel -> (delayed) position.
 
 The state ``x`` and covariance ``P`` follow :class:`~dynest.filters.layout.Trans`. Each tick
-is bracketed by :meth:`begin_tick` (done by ``predict``) and :meth:`end_tick`, which store the
-step's transition, accelerometer gains/rows and posterior in the history ring used by the
-delayed position fusion (:mod:`.position`).
+is bracketed by :meth:`predict` (which opens the next history slot) and :meth:`end_tick`,
+which store the step's transition, accelerometer gains/rows and posterior in the history
+ring used by the delayed position fusion (:mod:`.position`).
 """
 
 from __future__ import annotations
@@ -28,60 +28,109 @@ from dynest.identification.parameters import VehicleModel
 
 __all__ = ["TranslationalFilter"]
 
-_V0 = Trans.VEL.start
+_V0, _V1 = Trans.VEL.start, Trans.VEL.stop
 
 
 class TranslationalFilter:
-    """The translational dynamic EKF (see the module docstring)."""
+    """The translational dynamic EKF (see the module docstring).
+
+    Buffers (hot path, :mod:`.predict` and :mod:`.accel`): ``Px = [P; x^T]`` (12x11; ``P``
+    and ``x`` are views of it), ``Fa = [F | u]`` (11x12; ``F`` and ``gu`` views), ``Ha``
+    (4x12) holding ``H`` (3x11 view) in ``[[H, 0], [0, 1]]``. The views are rebuilt by
+    :meth:`_bind` (also after ``copy.deepcopy`` / unpickling, :meth:`__setstate__`).
+    """
 
     def __init__(self, vehicle: VehicleModel, cfg: FilterConfig, hover_command: float = 0.5):
         self.vehicle = vehicle
         self.cfg = cfg
         n = Trans.N
-        self.x = np.zeros(n)
-        self.x[Trans.A_T] = GRAVITY_M_S2
-        self.x[Trans.U_BIAS] = hover_command
-        self.P = np.diag(self.initial_variances())
-        self.F = np.eye(n)
-        self.H = np.zeros((3, n))
-        for j in range(3):
-            self.H[j, Trans.DIST_X + j] = 1.0
-        self.H[2, Trans.A_T] = -1.0
-        self.n_since_sym = 0
+        self.Px = np.zeros((n + 1, n))
+        self.Fa = np.zeros((n, n + 1))
+        self.Ha = np.zeros((4, n + 1))
+        self.Ha[3, n] = 1.0
+        self.work12 = np.zeros((n + 1, n))
+        self.Cx = np.zeros((n + 1, 3))  # [P H^T; (H x)^T], then its last row -nu^T
+        self.O12 = np.zeros((n + 1, n))
+        self.S4 = np.zeros((4, 3))
+        self.sinv = np.zeros((3, 3))
         self.work = np.zeros((n, n))
-        self.xtmp = np.zeros(n)
-        self.gu = np.zeros(n)
-        self.w = np.zeros((3, n - _V0))
-        self.w_flat = self.w.reshape(-1)
-        self.base_v = np.zeros((3, n - _V0))
-        self.base_v[:, :3] = np.eye(3)
+        # history ring (posterior [P; x^T], transition, accelerometer gains/rows per tick)
+        self.ring_len = nr = max(4, int(math.ceil(cfg.history_s * cfg.imu_rate_hz)) + 1)
+        self.ring_t = [-1] * nr
+        self.ring_Px = np.zeros((nr, n + 1, n))
+        self.ring_F = np.zeros((nr, n, n))
+        self.ring_K = np.zeros((nr, 3, n))  # sequential accel updates: gains, rows
+        self.ring_H = np.zeros((nr, 3, n))
+        self.ring_nk = [0] * nr
+        self.ring_block = [False] * nr  # accel fused as one block (K^T: ring_Kt, H: ring_Hb)
+        self.ring_Kt = np.zeros((nr, 3, n))
+        self.ring_Hb = np.zeros((nr, 3, n))
+        # step_model's source rows: [[I 0] (constant); F_v (3x9)] then the 9 H entries
+        nc = n + 1 - _V0
+        self.rows_buf = np.zeros(6 * nc + 9)
+        self.rows_buf[: 3 * nc].reshape(3, nc)[:, :3] = np.eye(3)
+        self.rows_pv = np.zeros((6, nc))
+        self._bind()
+        x = self.x
+        x[Trans.A_T] = GRAVITY_M_S2
+        x[Trans.U_BIAS] = hover_command
+        self.P[:] = np.diag(self.initial_variances())
+        H = self.H
+        for j in range(3):
+            H[j, Trans.DIST_X + j] = 1.0
+        H[2, Trans.A_T] = -1.0
+        self.hv = (0.0,) * 9  # the velocity entries of H (row-major), as floats
+        self.rows_R = None  # the R the rows of H were written for
+        self.n_since_sym = 0
         self.fuser = ScalarFuser(n)
+        self.xtmp = np.zeros(n)
         self.r_acc = cfg.accel_std_m_s2**2
+        self.r3_acc = (self.r_acc,) * 3
         self.gate_acc = cfg.accel_gate
         self.gate_pos = cfg.position_gate
+        self.reset_timeout_us = int(round(cfg.position_reset_timeout_s * 1e6))
+        self.reset_min_rejections = cfg.position_reset_min_rejections
+        self.streak_innov0 = (0.0, 0.0, 0.0)
         self.status_accel = AidSourceStatus("accel")
         self.status_position = AidSourceStatus("position")
         self.n_acc_updates = 0
         self._models: dict[int, tuple] = {}
+        self.dt_us = 0
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
-        # history ring
-        self.ring_len = nr = max(4, int(math.ceil(cfg.history_s * cfg.imu_rate_hz)) + 1)
-        self.ring_t = np.full(nr, -1, dtype=np.int64)
-        self.ring_x = np.zeros((nr, n))
-        self.ring_P = np.zeros((nr, n, n))
-        self.ring_F = np.zeros((nr, n, n))
-        self.ring_K = np.zeros((nr, 3, n))
-        self.ring_H = np.zeros((nr, 3, n))
-        self.ring_nk = np.zeros(nr, dtype=np.int64)
-        self.ring_block = np.zeros(nr, dtype=bool)  # accel fused as one block (K: ring_Kb)
-        self.ring_Kb = np.zeros((nr, n, 3))
-        self.ring_Hb = np.zeros((nr, 3, n))
-        self.acc_C = np.zeros((n, 3))
-        self.H_T = self.H.T  # a view: follows the rows
-        self._sinv = np.zeros((3, 3))
         self.head = 0
         self.count = 0
         self.t_us: int | None = None
+
+    def _bind(self) -> None:
+        """(Re)build the views into the buffers."""
+        n = Trans.N
+        Px, Fa, Ha = self.Px, self.Fa, self.Ha
+        self.P = Px[:n]
+        self.x = Px[n]
+        self.pdiag = Px.reshape(-1)[: n * n : n + 1]  # diag(P), a strided view
+        self.F = Fa[:, :n]
+        self.F_T = self.F.T
+        self.gu = Fa[:, n]
+        self.Fpv = Fa[:_V1, _V0:]  # position and velocity rows over [v, d, a_T, b | u]
+        nc = n + 1 - _V0
+        rb = self.rows_buf
+        self.rows_src = rb[: 6 * nc].reshape(6, nc)
+        self.rows_in = rb[3 * nc:]
+        self.rows_h = rb[6 * nc:].reshape(3, 3)
+        self.H = Ha[:3, :n]
+        self.H_T = self.H.T
+        self.Hv = Ha[:3, _V0:_V1]
+        self.work12_P = self.work12[:n]
+        self.work12_x = self.work12[n]
+        self.sinv_flat = self.sinv.reshape(-1)
+        self.C = self.Cx[:n]  # P H^T
+        self.C_T = self.C.T
+        self.ring_x = self.ring_Px[:, n]
+        self.ring_P = self.ring_Px[:, :n]
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind()
 
     def initial_variances(self) -> np.ndarray:
         c = self.cfg
@@ -106,14 +155,20 @@ class TranslationalFilter:
         m, ints = entry
         self.model = m
         self.dt_us = dt_us
-        dt = m.dt_s
+        self.dt_s = dt = m.dt_s
+        self.drag = m.drag
+        self.Q = m.Q
         td = self.cfg.trans_dist_tau_s
         self.dt_dist = td * (1.0 - math.exp(-dt / td))
         self.thrust_int = ints
-        self.half_dt = 0.5 * dt
+        iaa, iab, iau, ia1 = ints
+        self.thrust_coef = (-iaa, -iab, iau, ia1)
+        self.half_dt = hd = 0.5 * dt
+        self.rows_map = np.block([[hd * np.eye(3), hd * np.eye(3)],
+                                  [np.zeros((3, 3)), np.eye(3)]])
         self.g_dt = GRAVITY_M_S2 * dt
-        self.base_p = np.zeros((3, Trans.N - _V0))
-        self.base_p[:, :3] = dt * np.eye(3)
+        Fa = self.Fa
+        Fa[:] = 0.0
         F = self.F
         F[:] = np.eye(Trans.N)
         F[Trans.DIST, Trans.DIST] = m.dist_decay * np.eye(3)
@@ -127,27 +182,27 @@ class TranslationalFilter:
         if dt_us != self.dt_us:
             self.set_step(dt_us)
         predict(self, R, u_t)
-        self.head = h = (self.head + 1) % self.ring_len
+        h = self.head + 1
+        if h == self.ring_len:
+            h = 0
+        self.head = h
         self.ring_F[h] = self.F
         self.ring_nk[h] = 0
         self.ring_block[h] = False
         self.n_acc_updates = 0
 
     def fuse_accel(self, t_us: int, R, z: tuple[float, float, float]) -> int:
-        set_accel_rows(self, R)
+        if R is not self.rows_R:  # predict wrote the rows for its R
+            set_accel_rows(self, R)
         return fuse_accel(self, t_us, z)
-
-    def acc_Sinv_buf(self, rows) -> np.ndarray:  # noqa: N802
-        s = self._sinv
-        s[:] = rows
-        return s
 
     def end_tick(self, t_us: int) -> None:
         h = self.head
         self.ring_t[h] = t_us
-        self.ring_x[h] = self.x
-        self.ring_P[h] = self.P
-        self.count = min(self.count + 1, self.ring_len)
+        self.ring_Px[h] = self.Px
+        c = self.count
+        if c < self.ring_len:
+            self.count = c + 1
         self.t_us = t_us
 
     def history_index(self, t_us: int) -> int | None:
@@ -170,8 +225,34 @@ class TranslationalFilter:
         P[Trans.POS, :] = 0.0
         P[:, Trans.POS] = 0.0
         P[Trans.POS, Trans.POS] = var * np.eye(3)
-        self.ring_x[self.head] = self.x
-        self.ring_P[self.head] = P
+        self.ring_Px[self.head] = self.Px
+        self.count = 1
+
+    def reset_position_by(
+        self, delta: tuple[float, float, float], var: float,
+        dv: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """Gate lock-out reset (:mod:`.position`): the position moves by ``delta`` (the
+        rejected fix's innovation) with variance ``var``, the velocity by ``dv`` (the
+        innovations' drift over the rejected streak: the mean velocity error) with variance
+        ``init_vel_std_m_s**2 + dv_i**2``; both blocks' cross-covariances are zeroed (EKF2's
+        ``uncorrelateCovarianceSetVariance``) and the history restarts here."""
+        x = self.x
+        P = self.P
+        P[Trans.POS, :] = 0.0
+        P[:, Trans.POS] = 0.0
+        P[Trans.VEL, :] = 0.0
+        P[:, Trans.VEL] = 0.0
+        iv = self.cfg.init_vel_std_m_s**2
+        for j in range(3):
+            x[Trans.POS_N + j] += delta[j]
+            x[Trans.VEL_N + j] += dv[j]
+            P[Trans.POS_N + j, Trans.POS_N + j] = var
+            P[Trans.VEL_N + j, Trans.VEL_N + j] = iv + dv[j] * dv[j]
+        idv = self.cfg.init_dist_std_m_s2**2
+        for i in range(Trans.DIST_X, Trans.DIST_Z + 1):
+            P[i, i] += idv
+        self.ring_Px[self.head] = self.Px
         self.count = 1
 
     def symmetrise(self) -> None:

@@ -9,6 +9,18 @@ impulse ``int a_T = I_aa a_T + I_ab b + I_au u_T + I_a1`` (:func:`.model.thrust_
     d+ = e^{-dt/T_d} d,   [a_T, b]+ = Phi_thrust [a_T, b] + Gamma_thrust [u_T, 1]   (exact)
 
 The neglected terms are O(dt^2 |M|^2) on v and O(dt^3) on p (1e-6 relative at 1 kHz).
+
+Hot path (block structure, few large BLAS calls). ``F`` and the input ``u`` live in one
+11x12 buffer ``[F | u]``; per step only the velocity rows over ``[v, d, a_T, b | u]``
+(3x9, :func:`step_model`, plain-float math from ``R``) are computed, the position rows
+follow from them as ``(dt/2) (F_v + [I 0])`` (one 6x6 by 6x9 product writes both), the
+thrust chain's input entries are two scalars, the rest (identity, disturbance decay,
+``Phi_thrust``) is constant. The accelerometer rows ``H`` depend on the same ``R`` products
+and are written here too. ``P`` and ``x`` share one 12x11 buffer ``Px = [P; x^T]`` so that::
+
+    T = Px F^T = [P F^T; (F x)^T],   P <- F T[:11] + Q,   x <- T[11] + u
+
+is two matrix products and one add for the whole mean and covariance.
 """
 
 from __future__ import annotations
@@ -24,63 +36,68 @@ if TYPE_CHECKING:
 
 SYMMETRISE_EVERY = 8  # F P F^T leaves ~1e-16 relative asymmetry; cleaned every 8 steps
 
-__all__ = ["predict", "step_blocks"]
+__all__ = ["predict", "step_model"]
 
-_V0, _V1 = Trans.VEL.start, Trans.VEL.stop
-_B1 = Trans.U_BIAS + 1
+_dot = np.dot
+_add = np.add
+_copyto = np.copyto
 
 
-def step_blocks(
+def step_model(
     f: TranslationalFilter, R: tuple[tuple[float, float, float], ...], u_t: float
-) -> tuple[list[float], list[float]]:
-    """``W`` (3x8 row-major over [v, d, a_T, b], the v-row increments) and the v input."""
-    m = f.model
-    dt, dtd = m.dt_s, f.dt_dist
-    dx, dy, dz = m.drag
+) -> None:
+    """Write the step's ``R``/``u_t``-dependent entries of ``[F | u]`` and the accelerometer
+    rows ``H`` (:func:`.accel.set_accel_rows`'s values) into ``f``'s buffers.
+
+    ``H[j, v] = -D_j R[:, j]``; ``-M dt = R (-D) R^T dt`` reuses those products.
+    """
+    dt = f.dt_s
+    dtd = f.dt_dist
+    dx, dy, dz = f.drag
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    # M = R diag(D) R^T (symmetric)
-    m00 = (r00 * r00 * dx + r01 * r01 * dy + r02 * r02 * dz) * dt
-    m11 = (r10 * r10 * dx + r11 * r11 * dy + r12 * r12 * dz) * dt
-    m22 = (r20 * r20 * dx + r21 * r21 * dy + r22 * r22 * dz) * dt
-    m01 = (r00 * r10 * dx + r01 * r11 * dy + r02 * r12 * dz) * dt
-    m02 = (r00 * r20 * dx + r01 * r21 * dy + r02 * r22 * dz) * dt
-    m12 = (r10 * r20 * dx + r11 * r21 * dy + r12 * r22 * dz) * dt
-    iaa, iab, iau, ia1 = f.thrust_int
-    W = [
-        -m00, -m01, -m02, r00 * dtd, r01 * dtd, r02 * dtd, -r02 * iaa, -r02 * iab,
-        -m01, -m11, -m12, r10 * dtd, r11 * dtd, r12 * dtd, -r12 * iaa, -r12 * iab,
-        -m02, -m12, -m22, r20 * dtd, r21 * dtd, r22 * dtd, -r22 * iaa, -r22 * iab,
-    ]
+    # accelerometer rows (velocity part): -D_j R[:, j]
+    a0, a1, a2 = -dx * r00, -dx * r10, -dx * r20
+    b0, b1, b2 = -dy * r01, -dy * r11, -dy * r21
+    c0, c1, c2 = -dz * r02, -dz * r12, -dz * r22
+    # -M dt = sum_k R[:, k] (-D_k R[:, k])^T dt (symmetric)
+    m00 = (r00 * a0 + r01 * b0 + r02 * c0) * dt
+    m01 = (r00 * a1 + r01 * b1 + r02 * c1) * dt
+    m02 = (r00 * a2 + r01 * b2 + r02 * c2) * dt
+    m11 = (r10 * a1 + r11 * b1 + r12 * c1) * dt
+    m12 = (r10 * a2 + r11 * b2 + r12 * c2) * dt
+    m22 = (r20 * a2 + r21 * b2 + r22 * c2) * dt
+    naa, nab, iau, ia1 = f.thrust_coef
     imp = iau * u_t + ia1
-    gv = [-r02 * imp, -r12 * imp, -r22 * imp + f.g_dt]
-    return W, gv
+    # velocity rows over [v, d, a_T, b | u], then the accelerometer velocity entries
+    f.rows_in[:] = (
+        1.0 + m00, m01, m02, r00 * dtd, r01 * dtd, r02 * dtd, r02 * naa, r02 * nab, -r02 * imp,
+        m01, 1.0 + m11, m12, r10 * dtd, r11 * dtd, r12 * dtd, r12 * naa, r12 * nab, -r12 * imp,
+        m02, m12, 1.0 + m22, r20 * dtd, r21 * dtd, r22 * dtd, r22 * naa, r22 * nab,
+        f.g_dt - r22 * imp,
+        a0, a1, a2, b0, b1, b2, c0, c1, c2,
+    )
+    # [F_p; F_v] = [[dt/2 I, dt/2 I], [0, I]] [[I 0]; F_v]  (F_p = dt/2 (F_v + [I 0]))
+    _dot(f.rows_map, f.rows_src, out=f.rows_pv)
+    _copyto(f.Fpv, f.rows_pv)
+    _copyto(f.Hv, f.rows_h)
+    Fa = f.Fa
+    Fa[Trans.A_T, Trans.N] = f.gamma_u0 * u_t + f.gamma_10
+    Fa[Trans.U_BIAS, Trans.N] = f.gamma_u1 * u_t + f.gamma_11
+    f.hv = (a0, a1, a2, b0, b1, b2, c0, c1, c2)
+    f.rows_R = R
 
 
 def predict(
     f: TranslationalFilter, R: tuple[tuple[float, float, float], ...], u_t: float
 ) -> None:
     """Advance ``f`` by its model's step (``R`` from the RDEKF, ``u_t`` delayed, held)."""
-    W, gv = step_blocks(f, R, u_t)
-    w = f.w_flat
-    w[:] = W
-    F = f.F
-    np.add(f.w, f.base_v, out=F[_V0:_V1, _V0:])
-    np.multiply(f.w, f.half_dt, out=F[: _V0, _V0:])
-    F[: _V0, _V0:] += f.base_p
-    # input vector: p, v from gravity + thrust input impulse; thrust chain exact
-    gu = f.gu
-    hd = f.half_dt
-    g0, g1, g2 = gv
-    ut0, ut1 = f.gamma_u0 * u_t + f.gamma_10, f.gamma_u1 * u_t + f.gamma_11
-    gu[:] = (hd * g0, hd * g1, hd * g2, g0, g1, g2, 0.0, 0.0, 0.0, ut0, ut1)
-    x, T = f.x, f.work
-    xt = f.xtmp
-    np.dot(F, x, out=xt)
-    np.add(xt, gu, out=x)
+    step_model(f, R, u_t)
+    T = f.work12
+    _dot(f.Px, f.F_T, out=T)  # [P F^T; (F x)^T]
     P = f.P
-    np.dot(F, P, out=T)
-    np.dot(T, F.T, out=P)
-    P += f.model.Q
+    _dot(f.F, f.work12_P, out=P)  # F P F^T
+    _add(f.work12_x, f.gu, out=f.x)  # F x + u
+    P += f.Q
     f.n_since_sym += 1
     if f.n_since_sym >= SYMMETRISE_EVERY:
         f.symmetrise()

@@ -12,21 +12,23 @@ each timed on its own with ``time.perf_counter_ns``:
     commands, the autopilot's attitude and the motion-capture positions are pushed, untimed,
     as they arrive (position fixes are fused by ``push_position`` when they come in).
 ``rdekf``
-    ``RotationalFilter.predict`` + ``fuse_gyro`` + the rotation matrix ``R`` handed to the
-    TDEKF, on a second pair of filters (attitude fused untimed as it arrives).
+    ``RotationalFilter.predict`` (which also leaves the rotation matrix ``R`` of the
+    predicted attitude, ``R_pred``, handed to the TDEKF as the estimator does) +
+    ``fuse_gyro``, on a second pair of filters (attitude fused untimed as it arrives).
 ``tdekf``
     ``TranslationalFilter.predict`` + ``fuse_accel`` + ``end_tick`` (the history the delayed
     position fusion needs) on that pair, no position (so the baselines below see the same).
 ``filterpy``
     :class:`filterpy.kalman.ExtendedKalmanFilter` running the same TDEKF: 11 states, the
-    TDEKF's own discrete transition ``F`` and input (from
-    :func:`dynest.filters.translational.predict.step_blocks`, exactly what the TDEKF
-    multiplies by), the same ``Q``, the same 3-row accelerometer model and Jacobian
-    (:func:`dynest.filters.translational.accel.set_accel_rows`, equal to
-    :func:`~dynest.filters.translational.model.accel_h`), the same ``R``, through the
-    standard API: ``F``, ``Q``, ``B`` set, ``predict(u)``, ``update(z, HJacobian, Hx)``.
-    Its tick is the model preparation (``model_prep``: writing ``F``, the input and ``H`` in
-    preallocated arrays, as the TDEKF does) plus the two calls. Same inputs as ``tdekf``
+    TDEKF's own discrete transition ``F`` and input (written by
+    :func:`dynest.filters.translational.predict.step_model`, exactly what the TDEKF
+    multiplies by), the same ``Q``, the same 3-row accelerometer model and Jacobian (the
+    rows ``step_model`` writes, equal to :func:`~dynest.filters.translational.model.accel_h`
+    and to :func:`~dynest.filters.translational.accel.set_accel_rows`), the same ``R``,
+    through the standard API: ``F``, ``Q``, ``B`` set, ``predict(u)``,
+    ``update(z, HJacobian, Hx)``. Its tick is the model preparation (``model_prep``: the
+    TDEKF's ``step_model`` writing ``F``, the input and ``H`` in preallocated arrays) plus the
+    two calls. Same inputs as ``tdekf``
     every tick (the RDEKF's ``R``, the delayed collective command, the accelerometer).
 ``numpy_dense``
     The textbook dense EKF in plain numpy on the same model (``F P F^T + Q``, ``S^-1``,
@@ -80,65 +82,36 @@ def lumped_vehicle_model(sim_config=None):
 class TdekfModelFunctions:
     """The TDEKF's model as a generic EKF takes it: ``F``, input ``u``, ``Q``, ``H(x)``, ``h(x)``.
 
-    Everything comes from the TDEKF's own functions, evaluated on a private
+    Everything comes from the TDEKF's own code, run on a private
     :class:`TranslationalFilter` used only as the holder of the discretisation (its
-    ``model``, thrust integrals, ``dt_dist``): :func:`step_blocks` gives the rows of the
-    rotation-dependent p/v block (``F[v, v:] = [I 0] + W``, ``F[p, v:] = dt [I 0] + dt/2 W``,
-    :mod:`dynest.filters.translational.predict`), the model gives the exact thrust chain and
-    the disturbance decay, :func:`set_accel_rows` the accelerometer rows. :meth:`step`
-    rewrites the preallocated arrays in place (so ``kf.F`` can be this ``F``), the same work
-    the TDEKF's predict does to build its ``F``.
+    ``model``, thrust integrals, ``dt_dist``) and of the model buffers:
+    :func:`~dynest.filters.translational.predict.step_model` writes, exactly as in the
+    TDEKF's predict, the rotation- and command-dependent entries of ``[F | u]`` (velocity
+    rows from ``R``, position rows ``dt/2 (F_v + [I 0])``, the thrust chain's input) and the
+    accelerometer rows ``H`` into that filter's preallocated arrays; ``F``, ``u`` and ``H``
+    here are views of them (so ``kf.F`` is the TDEKF's ``F`` for the step). :meth:`step`
+    is the same model preparation the TDEKF's predict does.
     """
 
     def __init__(self, vehicle, cfg, hover_command: float) -> None:
         from dynest.filters.layout import Trans
-        from dynest.filters.translational.accel import set_accel_rows
         from dynest.filters.translational.filter import TranslationalFilter
-        from dynest.filters.translational.model import accel_h
-        from dynest.filters.translational.predict import step_blocks
+        from dynest.filters.translational.predict import step_model
 
-        self._step_blocks, self._set_accel_rows = step_blocks, set_accel_rows
+        self._step_model = step_model
         self._probe = p = TranslationalFilter(vehicle, cfg, hover_command)
         m = p.model
-        n = Trans.N
-        self.n = n
+        self.n = Trans.N
         self.dt_s = m.dt_s
-        self._v0 = v0 = Trans.VEL.start
-        self._v1 = Trans.VEL.stop
         self.Q = np.array(m.Q, dtype=float)
         self.R_acc = cfg.accel_std_m_s2**2 * np.eye(3)
-        self.F = np.eye(n)
-        self.F[Trans.DIST, Trans.DIST] = m.dist_decay * np.eye(3)
-        self.F[Trans.THRUST, Trans.THRUST] = m.Phi_thrust
-        self._Fp = self.F[:v0, v0:]
-        self._Fv = self.F[v0:self._v1, v0:]
-        self._W = np.zeros((3, n - v0))
-        self._Wf = self._W.reshape(-1)
-        self._base_v = np.zeros((3, n - v0))
-        self._base_v[:, :3] = np.eye(3)
-        self._base_p = m.dt_s * self._base_v
-        self._half_dt = 0.5 * m.dt_s
-        g = np.asarray(m.Gamma_thrust, dtype=float)
-        self._gamma = (float(g[0, 0]), float(g[0, 1]), float(g[1, 0]), float(g[1, 1]))
-        self.u = np.zeros(n)
-        # set_accel_rows writes the R-dependent entries of the probe's H; the rest from accel_h
-        p.H[:] = accel_h(vehicle, np.eye(3))
+        self.F = p.F  # views of the probe's [F | u] and H buffers, rewritten by step()
+        self.u = p.gu
         self.H = p.H
 
     def step(self, R: tuple[tuple[float, float, float], ...], u_t: float) -> None:
         """Write ``F``, ``u`` and ``H`` for one step with rotation ``R`` and command ``u_t``."""
-        p = self._probe
-        W, gv = self._step_blocks(p, R, u_t)
-        self._Wf[:] = W
-        np.add(self._W, self._base_v, out=self._Fv)
-        np.multiply(self._W, self._half_dt, out=self._Fp)
-        self._Fp += self._base_p
-        hd = self._half_dt
-        g0, g1, g2 = gv
-        gu0, g10, gu1, g11 = self._gamma
-        self.u[:] = (hd * g0, hd * g1, hd * g2, g0, g1, g2, 0.0, 0.0, 0.0,
-                     gu0 * u_t + g10, gu1 * u_t + g11)
-        self._set_accel_rows(p, R)
+        self._step_model(self._probe, R, u_t)
 
     def hjacobian(self, x: np.ndarray) -> np.ndarray:
         """``dh/dx``: the accelerometer model is linear in ``x`` for the step's ``R``."""
@@ -349,8 +322,8 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
         z = acc_rows[k]
         t2 = perf()
         rot.predict(dt_us, u_r, u_p, g[2])
+        R = rot.R_pred
         rot.fuse_gyro(t, g[0], g[1])
-        R = rot.R
         t3 = perf()
         trans.predict(dt_us, R, u_t)
         trans.fuse_accel(t, R, a)

@@ -7,6 +7,7 @@ Subcommands (only ones that work exist):
 ``dynest bench sim``     simulated seconds per wall second with all streams on
 ``dynest bench accuracy`` dynest vs raw / low-pass / kinematic-EKF baselines on the simulator
 ``dynest bench filters`` microseconds per filter tick, against filterpy's EKF on the same model
+``dynest bench identification`` DNN-MRFT identification of random box processes: J, errors, cycles
 ``dynest config``        validate a configuration file and print it with defaults filled in
 ``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
 
@@ -155,6 +156,18 @@ def _cmd_bench_filters(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_identification(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.identification import bench_identification, format_report
+
+    result = bench_identification(n=args.n, seed=args.seed, noise=args.noise,
+                                  workers=args.workers)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    else:
+        print(format_report(result))
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     import yaml
 
@@ -248,6 +261,16 @@ def build_parser() -> argparse.ArgumentParser:
     p_bflt.add_argument("--ticks", type=int, default=20000, help="timed ticks (default 20000)")
     p_bflt.add_argument("--json", action="store_true", help="print one JSON object")
     p_bflt.set_defaults(func=_cmd_bench_filters)
+    p_bid = bench_sub.add_parser(
+        "identification", help="DNN-MRFT identification of random box processes (J, errors)")
+    p_bid.add_argument("--n", type=int, default=500, help="random processes (default 500)")
+    p_bid.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p_bid.add_argument("--noise", type=float, default=0.02,
+                       help="output noise, 2 sigma as a fraction of the amplitude (default 0.02)")
+    p_bid.add_argument("--workers", type=int, default=1,
+                       help="parallel processes (default 1; >1 contends the inference timing)")
+    p_bid.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bid.set_defaults(func=_cmd_bench_identification)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)

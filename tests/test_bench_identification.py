@@ -1,0 +1,67 @@
+"""``dynest bench identification``: a tiny run returns the figures, sane and JSON-able."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import pytest
+
+from dynest.companion.errors import InputError
+from dynest.tools.bench.identification import bench_identification, format_report
+from dynest.tools.cli import build_parser
+
+KEYS = ("j_within_1_10_fraction", "j_mean", "j_max", "cycles_to_steady_median",
+        "inference_ms", "classes_soiptd", "classes_foiptd", "n", "refused", "noise", "seed",
+        "errors", "refusal_reasons", "foiptd_note", "seconds_to_steady_median",
+        "identify_wall_s_median")
+
+
+@pytest.fixture(scope="module")
+def small():
+    t0 = time.perf_counter()
+    r = bench_identification(n=3, seed=1, progress=False)
+    return r, time.perf_counter() - t0
+
+
+def test_small_run_returns_the_keys_with_sane_values(small):
+    r, wall = small
+    assert wall < 15.0
+    for key in KEYS:
+        assert key in r, key
+    assert r["n"] == 3 and r["seed"] == 1 and r["noise"] == 0.02
+    assert r["classes_soiptd"] == 6 and r["classes_foiptd"] == 1
+    assert "future work" in r["foiptd_note"]
+    assert r["identified"] + r["refused"] == 3
+    assert sum(r["refusal_reasons"].values()) == r["refused"]
+    assert 0.0 <= r["j_within_1_10_fraction"] <= 1.0
+    assert r["j_within_1_10_fraction"] <= 1.0 - r["refused"] / 3 + 1e-12  # refusals fail
+    if r["identified"]:
+        assert 1.0 <= r["j_mean"] <= r["j_max"]
+        assert 1 <= r["cycles_to_steady_median"] <= 20
+        assert 0.0 < r["inference_ms"] < 50.0
+        assert 0.0 < r["seconds_to_steady_median"] < 30.0
+        for name in ("K", "T_prop", "T_drag", "tau", "gain_at_w0"):
+            s = r["errors"][name]
+            assert 0.0 <= s["median_abs"] <= s["p90_abs"] <= s["max_abs"]
+        assert r["errors"]["gain_at_w0"]["max_abs"] < 0.1
+    json.loads(json.dumps(r))  # JSON-able as is
+    assert all(not isinstance(v, float) or math.isfinite(v) for v in r.values())
+
+
+def test_report_formats(small):
+    text = format_report(small[0])
+    assert "J <= 1.10" in text and "cycles to steady" in text and "FOIPTD" in text
+
+
+def test_cli_wiring():
+    args = build_parser().parse_args(["bench", "identification", "--n", "7", "--seed", "3",
+                                      "--noise", "0.01", "--json"])
+    assert (args.n, args.seed, args.noise, args.json, args.workers) == (7, 3, 0.01, True, 1)
+    assert args.func.__name__ == "_cmd_bench_identification"
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(InputError, match="n >= 1"):
+        bench_identification(n=0, progress=False)

@@ -1,9 +1,7 @@
 """Shared pieces of the baselines: the Estimate record, sample checks, attitude tracking.
 
 The baselines publish the product's :class:`~dynest.filters.estimator.Estimate` record so the
-bench runs them side by side with :class:`~dynest.filters.estimator.DynamicEstimator`. Until
-the filter core is merged, an identical local record stands in (same fields, same order);
-``tests/test_baselines_raw.py`` checks the field list against the agreed API.
+bench runs them side by side with :class:`~dynest.filters.estimator.DynamicEstimator`.
 
 Quaternions are ``(w, x, y, z)`` rotating body FRD into NED; plain floats and :mod:`math`
 (a call costs well under a microsecond at 1 kHz).
@@ -12,11 +10,18 @@ Quaternions are ``(w, x, y, z)`` rotating body FRD into NED; plain floats and :m
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
-from dynest.companion.samples import AttitudeSample, ImuSample, PositionSample, Quat, Vec3
+from dynest.companion.samples import (
+    AttitudeSample,
+    CommandSample,
+    ImuSample,
+    PositionSample,
+    Quat,
+    Vec3,
+)
+from dynest.filters.estimator import Estimate
 
 __all__ = [
+    "BaselineInputs",
     "Estimate",
     "GRAVITY_M_S2",
     "AttitudeTracker",
@@ -28,26 +33,29 @@ __all__ = [
 
 GRAVITY_M_S2 = 9.80665  # standard gravity; NED gravity vector is (0, 0, +g)
 
-try:  # the product's record, once the filter core is in
-    from dynest.filters.estimator import Estimate  # type: ignore[attr-defined]
-except ModuleNotFoundError as _exc:  # pragma: no cover - depends on the merge state
-    if _exc.name not in ("dynest.filters.estimator",):
-        raise
+class BaselineInputs:
+    """The input side every baseline shares: commands ignored (no vehicle model), attitude
+    tracked, IMU samples accepted only when finite and strictly newer than the last one.
 
-    @dataclass(slots=True, frozen=True)
-    class Estimate:  # type: ignore[no-redef]
-        """Stand-in for ``dynest.filters.estimator.Estimate`` (identical fields)."""
+    Subclasses set ``self.attitude`` (an :class:`AttitudeTracker`), ``self._t_us`` (None)
+    and ``self.imu_rejected`` (0) in ``__init__``.
+    """
 
-        t_us: int
-        q_ned_from_body: Quat
-        omega_frd_rad_s: Vec3
-        alpha_frd_rad_s2: Vec3
-        pos_ned_m: Vec3
-        vel_ned_m_s: Vec3
-        accel_ned_m_s2: Vec3  # inertial dv/dt, NED, gravity included
-        specific_force_frd_m_s2: Vec3
-        pos_var_ned_m2: Vec3
-        vel_var_ned_m2_s2: Vec3
+    attitude: AttitudeTracker
+    _t_us: int | None
+    imu_rejected: int
+
+    def push_command(self, s: CommandSample) -> None:
+        return None
+
+    def push_attitude(self, s: AttitudeSample) -> None:
+        self.attitude.push(s)
+
+    def _accept_imu(self, s: ImuSample) -> bool:
+        if not imu_ok(s) or (self._t_us is not None and s.t_us <= self._t_us):
+            self.imu_rejected += 1
+            return False
+        return True
 
 
 def _finite(v: tuple[float, ...]) -> bool:

@@ -42,12 +42,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.companion.samples import ImuSample, PositionSample
 from dynest.filters.baselines._common import (
+    BaselineInputs,
     GRAVITY_M_S2,
     AttitudeTracker,
     Estimate,
-    imu_ok,
     position_ok,
     rot_matrix,
 )
@@ -128,7 +128,7 @@ class _Step:
         self.t_us, self.dt, self.f, self.r, self.x, self.p = t_us, dt, f, r, x, p
 
 
-class KinematicEkf:
+class KinematicEkf(BaselineInputs):
     """Strapdown kinematic EKF baseline (see the module docstring)."""
 
     name = "kinematic_ekf"
@@ -155,12 +155,6 @@ class KinematicEkf:
 
     # -- inputs ------------------------------------------------------------------------
 
-    def push_command(self, s: CommandSample) -> None:  # no vehicle model
-        return None
-
-    def push_attitude(self, s: AttitudeSample) -> None:
-        self.attitude.push(s)
-
     def push_position(self, s: PositionSample) -> None:
         st = self.status
         if not position_ok(s):
@@ -177,8 +171,7 @@ class KinematicEkf:
         self._fuse_delayed(s)
 
     def push_imu(self, s: ImuSample) -> Estimate | None:
-        if not imu_ok(s) or (self._t_us is not None and s.t_us <= self._t_us):
-            self.imu_rejected += 1
+        if not self._accept_imu(s):
             return None
         bg = self._bg
         gr = s.gyro_frd_rad_s

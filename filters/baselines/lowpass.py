@@ -28,12 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.companion.samples import ImuSample, PositionSample
 from dynest.filters.baselines._common import (
+    BaselineInputs,
     GRAVITY_M_S2,
     AttitudeTracker,
     Estimate,
-    imu_ok,
     rot_matrix,
     rotate,
 )
@@ -195,7 +195,7 @@ class LowPassConfig:
                 butter_sos(v, self.rate_hz, self.order)  # validates the range
 
 
-class LowPassBaseline:
+class LowPassBaseline(BaselineInputs):
     """Butterworth low-pass baseline (see the module docstring)."""
 
     name = "lowpass"
@@ -212,18 +212,11 @@ class LowPassBaseline:
         self._w_prev = (0.0, 0.0, 0.0)
         self.imu_rejected = 0
 
-    def push_command(self, s: CommandSample) -> None:
-        return None
-
-    def push_attitude(self, s: AttitudeSample) -> None:
-        self.attitude.push(s)
-
     def push_position(self, s: PositionSample) -> None:
         self.position.push(s)
 
     def push_imu(self, s: ImuSample) -> Estimate | None:
-        if not imu_ok(s) or (self._t_us is not None and s.t_us <= self._t_us):
-            self.imu_rejected += 1
+        if not self._accept_imu(s):
             return None
         g = s.gyro_frd_rad_s
         w = self._gyr.step(g)

@@ -18,12 +18,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.companion.samples import ImuSample, PositionSample
 from dynest.filters.baselines._common import (
+    BaselineInputs,
     GRAVITY_M_S2,
     AttitudeTracker,
     Estimate,
-    imu_ok,
     position_ok,
     rot_matrix,
     rotate,
@@ -73,7 +73,7 @@ class PositionHold:
         return True
 
 
-class RawSensors:
+class RawSensors(BaselineInputs):
     """Raw-sensor baseline (see the module docstring)."""
 
     name = "raw"
@@ -87,18 +87,11 @@ class RawSensors:
         self._gyro_prev = (0.0, 0.0, 0.0)
         self.imu_rejected = 0
 
-    def push_command(self, s: CommandSample) -> None:  # raw sensors use no model input
-        return None
-
-    def push_attitude(self, s: AttitudeSample) -> None:
-        self.attitude.push(s)
-
     def push_position(self, s: PositionSample) -> None:
         self.position.push(s)
 
     def push_imu(self, s: ImuSample) -> Estimate | None:
-        if not imu_ok(s) or (self._t_us is not None and s.t_us <= self._t_us):
-            self.imu_rejected += 1
+        if not self._accept_imu(s):
             return None
         g = s.gyro_frd_rad_s
         if self._t_us is None:

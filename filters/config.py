@@ -46,6 +46,17 @@ class FilterConfig:
     trans_dist_tau_s: float = 0.5  # its correlation time
     trans_thrust_psd: float = 5.0  # thrust noise on a_T
     trans_u_bias_psd: float = 1e-6  # collective-command bias random walk (1/s)
+    # tilt error of the attitude source (rad^2/s random walk): the autopilot's attitude
+    # leans toward the apparent vertical in accelerated flight; position fixes observe it
+    trans_tilt_psd: float = 1e-5
+    # -- airframe mode ---------------------------------------------------------------------
+    # model the identified airframe mode (VehicleModel.airframe_mode) as a measurement
+    # disturbance (filters.resonator) of the gyro x/y and of the accelerometer; no effect
+    # without one. Removing the band also removes true motion in it: on the bench (figure-
+    # eight, 300 Hz) omega RMSE 0.039 -> 0.026 rad/s and acc 0.18 -> 0.15 m/s^2, but the
+    # acceleration's cross-correlation lag against truth grows by ~3 ms (accel part)
+    airframe_mode_gyro: bool = True
+    airframe_mode_accel: bool = True
     # -- measurement noise (1 sigma) ------------------------------------------------------
     gyro_std_rad_s: float = 0.1
     attitude_std_rad: float = 0.02
@@ -75,6 +86,7 @@ class FilterConfig:
     init_dist_std_m_s2: float = 0.3
     init_thrust_std_m_s2: float = 0.5
     init_u_t_bias_std: float = 0.02
+    init_tilt_std_rad: float = 0.02
     # -- orientation source ---------------------------------------------------------------
     orientation_source: Literal["autopilot", "mahony"] = "autopilot"
     mahony_kp: float = 1.0

@@ -2,9 +2,16 @@
 
 Per IMU sample (the tick, paper Sec. III and Fig. schematics)::
 
-    validate -> delayed commands (DelayLine) -> RDEKF predict -> TDEKF predict (R from RDEKF)
-      -> RDEKF gyro -> TDEKF accel -> TDEKF history -> due position fixes (delayed fusion)
-      -> [Mahony orientation -> RDEKF attitude] -> Estimate
+    validate -> delayed commands (DelayLine) -> [airframe-mode resonator: clean the sample]
+      -> RDEKF predict -> TDEKF predict (R from RDEKF)
+      -> RDEKF gyro -> TDEKF accel -> [resonator correction] -> TDEKF history
+      -> due position fixes (delayed fusion) -> [Mahony orientation -> RDEKF attitude]
+      -> Estimate
+
+When the vehicle model carries an identified airframe mode (``VehicleModel.airframe_mode``)
+and ``FilterConfig.airframe_mode_gyro`` / ``airframe_mode_accel`` are on, the gyro x/y
+and accelerometer samples are cleaned of the mode's prediction before fusion and the
+resonator is corrected with the filters' innovations (:mod:`dynest.filters.resonator`).
 
 Attitude samples from the autopilot are fused when pushed (``push_attitude``); position
 fixes are fused at their measurement time (``t_us - position_latency_s``) as soon as the
@@ -21,7 +28,7 @@ from __future__ import annotations
 import math
 from collections import Counter, deque
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -31,6 +38,7 @@ from dynest.filters.delay import DelayLine
 from dynest.filters.layout import Rot, Trans
 from dynest.filters.orientation import MahonyOrientation
 from dynest.filters.quat import qnormalize
+from dynest.filters.resonator import AirframeResonator
 from dynest.filters.rotational.filter import RotationalFilter
 from dynest.filters.status import AidSourceStatus
 from dynest.filters.translational.filter import TranslationalFilter
@@ -60,7 +68,8 @@ class Estimate:
 
 
 # _estimate unpacks the state vectors in layout order
-assert (Trans.POS_N, Trans.VEL_N, Trans.DIST_X, Trans.A_T, Trans.N) == (0, 3, 6, 9, 11)
+assert (Trans.POS_N, Trans.VEL_N, Trans.DIST_X, Trans.A_T, Trans.TILT_N, Trans.N) == (
+    0, 3, 6, 9, 11, 13)
 assert (Rot.OMEGA_X, Rot.OMEGA_Y, Rot.ALPHA_X, Rot.ALPHA_Y, Rot.KIN0, Rot.N_KIN) == (
     3, 4, 5, 6, 3, 8)
 
@@ -122,6 +131,16 @@ class DynamicEstimator:
             if cfg.orientation_source == "mahony" else None
         )
         self._mahony_count = 0
+        mode = model.airframe_mode
+        if mode is not None and not cfg.airframe_mode_gyro:
+            mode = replace(mode, gyro_rms_rad_s=(0.0, 0.0))
+        if mode is not None and not cfg.airframe_mode_accel:
+            mode = replace(mode, accel_rms_m_s2=(0.0, 0.0, 0.0))
+        self._resonator = (
+            AirframeResonator(mode, cfg.gyro_std_rad_s**2, cfg.accel_std_m_s2**2)
+            if mode is not None and (cfg.airframe_mode_gyro or cfg.airframe_mode_accel)
+            else None
+        )
         self._last: Estimate | None = None
         self._status = {
             "gyro": self.rot.status_gyro,
@@ -232,6 +251,15 @@ class DynamicEstimator:
             dt_us = self._max_gap_us
         elif dt_us > self._gap_us:
             self.rejections["imu_gap"] += 1
+        res = self._resonator
+        if res is not None:
+            if long_gap:
+                res.reset()
+            y = res.predict(dt_us)
+            g0 -= y[0]
+            g1 -= y[1]
+            a = (a0 - y[2], a1 - y[3], a2 - y[4])
+            g = (g0, g1, g2)
         mid = t0 + (dt_us >> 1)
         c = self._rot_cmd.at(mid)
         if c is not None:
@@ -249,6 +277,10 @@ class DynamicEstimator:
             trans.inflate()
         rot.fuse_gyro(t, g0, g1)
         trans.fuse_accel(t, R, a)
+        if res is not None:
+            sg, sa = rot.status_gyro, trans.status_accel
+            res.correct(None if sg.rejected else sg.innovation,
+                        None if sa.rejected else sa.innovation)
         trans.end_tick(t)
         self._t_us = t
         if self._pending:
@@ -287,7 +319,7 @@ class DynamicEstimator:
         rot, trans = self.rot, self.trans
         if R is None:
             R = rot.R
-        p0, p1, p2, v0, v1, v2, d0, d1, d2, a_t, _ = trans.x.tolist()
+        p0, p1, p2, v0, v1, v2, d0, d1, d2, a_t, _, en, ee = trans.x.tolist()
         h0, h1, h2, h3, h4, h5, h6, h7, h8 = trans.hv  # a_bs = H x (TDEKF accel rows)
         fx = h0 * v0 + h1 * v1 + h2 * v2 + d0
         fy = h3 * v0 + h4 * v1 + h5 * v2 + d1
@@ -295,16 +327,25 @@ class DynamicEstimator:
         pv = trans.pdiag.tolist()
         w0, w1, al0, al1, _, _, _, _ = rot.xk.tolist()
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        ax = r00 * fx + r01 * fy + r02 * fz
+        ay = r10 * fx + r11 * fy + r12 * fz
+        az = r20 * fx + r21 * fy + r22 * fz
+        # tilt-corrected: (I + [psi x]) R a_bs + g, q <- exp(psi / 2) (x) q (world frame)
+        qw, qx, qy, qz = rot.q
+        hn, he = 0.5 * en, 0.5 * ee
+        cw = qw - hn * qx - he * qy
+        cx = qx + hn * qw + he * qz
+        cy = qy + he * qw - hn * qz
+        cz = qz + hn * qy - he * qx
+        nq = 1.0 / math.sqrt(cw * cw + cx * cx + cy * cy + cz * cz)
         est = _new_estimate(
             t,
-            rot.q,
+            (cw * nq, cx * nq, cy * nq, cz * nq),
             (w0, w1, rot.omega_z),
             (al0, al1, 0.0),
             (p0, p1, p2),
             (v0, v1, v2),
-            (r00 * fx + r01 * fy + r02 * fz,
-             r10 * fx + r11 * fy + r12 * fz,
-             r20 * fx + r21 * fy + r22 * fz + GRAVITY_M_S2),
+            (ax + ee * az, ay - en * az, az + en * ay - ee * ax + GRAVITY_M_S2),
             (fx, fy, fz),
             (pv[0], pv[1], pv[2]),
             (pv[3], pv[4], pv[5]),

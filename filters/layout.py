@@ -13,9 +13,10 @@ rotation vector (3): the RDEKF covariance is 3 + 8 = 11 square and the quaternio
 are stored in their own 8-vector with the same order as the error state after ``dtheta``.
 
 TDEKF (translational). ``x_T = [p_W (3), v_W (3), a_bs_B (3), a_T, u_T_bias]`` = 11
-(as the paper). The ``a_bs_B`` slot holds the body specific acceleration's *deviation from
-the drag/thrust model* (see :mod:`dynest.filters.translational.model`); the specific force
-itself is ``a_bs_B = model(v, R, a_T) + slot``.
+as the paper, plus ``psi_W (N, E)``, 2: the tilt error of the attitude the TDEKF is given
+(``R_true = exp([psi x]) R``). The ``a_bs_B`` slot holds the body specific acceleration's
+*deviation from the drag/thrust model* (see :mod:`dynest.filters.translational.model`); the
+specific force itself is ``a_bs_B = model(v, R, a_T) + slot``.
 """
 
 from __future__ import annotations
@@ -60,8 +61,10 @@ class Trans:
     A_T = 9  # mass-normalised thrust magnitude (thrust along -b_z), m/s^2
     U_BIAS = 10  # collective command bias u_T_bias (absorbs the hover command)
     THRUST = slice(9, 11)  # the linear thrust chain [a_T, u_T_bias]
-    N = 11
+    TILT = slice(11, 13)  # psi_W north, east: tilt error of the given attitude, rad
+    TILT_N, TILT_E = 11, 12
+    N = 13
     NAMES = (
         "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "dist_x", "dist_y", "dist_z",
-        "a_t", "u_t_bias",
+        "a_t", "u_t_bias", "tilt_n", "tilt_e",
     )

@@ -11,6 +11,8 @@ from::
     x:        {K: ..., T_s: ..., tau_s: ...}                       # eq. siso_outer
     y:        {K: ..., T_s: ..., tau_s: ...}
     hover_command: 0.47           # optional: collective at hover, if known
+    airframe_mode: {freq_hz: ..., damping: ..., accel_rms_m_s2: [..], gyro_rms_rad_s: [..]}
+                                  # optional: the low-frequency airframe vibration mode
 
 Conventions (the same as the simulator's true lumped parameters): roll / pitch input is the
 normalised differential command of the quad-X mixer (u_roll, u_pitch), output the Euler angle
@@ -41,6 +43,7 @@ __all__ = [
     "FORMAT",
     "SoiptdModel",
     "FoiptdModel",
+    "AirframeMode",
     "VehicleModel",
     "load_parameters",
     "save_parameters",
@@ -97,6 +100,31 @@ class FoiptdModel:
 
 
 @dataclass(frozen=True, slots=True)
+class AirframeMode:
+    """A lightly damped airframe vibration mode as the IMU sees it (the paper's ~7 Hz "low
+    frequency body vibrations", Sec. V-B): a 2nd-order resonance at ``freq_hz`` with damping
+    ratio ``damping``, and its RMS on each accelerometer axis (body FRD x, y, z) and on the
+    gyro's x and y axes. Identified from IMU samples at hover
+    (:mod:`dynest.identification.airframe_mode`); the filters model it as a measurement
+    disturbance (:mod:`dynest.filters.resonator`)."""
+
+    freq_hz: float
+    damping: float
+    accel_rms_m_s2: tuple[float, float, float]
+    gyro_rms_rad_s: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.freq_hz) and 0.5 <= self.freq_hz <= 200.0):
+            raise ValueError(f"freq_hz must be in [0.5, 200], got {self.freq_hz!r}")
+        if not (math.isfinite(self.damping) and 0.0 < self.damping < 1.0):
+            raise ValueError(f"damping must be in (0, 1), got {self.damping!r}")
+        for name in ("accel_rms_m_s2", "gyro_rms_rad_s"):
+            for v in getattr(self, name):
+                if not (math.isfinite(v) and v >= 0.0):
+                    raise ValueError(f"{name} entries must be finite and >= 0, got {v!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleModel:
     """Lumped models of all five loops, as the filters and the service consume them."""
 
@@ -106,6 +134,7 @@ class VehicleModel:
     x: FoiptdModel
     y: FoiptdModel
     hover_command: float | None = None
+    airframe_mode: AirframeMode | None = None
     source: Literal["identified", "simulator_truth", "manual"] = "manual"
     format: str = FORMAT
     notes: str = ""

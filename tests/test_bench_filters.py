@@ -67,9 +67,9 @@ def test_filterpy_and_dense_ekf_compute_the_tdekf_estimate(vehicle):
         dyn.predict(dt_us, R, u_t)
         dyn.fuse_accel(t, R, z)
         dyn.end_tick(t)
-        mf.step(R, u_t)
+        mf.step(R, u_t, kf.x)
         if k % 50 == 1:  # the baselines' model is the TDEKF's, to rounding
-            np.testing.assert_allclose(mf.F, dyn.F, rtol=0.0, atol=1e-15)
+            np.testing.assert_allclose(mf.F, dyn.F, rtol=0.0, atol=1e-13)
             np.testing.assert_allclose(mf.H, accel_h(vehicle, np.array(R)), rtol=0.0,
                                        atol=1e-15)
             np.testing.assert_array_equal(mf.Q, dyn.model.Q)

@@ -70,16 +70,19 @@ def _R(q=Q0) -> np.ndarray:
 
 def test_tdekf_continuous_jacobian_and_accel_rows():
     R = _R()
-    x = np.array([1.0, -2.0, -3.0, 1.5, -0.7, 0.4, 0.2, -0.1, 0.3, 10.2, 0.48])
-    A = continuous_A(MODEL, CFG, R)
     eps = 1e-6
+    for tilt in ((0.0, 0.0), (0.01, -0.02)):  # the tilt error makes v' bilinear
+        x = np.array([1.0, -2.0, -3.0, 1.5, -0.7, 0.4, 0.2, -0.1, 0.3, 10.2, 0.48, *tilt])
+        A = continuous_A(MODEL, CFG, R, x)
+        f0 = continuous_f(MODEL, CFG, x, 0.5, R)
+        for i in range(Trans.N):
+            dx = np.zeros(Trans.N)
+            dx[i] = eps
+            col = (continuous_f(MODEL, CFG, x + dx, 0.5, R) - f0) / eps
+            np.testing.assert_allclose(col, A[:, i], atol=1e-6, err_msg=Trans.NAMES[i])
+    # accelerometer: a_bs = R^T (v' - g) from the physics (no tilt error) equals H x
+    x[Trans.TILT] = 0.0
     f0 = continuous_f(MODEL, CFG, x, 0.5, R)
-    for i in range(Trans.N):
-        dx = np.zeros(Trans.N)
-        dx[i] = eps
-        col = (continuous_f(MODEL, CFG, x + dx, 0.5, R) - f0) / eps
-        np.testing.assert_allclose(col, A[:, i], atol=1e-6, err_msg=Trans.NAMES[i])
-    # accelerometer: a_bs = R^T (v' - g) from the physics equals H x
     H = accel_h(MODEL, R)
     a_bs = R.T @ (f0[Trans.VEL] - np.array([0.0, 0.0, 9.80665]))
     np.testing.assert_allclose(H @ x, a_bs, atol=1e-12)
@@ -90,7 +93,7 @@ def test_tdekf_continuous_jacobian_and_accel_rows():
 
 def test_tdekf_discrete_transition_matches_finite_differences():
     R = tuple(map(tuple, _R()))
-    x = np.array([1.0, -2.0, -3.0, 1.5, -0.7, 0.4, 0.2, -0.1, 0.3, 10.2, 0.48])
+    x = np.array([1.0, -2.0, -3.0, 1.5, -0.7, 0.4, 0.2, -0.1, 0.3, 10.2, 0.48, 0.0, 0.0])
     base = TranslationalFilter(MODEL, CFG)
     base.x[:] = x
     nominal = copy.deepcopy(base)
@@ -108,7 +111,7 @@ def test_tdekf_discrete_step_matches_integrated_physics():
     """One step against an RK4 integration of the continuous model (fine sub-steps)."""
     Rm = _R()
     R = tuple(map(tuple, Rm))
-    x = np.array([1.0, -2.0, -3.0, 1.5, -0.7, 0.4, 0.2, -0.1, 0.3, 10.2, 0.48])
+    x = np.array([1.0, -2.0, -3.0, 1.5, -0.7, 0.4, 0.2, -0.1, 0.3, 10.2, 0.48, 0.0, 0.0])
     f = TranslationalFilter(MODEL, CFG)
     f.x[:] = x
     f.predict(1000, R, 0.52)

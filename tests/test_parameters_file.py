@@ -6,6 +6,7 @@ import pytest
 
 from dynest.companion.errors import ConfigError
 from dynest.identification.parameters import (
+    AirframeMode,
     FoiptdModel,
     SoiptdModel,
     VehicleModel,
@@ -32,6 +33,20 @@ def test_round_trip(tmp_path):
     save_parameters(_model(), path)
     assert load_parameters(path) == _model()
     assert path.read_text().startswith("format: dynest-parameters/1")
+
+
+def test_round_trip_with_airframe_mode_and_its_validation(tmp_path):
+    import dataclasses
+
+    path = tmp_path / "params.yaml"
+    m = dataclasses.replace(_model(), airframe_mode=AirframeMode(7.1, 0.06, (0.2, 0.2, 0.3),
+                                                                 (0.05, 0.04)))
+    save_parameters(m, path)
+    assert load_parameters(path) == m
+    text = path.read_text().replace("damping: 0.06", "damping: 1.5")
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="damping"):
+        load_parameters(path)
 
 
 def test_from_simulator_truth():

@@ -34,8 +34,8 @@ _V0, _V1 = Trans.VEL.start, Trans.VEL.stop
 class TranslationalFilter:
     """The translational dynamic EKF (see the module docstring).
 
-    Buffers (hot path, :mod:`.predict` and :mod:`.accel`): ``Px = [P; x^T]`` (12x11; ``P``
-    and ``x`` are views of it), ``Fa = [F | u]`` (11x12; ``F`` and ``gu`` views), ``Ha``
+    Buffers (hot path, :mod:`.predict` and :mod:`.accel`): ``Px = [P; x^T]`` (14x13; ``P``
+    and ``x`` are views of it), ``Fa = [F | u]`` (13x14; ``F`` and ``gu`` views), ``Ha``
     (4x12) holding ``H`` (3x11 view) in ``[[H, 0], [0, 1]]``. The views are rebuilt by
     :meth:`_bind` (also after ``copy.deepcopy`` / unpickling, :meth:`__setstate__`).
     """
@@ -65,7 +65,7 @@ class TranslationalFilter:
         self.ring_block = [False] * nr  # accel fused as one block (K^T: ring_Kt, H: ring_Hb)
         self.ring_Kt = np.zeros((nr, 3, n))
         self.ring_Hb = np.zeros((nr, 3, n))
-        # step_model's source rows: [[I 0] (constant); F_v (3x9)] then the 9 H entries
+        # step_model's source rows: [[I 0] (constant); F_v (3x11)] then the 9 H entries
         nc = n + 1 - _V0
         self.rows_buf = np.zeros(6 * nc + 9)
         self.rows_buf[: 3 * nc].reshape(3, nc)[:, :3] = np.eye(3)
@@ -140,6 +140,7 @@ class TranslationalFilter:
         v[Trans.DIST] = c.init_dist_std_m_s2**2
         v[Trans.A_T] = c.init_thrust_std_m_s2**2
         v[Trans.U_BIAS] = c.init_u_t_bias_std**2
+        v[Trans.TILT] = c.init_tilt_std_rad**2
         return v
 
     def set_step(self, dt_us: int) -> None:

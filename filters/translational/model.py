@@ -25,7 +25,19 @@ model plus ``d``: lag-free, and it carries the model's information. Kinematics::
 
     v_W' = R a_bs_B + g_W,   p_W' = v_W       (g_W = (0, 0, g) in NED)
 
-Linear in the state for a given ``R`` (an input from the RDEKF, as the paper's TDEKF).
+Tilt error (our addition; the paper's TDEKF takes ``R`` as exact). The attitude the TDEKF is
+given (the RDEKF's, i.e. the autopilot's) leans toward the apparent vertical in accelerated
+flight; a tilt error ``psi`` rotates the ~g of thrust into a horizontal acceleration error
+``g psi``, which the position fixes observe (as in an INS aligned by position aiding). With
+``R_true = exp([psi x]) R``, ``psi = (psi_N, psi_E, 0)`` a random walk::
+
+    v_W' = (I + [psi x]) R a_bs_B + g_W = R a_bs_B - [a_W x] psi + g_W,   a_W = R a_bs_B
+
+(first order in ``psi``; yaw error is left to the attitude source). The published
+acceleration and attitude are corrected by ``psi``.
+
+Linear in the state for a given ``R`` and ``a_W`` (``R`` an input from the RDEKF, as the
+paper's TDEKF; ``a_W`` from the current estimate).
 Discretisation: the thrust chain ``[a_T, u_T_bias]`` is LTI and is discretised exactly
 once (``expm`` of the augmented matrix, input ``[u_T, 1]``); the ``p, v, d`` block depends
 on ``R`` and is re-linearised every step to second order in ``dt``
@@ -49,7 +61,8 @@ __all__ = ["GRAVITY_M_S2", "TranslationalModel", "continuous_A", "continuous_f",
 
 GRAVITY_M_S2 = 9.80665
 
-_P, _V, _D = Trans.POS, Trans.VEL, Trans.DIST
+_P, _V, _D, _TILT = Trans.POS, Trans.VEL, Trans.DIST, Trans.TILT
+_HOVER_A_W = np.array([0.0, 0.0, -GRAVITY_M_S2])
 
 
 def drag_rates(vehicle: VehicleModel) -> tuple[float, float, float]:
@@ -57,14 +70,30 @@ def drag_rates(vehicle: VehicleModel) -> tuple[float, float, float]:
     return (1.0 / vehicle.x.T_s, 1.0 / vehicle.y.T_s, 1.0 / vehicle.altitude.T_drag_s)
 
 
-def continuous_A(vehicle: VehicleModel, cfg: FilterConfig, R: np.ndarray) -> np.ndarray:  # noqa: N802
-    """Jacobian ``df/dx`` of :func:`continuous_f` (the model is linear in x for given R)."""
+def _skew(a: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def _tilt(x: np.ndarray) -> np.ndarray:
+    return np.array([x[Trans.TILT_N], x[Trans.TILT_E], 0.0])
+
+
+def continuous_A(vehicle: VehicleModel, cfg: FilterConfig, R: np.ndarray,  # noqa: N802
+                 x: np.ndarray | None = None) -> np.ndarray:
+    """Jacobian ``df/dx`` of :func:`continuous_f` at ``x`` (``None``: hover, ``psi = 0``,
+    ``a_W = (0, 0, -g)``, the point the process noise is discretised at)."""
     A = np.zeros((Trans.N, Trans.N))
     D = np.diag(drag_rates(vehicle))
+    if x is None:
+        Rp, a_w = R, _HOVER_A_W
+    else:
+        Rp = (np.eye(3) + _skew(_tilt(x))) @ R
+        a_w = R @ (-D @ (R.T @ x[_V]) - x[Trans.A_T] * np.array([0.0, 0.0, 1.0]) + x[_D])
     A[_P, _V] = np.eye(3)
-    A[_V, _V] = -R @ D @ R.T
-    A[_V, _D] = R
-    A[_V, Trans.A_T] = -R[:, 2]
+    A[_V, _V] = -Rp @ D @ R.T
+    A[_V, _D] = Rp
+    A[_V, Trans.A_T] = -Rp[:, 2]
+    A[_V, _TILT] = -_skew(a_w)[:, :2]
     A[_D, _D] = -np.eye(3) / cfg.trans_dist_tau_s
     alt = vehicle.altitude
     A[Trans.A_T, Trans.A_T] = -1.0 / alt.T_prop_s
@@ -93,7 +122,7 @@ def continuous_f(
     a_bs = -D * (R.T @ v) - a_t * np.array([0.0, 0.0, 1.0]) + x[_D]
     out = np.zeros(Trans.N)
     out[_P] = v
-    out[_V] = R @ a_bs + np.array([0.0, 0.0, GRAVITY_M_S2])
+    out[_V] = (np.eye(3) + _skew(_tilt(x))) @ R @ a_bs + np.array([0.0, 0.0, GRAVITY_M_S2])
     out[_D] = -x[_D] / cfg.trans_dist_tau_s
     out[Trans.A_T] = (
         GRAVITY_M_S2 + alt.accel_per_command * (u_t - x[Trans.U_BIAS]) - a_t
@@ -121,7 +150,7 @@ class TranslationalModel:
     Phi_thrust: np.ndarray  # 2x2 exact
     Gamma_thrust: np.ndarray  # 2x2 exact, input [u_T, 1]
     dist_decay: float  # exp(-dt / T_d)
-    Q: np.ndarray  # 11x11
+    Q: np.ndarray  # 13x13
 
     @classmethod
     def build(cls, vehicle: VehicleModel, cfg: FilterConfig, dt_s: float) -> TranslationalModel:
@@ -134,6 +163,7 @@ class TranslationalModel:
         Qc[_D, _D] = cfg.trans_dist_psd * np.eye(3)
         Qc[Trans.A_T, Trans.A_T] = cfg.trans_thrust_psd
         Qc[Trans.U_BIAS, Trans.U_BIAS] = cfg.trans_u_bias_psd
+        Qc[_TILT, _TILT] = cfg.trans_tilt_psd * np.eye(2)
         Q = van_loan(A, Qc, dt_s)
         return cls(dt_s, drag_rates(vehicle), Phi, Gam,
                    float(np.exp(-dt_s / cfg.trans_dist_tau_s)), Q)

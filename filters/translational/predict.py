@@ -8,19 +8,23 @@ impulse ``int a_T = I_aa a_T + I_ab b + I_au u_T + I_a1`` (:func:`.model.thrust_
     p+ = p + (I dt - M dt^2/2) v + (dt/2) (the d, a_T, b and input terms of v+)
     d+ = e^{-dt/T_d} d,   [a_T, b]+ = Phi_thrust [a_T, b] + Gamma_thrust [u_T, 1]   (exact)
 
-The neglected terms are O(dt^2 |M|^2) on v and O(dt^3) on p (1e-6 relative at 1 kHz).
+    v+ also gets  - [a_W x] psi dt  (tilt error; a_W = R a_bs at the step's start),
+    psi+ = psi   (random walk)
+
+The neglected terms are O(dt^2 |M|^2) on v and O(dt^3) on p (1e-6 relative at 1 kHz); the
+tilt enters the other velocity columns only at second order (``|psi| |M| dt``), left out.
 
 Hot path (block structure, few large BLAS calls). ``F`` and the input ``u`` live in one
-11x12 buffer ``[F | u]``; per step only the velocity rows over ``[v, d, a_T, b | u]``
-(3x9, :func:`step_model`, plain-float math from ``R``) are computed, the position rows
-follow from them as ``(dt/2) (F_v + [I 0])`` (one 6x6 by 6x9 product writes both), the
+13x14 buffer ``[F | u]``; per step only the velocity rows over ``[v, d, a_T, b, psi | u]``
+(3x11, :func:`step_model`, plain floats from ``R`` and ``x``) are computed, the position rows
+follow from them as ``(dt/2) (F_v + [I 0])`` (one 6x6 by 6x11 product writes both), the
 thrust chain's input entries are two scalars, the rest (identity, disturbance decay,
 ``Phi_thrust``) is constant. The accelerometer rows ``H`` depend on the same ``R`` products
-and are written here too. ``P`` and ``x`` share one 12x11 buffer ``Px = [P; x^T]`` so that::
+and are written here too. ``P`` and ``x`` share one 14x13 buffer ``Px = [P; x^T]`` so that::
 
-    T = Px F^T = [P F^T; (F x)^T],   P <- F T[:11] + Q,   x <- T[11] + u
+    T = Px F^T = [P F^T; (F x)^T],   P <- F T[:13] + Q,   x <- T[13] + u
 
-is two matrix products and one add for the whole mean and covariance.
+is two matrix products and one add for the whole mean and covariance (``P`` 13x13 here).
 """
 
 from __future__ import annotations
@@ -68,12 +72,22 @@ def step_model(
     m22 = (r20 * a2 + r21 * b2 + r22 * c2) * dt
     naa, nab, iau, ia1 = f.thrust_coef
     imp = iau * u_t + ia1
-    # velocity rows over [v, d, a_T, b | u], then the accelerometer velocity entries
+    # tilt columns -[a_W x][:, :2] dt, a_W = R a_bs from the current estimate
+    _, _, _, v0, v1, v2, d0, d1, d2, a_t, _, _, _ = f.x.tolist()
+    fx = a0 * v0 + a1 * v1 + a2 * v2 + d0
+    fy = b0 * v0 + b1 * v1 + b2 * v2 + d1
+    fz = c0 * v0 + c1 * v1 + c2 * v2 + d2 - a_t
+    wx = (r00 * fx + r01 * fy + r02 * fz) * dt
+    wy = (r10 * fx + r11 * fy + r12 * fz) * dt
+    wz = (r20 * fx + r21 * fy + r22 * fz) * dt
+    # velocity rows over [v, d, a_T, b, psi | u], then the accelerometer velocity entries
     f.rows_in[:] = (
-        1.0 + m00, m01, m02, r00 * dtd, r01 * dtd, r02 * dtd, r02 * naa, r02 * nab, -r02 * imp,
-        m01, 1.0 + m11, m12, r10 * dtd, r11 * dtd, r12 * dtd, r12 * naa, r12 * nab, -r12 * imp,
+        1.0 + m00, m01, m02, r00 * dtd, r01 * dtd, r02 * dtd, r02 * naa, r02 * nab,
+        0.0, wz, -r02 * imp,
+        m01, 1.0 + m11, m12, r10 * dtd, r11 * dtd, r12 * dtd, r12 * naa, r12 * nab,
+        -wz, 0.0, -r12 * imp,
         m02, m12, 1.0 + m22, r20 * dtd, r21 * dtd, r22 * dtd, r22 * naa, r22 * nab,
-        f.g_dt - r22 * imp,
+        wy, -wx, f.g_dt - r22 * imp,
         a0, a1, a2, b0, b1, b2, c0, c1, c2,
     )
     # [F_p; F_v] = [[dt/2 I, dt/2 I], [0, I]] [[I 0]; F_v]  (F_p = dt/2 (F_v + [I 0]))

@@ -43,6 +43,7 @@ from dynest.tools.bench.scenario import (
     EstimateArrays,
     ScenarioRecord,
     ScenarioSpec,
+    identified_airframe_mode,
     record_scenario,
     replay,
 )
@@ -187,8 +188,13 @@ def bench_accuracy(
     filter_config=None,
     base_config=None,
     duration_s: float | None = None,
+    airframe_mode: bool = True,
 ) -> dict[str, Any]:
     """Run the accuracy benchmark (see the module docstring); a JSON-ready dict.
+
+    ``airframe_mode``: identify the airframe mode from a separate hover flight first
+    (:func:`~dynest.tools.bench.scenario.identified_airframe_mode`) and give it to dynest's
+    model, as the product learns it; False runs dynest without it.
 
     ``duration_s`` None flies each trajectory to its end (plus the spec's tail)."""
     from dynest.filters.baselines import LowPassConfig
@@ -202,12 +208,18 @@ def bench_accuracy(
     ref_key = ("figure_eight", 300.0) if ("figure_eight", 300.0) in records else next(
         iter(records))
 
+    mode, mode_info = None, None
+    if include_dynest and airframe_mode:
+        fit, mode_info = identified_airframe_mode(seed, base_config=base_config)
+        mode = fit.mode
+
     runs: dict[tuple[str, float], dict[str, Any]] = {}
     base = _baseline_factories()
     for key, rec in records.items():
         fac: dict[str, Callable[[], Any]] = {"raw": base["raw"]}
         if include_dynest:
-            fac["dynest"] = dynest_factory(rec.lumped_model(), filter_config)
+            model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode)
+            fac["dynest"] = dynest_factory(model, filter_config)
         fac["kinematic_ekf"] = base["kinematic_ekf"]
         runs[key] = _run(rec, fac, warmup_s)
 
@@ -271,6 +283,7 @@ def bench_accuracy(
         "lowpass_cutoff_source": source,
         "estimators": names,
         "dynest_included": include_dynest,
+        "airframe_mode": mode_info,
         "seed": seed,
         "scenarios": list(scenarios),
         "rates_hz": [float(r) for r in rates],
@@ -288,7 +301,8 @@ def bench_accuracy(
             raise EstimatorUnavailableError("the sensitivity sweep needs dynest's estimator")
         out["sensitivity"] = {
             _rate_label(r): sensitivity_sweep(records[("figure_eight", float(r))],
-                                              config=filter_config, warmup_s=warmup_s)
+                                              config=filter_config, warmup_s=warmup_s,
+                                              airframe_mode=mode)
             for r in rates if ("figure_eight", float(r)) in records
         }
     return out
@@ -357,15 +371,17 @@ def sensitivity_sweep(
     groups: Sequence[str] | None = None,
     config=None,
     warmup_s: float = 0.25,
+    airframe_mode=None,
 ) -> dict[str, Any]:
     """dynest's RMSE (mean over axes) with mis-scaled parameters and process noise, and the
-    change in percent against the nominal run."""
+    change in percent against the nominal run (``airframe_mode``: the identified mode given
+    to every run's model)."""
     try:
         from dynest.filters.config import FilterConfig
     except ImportError as exc:
         raise EstimatorUnavailableError(f"dynest's FilterConfig is not available ({exc})") from exc
     cfg = config or FilterConfig()
-    model = rec.lumped_model()
+    model = dataclasses.replace(rec.lumped_model(), airframe_mode=airframe_mode)
     keys = ("acc", "omega", "pos", "vel", "angle")
 
     def measure(m, c) -> dict[str, float]:

@@ -19,7 +19,7 @@ each timed on its own with ``time.perf_counter_ns``:
     ``TranslationalFilter.predict`` + ``fuse_accel`` + ``end_tick`` (the history the delayed
     position fusion needs) on that pair, no position (so the baselines below see the same).
 ``filterpy``
-    :class:`filterpy.kalman.ExtendedKalmanFilter` running the same TDEKF: 11 states, the
+    :class:`filterpy.kalman.ExtendedKalmanFilter` running the same TDEKF: 13 states, the
     TDEKF's own discrete transition ``F`` and input (written by
     :func:`dynest.filters.translational.predict.step_model`, exactly what the TDEKF
     multiplies by), the same ``Q``, the same 3-row accelerometer model and Jacobian (the
@@ -44,6 +44,8 @@ hover + noise) as a cross-check.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import gc
 import math
@@ -109,8 +111,12 @@ class TdekfModelFunctions:
         self.u = p.gu
         self.H = p.H
 
-    def step(self, R: tuple[tuple[float, float, float], ...], u_t: float) -> None:
-        """Write ``F``, ``u`` and ``H`` for one step with rotation ``R`` and command ``u_t``."""
+    def step(self, R: tuple[tuple[float, float, float], ...], u_t: float,
+             x: np.ndarray) -> None:
+        """Write ``F``, ``u`` and ``H`` for one step with rotation ``R``, command ``u_t``
+        and the filter's current state ``x`` (the tilt columns of ``F`` use the world
+        specific force ``R a_bs(x)``)."""
+        self._probe.x[:] = x
         self._step_model(self._probe, R, u_t)
 
     def hjacobian(self, x: np.ndarray) -> np.ndarray:
@@ -230,6 +236,19 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
     spec = ScenarioSpec("figure_eight", 300.0, seed=seed,
                         duration_s=(ticks + warmup + 3) * cfg.imu_dt_s)
     rec = record_scenario(spec)
+    # the airframe mode as the product learns it, from this flight's IMU samples: the
+    # estimator's tick then includes the resonator (filters.resonator)
+    from dynest.identification.airframe_mode import AirframeModeConfig, identify_airframe_mode
+    from dynest.identification.classifier import IdentificationError
+
+    try:
+        mode = identify_airframe_mode(rec.imu_t_us, rec.imu_accel, rec.imu_gyro,
+                                      AirframeModeConfig(segment_s=4.0)).mode
+        model = dataclasses.replace(model, airframe_mode=mode)
+        mode_info: Any = {"freq_hz": round(mode.freq_hz, 3), "damping": round(mode.damping, 4),
+                          "source": "identified from the timed flight's IMU samples"}
+    except IdentificationError as exc:  # a short run: timed without the resonator
+        mode_info = {"none": str(exc)}
     n_imu = len(rec.imu_t_us)
     n_run = min(n_imu - 1, ticks + warmup)
     nominal_us = int(round(cfg.imu_dt_s * 1e6))
@@ -329,7 +348,7 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
         trans.fuse_accel(t, R, a)
         trans.end_tick(t)
         t4 = perf()
-        mf.step(R, u_t)
+        mf.step(R, u_t, kf.x)
         t5 = perf()
         kf.predict(u=mf.u)
         kf.update(z, mf.hjacobian, mf.hx)
@@ -361,6 +380,7 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
         "imu_rate_hz": cfg.imu_rate_hz,
         "inputs": {
             "source": "record_scenario (simulator, every disturbance on)",
+            "airframe_mode": mode_info,
             "trajectory": spec.trajectory,
             "trajectory_duration_s": rec.trajectory_duration_s,
             "recorded_s": rec.duration_s,

@@ -13,7 +13,8 @@ and ``FilterConfig.airframe_mode_gyro`` / ``airframe_mode_accel`` are on, the gy
 and accelerometer samples are cleaned of the mode's prediction before fusion and the
 resonator is corrected with the filters' innovations (:mod:`dynest.filters.resonator`).
 
-Attitude samples from the autopilot are fused when pushed (``push_attitude``); position
+Attitude samples from the autopilot are fused when pushed (``push_attitude``), carried from
+their measurement time to the filter's with the estimated body rate; position
 fixes are fused at their measurement time (``t_us - position_latency_s``) as soon as the
 filter has reached it. Bad input never reaches the filters: each reason has a counter in
 :attr:`DynamicEstimator.rejections` (non-finite values, duplicated or backwards
@@ -37,7 +38,7 @@ from dynest.filters.config import FilterConfig
 from dynest.filters.delay import DelayLine
 from dynest.filters.layout import Rot, Trans
 from dynest.filters.orientation import MahonyOrientation
-from dynest.filters.quat import qnormalize
+from dynest.filters.quat import qexp_mul, qnormalize
 from dynest.filters.resonator import AirframeResonator
 from dynest.filters.rotational.filter import RotationalFilter
 from dynest.filters.status import AidSourceStatus
@@ -189,12 +190,18 @@ class DynamicEstimator:
             return  # the Mahony filter is the orientation source; this one only initialised
         t = self._t_us
         if t is not None:
-            if t - s.t_us > self._att_max_age_us:
+            age = t - s.t_us
+            if age > self._att_max_age_us:
                 self.rejections["attitude_stale"] += 1
                 return
-            if s.t_us - t > self._max_gap_us:
+            if -age > self._max_gap_us:
                 self.rejections["attitude_future"] += 1
                 return
+            if age > 0:  # carry the sample to the filter's time with the estimated rate
+                rot = self.rot
+                w0, w1 = rot.xk.item(0), rot.xk.item(1)
+                dt = age * 1e-6
+                q = qexp_mul(q, w0 * dt, w1 * dt, rot.omega_z * dt)
         self.rot.fuse_attitude(s.t_us, q)
 
     def push_position(self, s: PositionSample) -> None:

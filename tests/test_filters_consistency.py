@@ -63,3 +63,46 @@ def test_tdekf_nees_and_nis_inside_chi_square_bounds():
     lo3, hi3 = chi2.ppf([0.005, 0.995], RUNS * 3) / RUNS
     inside3 = np.mean((mean_nis > lo3) & (mean_nis < hi3))
     assert inside3 > 0.95, (inside3, mean_nis.min(), mean_nis.max())
+
+
+def test_rdekf_nees_inside_chi_square_bounds():
+    """Truth from the RDEKF's own discrete model (kinetic noise drawn from Q, attitude noise
+    applied on the body-frame error), gyro x/y at 1 kHz and attitude at 100 Hz: the
+    run-averaged NEES of the 11-dim error state stays inside the 99 % bounds."""
+    import copy
+
+    from dynest.filters.layout import Rot
+    from dynest.filters.quat import qerror, qexp_mul
+    from dynest.filters.rotational.filter import RotationalFilter
+
+    cfg = FilterConfig(gyro_std_rad_s=0.05, attitude_std_rad=0.01)
+    rng = np.random.default_rng(7)
+    runs, steps = 16, 400
+    n = Rot.N
+    nees = np.zeros((runs, steps))
+    for run in range(runs):
+        f = RotationalFilter(MODEL, cfg, qnormalize((0.99, 0.05, -0.08, 0.1)))
+        truth = copy.deepcopy(f)
+        e0 = np.linalg.cholesky(f.P) @ rng.normal(size=n)
+        truth.q = qexp_mul(truth.q, *e0[Rot.THETA])
+        truth.xk += e0[Rot.KIN]
+        L = np.linalg.cholesky(f.model.Q)
+        for k in range(steps):
+            u_r, u_p = 0.02 * np.sin(0.03 * k), -0.015 * np.cos(0.02 * k)
+            gz = 0.3
+            truth.predict(1000, u_r, u_p, gz)
+            w = L @ rng.normal(size=n)
+            truth.q = qexp_mul(truth.q, *w[Rot.THETA])
+            truth.xk += w[Rot.KIN]
+            f.predict(1000, u_r, u_p, gz)
+            gx, gy = truth.xk[0:2] + cfg.gyro_std_rad_s * rng.normal(size=2)
+            f.fuse_gyro(1000 * (k + 1), float(gx), float(gy))
+            if k % 10 == 9:
+                v = cfg.attitude_std_rad * rng.normal(size=3)
+                f.fuse_attitude(1000 * (k + 1), qexp_mul(truth.q, *v))
+            e = np.concatenate([qerror(f.q, truth.q), truth.xk - f.xk])
+            nees[run, k] = e @ np.linalg.solve(f.P, e)
+    mean_nees = nees.mean(axis=0)
+    lo, hi = chi2.ppf([0.005, 0.995], runs * n) / runs
+    inside = np.mean((mean_nees > lo) & (mean_nees < hi))
+    assert inside > 0.95, (inside, mean_nees.min(), mean_nees.max(), lo, hi)

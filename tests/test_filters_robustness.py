@@ -160,3 +160,21 @@ def test_single_position_outlier_does_not_reset(est):
     st = est.status["position"]
     assert st.reset_counter == 0 and est.rejections["position_gate"] == 1
     assert st.fused and st.consecutive_rejected == 0
+
+
+def test_late_attitude_sample_is_carried_to_the_filter_time():
+    """Yawing at 1 rad/s: an attitude sample measured 20 ms before the filter's time agrees
+    with the filter once carried forward with the estimated rate (else a 0.02 rad error)."""
+    from dynest.filters.quat import qexp_mul
+
+    e = DynamicEstimator(MODEL)
+    e.push_attitude(AttitudeSample(0, (1.0, 0.0, 0.0, 0.0)))
+    e.push_command(CommandSample(0, 0.474, 0.0, 0.0, 0.0))
+    for k in range(101):
+        e.push_imu(ImuSample(k * 1000, (0.0, 0.0, -9.80665), (0.0, 0.0, 1.0)))
+    t_meas = 80_000  # filter at 100 ms
+    q_meas = qexp_mul((1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 1.0 * t_meas * 1e-6)
+    e.push_attitude(AttitudeSample(t_meas, q_meas))
+    st = e.status["attitude"]
+    assert st.fused
+    assert abs(st.innovation[2]) < 2e-3

@@ -11,6 +11,7 @@ Layout (one module per concept, one per measurement source)::
     status.py         AidSourceStatus per source, one helper fills it
     quat.py           plain-float quaternion helpers
     orientation.py    Mahony complementary filter (alternative orientation source)
+    resonator.py      the identified airframe mode as a measurement disturbance
     rotational/       RDEKF: model, predict, gyro, attitude, filter
     translational/    TDEKF: model, predict, accel, position (delayed), filter
     estimator.py      DynamicEstimator orchestrating both; Estimate

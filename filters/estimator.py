@@ -143,6 +143,7 @@ class DynamicEstimator:
             else None
         )
         self._last: Estimate | None = None
+        self._a_w: tuple[float, float, float] | None = None  # R a_bs published last tick
         self._status = {
             "gyro": self.rot.status_gyro,
             "attitude": self.rot.status_attitude,
@@ -262,11 +263,10 @@ class DynamicEstimator:
         if res is not None:
             if long_gap:
                 res.reset()
-            y = res.predict(dt_us)
-            g0 -= y[0]
-            g1 -= y[1]
-            a = (a0 - y[2], a1 - y[3], a2 - y[4])
-            g = (g0, g1, g2)
+            y0, y1, y2, y3, y4 = res.predict(dt_us)
+            g0 -= y0
+            g1 -= y1
+            a = (a0 - y2, a1 - y3, a2 - y4)
         mid = t0 + (dt_us >> 1)
         c = self._rot_cmd.at(mid)
         if c is not None:
@@ -278,7 +278,7 @@ class DynamicEstimator:
         u_t = c[0] if c is not None else trans.x.item(Trans.U_BIAS)
         rot.predict(dt_us, u_r, u_p, g2)
         R = rot.R_pred
-        trans.predict(dt_us, R, u_t)
+        trans.predict(dt_us, R, u_t, self._a_w)
         if long_gap:
             rot.inflate()
             trans.inflate()
@@ -296,7 +296,7 @@ class DynamicEstimator:
         if mh is not None:
             last = self._last
             acc = last.accel_ned_m_s2 if last is not None else (0.0, 0.0, 0.0)
-            q = mh.update(g, a, dt_us * 1e-6, acc)
+            q = mh.update((g0, g1, g2), a, dt_us * 1e-6, acc)
             self._mahony_count += 1
             if self._mahony_count >= self.config.mahony_decimation:
                 self._mahony_count = 0
@@ -337,6 +337,7 @@ class DynamicEstimator:
         ax = r00 * fx + r01 * fy + r02 * fz
         ay = r10 * fx + r11 * fy + r12 * fz
         az = r20 * fx + r21 * fy + r22 * fz
+        self._a_w = (ax, ay, az)
         # tilt-corrected: (I + [psi x]) R a_bs + g, q <- exp(psi / 2) (x) q (world frame)
         qw, qx, qy, qz = rot.q
         hn, he = 0.5 * en, 0.5 * ee

@@ -65,7 +65,17 @@ class AirframeResonator:
 
     Per tick: :meth:`predict` (advance by ``dt_us``; returns the predicted mode on each
     channel, to subtract from the sample) then :meth:`correct` with the main filters' prior
-    innovations of the cleaned samples (skipped per channel on a gate rejection).
+    innovations of the cleaned samples (skipped per sensor on a gate rejection).
+
+    Hot path in modal form: each channel's 2x2 transition ``Phi`` has a complex pair of
+    eigenvalues ``lambda, conj(lambda)`` (an underdamped mode), so with ``Phi = V diag V^-1``
+    and the real state ``x = 2 Re(v1 w)`` one complex number carries the channel; scaled so
+    that the sensor's value is its real part (``u = 2 (h v1) w``, ``h = [0, 1]``)::
+
+        u <- lambda u,   y = Re(u),   u <- u + g nu,   g = 2 (h v1) (V^-1 k)_1
+
+    one complex multiply per channel and step instead of the 2x2 product (exactly the same
+    recursion; ``tests/test_filters_airframe_mode.py`` checks it against the real form).
     """
 
     def __init__(self, mode: AirframeMode, r_gyro: float, r_accel: float) -> None:
@@ -75,65 +85,61 @@ class AirframeResonator:
             (mode.accel_rms_m_s2[0], r_accel), (mode.accel_rms_m_s2[1], r_accel),
             (mode.accel_rms_m_s2[2], r_accel),
         )
-        self._cache: dict[int, tuple[tuple[float, ...], ...]] = {}
+        self._cache: dict[int, tuple] = {}
         self._dt_us = -1
-        self._coef: tuple[tuple[float, ...], ...] = ()
-        self._phi: tuple[float, ...] = ()
-        self._k: tuple[float, ...] = ()
-        self.s = [0.0] * 5  # position-like state per channel
-        self.y = [0.0] * 5  # the mode as the sensor sees it (rate-like state)
+        self.coef: tuple[tuple[float, ...], ...] = ()  # real (phi00, phi01, phi10, phi11, k0, k1)
+        self._lam: tuple[complex, ...] = ()
+        self._g: tuple[complex, ...] = ()
+        self.u = [0j] * 5  # modal state per channel: the sensor sees Re(u)
 
     def _set_step(self, dt_us: int) -> None:
-        coef = self._cache.get(dt_us)
-        if coef is None:
+        entry = self._cache.get(dt_us)
+        if entry is None:
             if len(self._cache) > 16:
                 self._cache.clear()
             m = self.mode
             coef = tuple(resonator_gains(m.freq_hz, m.damping, rms, r, dt_us * 1e-6)
                          for rms, r in self._spec)
-            self._cache[dt_us] = coef
-        self._coef = coef
-        # flat: the transitions (4 per channel) and the gains (2 per channel), hot path
-        self._phi = tuple(v for c in coef for v in c[:4])
-        self._k = tuple(v for c in coef for v in c[4:])
+            lam, gain = [], []
+            for p00, p01, p10, p11, k0, k1 in coef:
+                w, V = np.linalg.eig(np.array([[p00, p01], [p10, p11]]))
+                i = int(np.argmax(w.imag))  # the eigenvalue with positive imaginary part
+                c = 2.0 * V[1, i]
+                lam.append(complex(w[i]))
+                gain.append(complex(c * np.linalg.solve(V, np.array([k0, k1]))[i]))
+            entry = (coef, tuple(lam), tuple(gain))
+            self._cache[dt_us] = entry
+        self.coef, self._lam, self._g = entry
         self._dt_us = dt_us
 
-    def predict(self, dt_us: int) -> list[float]:
+    def predict(self, dt_us: int) -> tuple[float, float, float, float, float]:
         """Advance every channel by ``dt_us``; the predicted mode per channel
-        ``[gx, gy, ax, ay, az]`` (the list is the resonator's own, do not keep it).
-
-        Hot path: unrolled over the five channels on plain floats."""
+        ``(gx, gy, ax, ay, az)``."""
         if dt_us != self._dt_us:
             self._set_step(dt_us)
-        (p0, p1, p2, p3, q0, q1, q2, q3, r0, r1, r2, r3, t0, t1, t2, t3,
-         u0, u1, u2, u3) = self._phi
-        a0, a1, a2, a3, a4 = self.s
-        b0, b1, b2, b3, b4 = self.y
-        self.s = [p0 * a0 + p1 * b0, q0 * a1 + q1 * b1, r0 * a2 + r1 * b2, t0 * a3 + t1 * b3,
-                  u0 * a4 + u1 * b4]
-        self.y = y = [p2 * a0 + p3 * b0, q2 * a1 + q3 * b1, r2 * a2 + r3 * b2,
-                      t2 * a3 + t3 * b3, u2 * a4 + u3 * b4]
-        return y
+        l0, l1, l2, l3, l4 = self._lam
+        a, b, c, d, e = self.u
+        a *= l0
+        b *= l1
+        c *= l2
+        d *= l3
+        e *= l4
+        self.u = [a, b, c, d, e]
+        return (a.real, b.real, c.real, d.real, e.real)
 
     def correct(self, gyro_innov, accel_innov) -> None:
         """Correct with the main filters' prior innovations (``None``: skip that sensor)."""
-        s, y = self.s, self.y
-        k0, k1, k2, k3, k4, k5, k6, k7, k8, k9 = self._k
+        u = self.u
+        g0, g1, g2, g3, g4 = self._g
         if gyro_innov is not None:
             v0, v1 = gyro_innov
-            s[0] += k0 * v0
-            y[0] += k1 * v0
-            s[1] += k2 * v1
-            y[1] += k3 * v1
+            u[0] += g0 * v0
+            u[1] += g1 * v1
         if accel_innov is not None:
             v0, v1, v2 = accel_innov
-            s[2] += k4 * v0
-            y[2] += k5 * v0
-            s[3] += k6 * v1
-            y[3] += k7 * v1
-            s[4] += k8 * v2
-            y[4] += k9 * v2
+            u[2] += g2 * v0
+            u[3] += g3 * v1
+            u[4] += g4 * v2
 
     def reset(self) -> None:
-        self.s[:] = (0.0,) * 5
-        self.y[:] = (0.0,) * 5
+        self.u = [0j] * 5

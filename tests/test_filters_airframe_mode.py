@@ -135,3 +135,22 @@ def test_estimator_uses_the_mode_only_when_enabled():
     assert DynamicEstimator(with_mode, off)._resonator is None
     gyro_only = DynamicEstimator(with_mode, FilterConfig(airframe_mode_accel=False))
     assert gyro_only._resonator.mode.accel_rms_m_s2 == (0.0, 0.0, 0.0)
+
+
+def test_modal_form_is_the_real_two_state_recursion():
+    """The complex one-state-per-channel form equals the 2x2 Kalman recursion it replaces."""
+    mode = AirframeMode(7.3, 0.06, (0.2, 0.25, 0.3), (0.05, 0.04))
+    res = AirframeResonator(mode, 0.01, 0.64)
+    res.predict(1000)
+    res.reset()
+    rng = np.random.default_rng(5)
+    x = np.zeros((5, 2))
+    for _ in range(500):
+        y = res.predict(1000)
+        for c, (p00, p01, p10, p11, _, _) in enumerate(res.coef):
+            x[c] = (p00 * x[c, 0] + p01 * x[c, 1], p10 * x[c, 0] + p11 * x[c, 1])
+        np.testing.assert_allclose(y, x[:, 1], atol=1e-12)
+        nu = rng.normal(size=5)
+        res.correct(tuple(nu[:2]), tuple(nu[2:]))
+        for c, (*_, k0, k1) in enumerate(res.coef):
+            x[c] += (k0 * nu[c], k1 * nu[c])

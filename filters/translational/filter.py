@@ -179,10 +179,12 @@ class TranslationalFilter:
         self.gamma_u1, self.gamma_11 = float(g[1, 0]), float(g[1, 1])
 
     # -- the tick --------------------------------------------------------------------------
-    def predict(self, dt_us: int, R, u_t: float) -> None:
+    def predict(self, dt_us: int, R, u_t: float, a_w=None) -> None:
+        """One step; ``a_w``: the world specific force at the step's start for the tilt
+        columns (``None``: from the state)."""
         if dt_us != self.dt_us:
             self.set_step(dt_us)
-        predict(self, R, u_t)
+        predict(self, R, u_t, a_w)
         h = self.head + 1
         if h == self.ring_len:
             h = 0

@@ -48,12 +48,15 @@ _copyto = np.copyto
 
 
 def step_model(
-    f: TranslationalFilter, R: tuple[tuple[float, float, float], ...], u_t: float
+    f: TranslationalFilter, R: tuple[tuple[float, float, float], ...], u_t: float,
+    a_w: tuple[float, float, float] | None = None,
 ) -> None:
     """Write the step's ``R``/``u_t``-dependent entries of ``[F | u]`` and the accelerometer
     rows ``H`` (:func:`.accel.set_accel_rows`'s values) into ``f``'s buffers.
 
-    ``H[j, v] = -D_j R[:, j]``; ``-M dt = R (-D) R^T dt`` reuses those products.
+    ``H[j, v] = -D_j R[:, j]``; ``-M dt = R (-D) R^T dt`` reuses those products. ``a_w``:
+    the world specific force ``R a_bs`` at the step's start for the tilt columns (the
+    estimator passes the one it published last tick); ``None`` computes it from ``x``.
     """
     dt = f.dt_s
     dtd = f.dt_dist
@@ -73,13 +76,16 @@ def step_model(
     naa, nab, iau, ia1 = f.thrust_coef
     imp = iau * u_t + ia1
     # tilt columns -[a_W x][:, :2] dt, a_W = R a_bs from the current estimate
-    _, _, _, v0, v1, v2, d0, d1, d2, a_t, _, _, _ = f.x.tolist()
-    fx = a0 * v0 + a1 * v1 + a2 * v2 + d0
-    fy = b0 * v0 + b1 * v1 + b2 * v2 + d1
-    fz = c0 * v0 + c1 * v1 + c2 * v2 + d2 - a_t
-    wx = (r00 * fx + r01 * fy + r02 * fz) * dt
-    wy = (r10 * fx + r11 * fy + r12 * fz) * dt
-    wz = (r20 * fx + r21 * fy + r22 * fz) * dt
+    if a_w is None:
+        _, _, _, v0, v1, v2, d0, d1, d2, a_t, _, _, _ = f.x.tolist()
+        fx = a0 * v0 + a1 * v1 + a2 * v2 + d0
+        fy = b0 * v0 + b1 * v1 + b2 * v2 + d1
+        fz = c0 * v0 + c1 * v1 + c2 * v2 + d2 - a_t
+        wx = (r00 * fx + r01 * fy + r02 * fz) * dt
+        wy = (r10 * fx + r11 * fy + r12 * fz) * dt
+        wz = (r20 * fx + r21 * fy + r22 * fz) * dt
+    else:
+        wx, wy, wz = a_w[0] * dt, a_w[1] * dt, a_w[2] * dt
     # velocity rows over [v, d, a_T, b, psi | u], then the accelerometer velocity entries
     f.rows_in[:] = (
         1.0 + m00, m01, m02, r00 * dtd, r01 * dtd, r02 * dtd, r02 * naa, r02 * nab,
@@ -102,10 +108,12 @@ def step_model(
 
 
 def predict(
-    f: TranslationalFilter, R: tuple[tuple[float, float, float], ...], u_t: float
+    f: TranslationalFilter, R: tuple[tuple[float, float, float], ...], u_t: float,
+    a_w: tuple[float, float, float] | None = None,
 ) -> None:
-    """Advance ``f`` by its model's step (``R`` from the RDEKF, ``u_t`` delayed, held)."""
-    step_model(f, R, u_t)
+    """Advance ``f`` by its model's step (``R`` from the RDEKF, ``u_t`` delayed, held;
+    ``a_w`` see :func:`step_model`)."""
+    step_model(f, R, u_t, a_w)
     T = f.work12
     _dot(f.Px, f.F_T, out=T)  # [P F^T; (F x)^T]
     P = f.P

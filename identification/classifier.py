@@ -116,6 +116,8 @@ class Classifier:
         self.sample_rate_hz = float(manifest["sample_rate_hz"])
         j = np.asarray(manifest["keyset"]["j_keys"], dtype=float)
         self.j_keys: NDArray[np.float64] = np.where(j >= 1e8, np.inf, j)  # stored inf as 1e9
+        # 2 sigma of the training data's output noise, fraction of the amplitude (0: unknown)
+        self.noise_max = float(manifest["training_ranges"].get("noise_max") or 0.0)
         box = manifest["training_ranges"]["box"]
         self.box = SoiptdBox(T1_s=tuple(box["T1_s"]), T2_s=tuple(box["T2_s"]),
                              tau_s=tuple(box["tau_s"]))

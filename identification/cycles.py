@@ -12,6 +12,8 @@ then resampled (linear interpolation) to ``rate_hz`` and zero-padded at the fron
 ``length`` samples (the original DNN-MRFT input), or, with ``per_cycle``, resampled to exactly
 ``length`` samples over the one cycle (a time-scale-free input: the key-process sets are
 classes of time-scale-free shapes, and the time scale comes from the measured period).
+:func:`coherent_average` makes one input of several steady cycles' (noise down by
+``sqrt(N)``), which is what the identification classifies.
 Every malformed input (too short, non-periodic, saturated, NaN) raises :class:`CycleError`,
 an :class:`~dynest.companion.errors.InputError`, whose message says which.
 """
@@ -29,6 +31,7 @@ __all__ = [
     "CycleConfig",
     "CycleError",
     "SteadyCycle",
+    "coherent_average",
     "detect_steady_cycle",
     "network_input",
     "up_switches",
@@ -172,4 +175,27 @@ def network_input(y: ArrayLike, u: ArrayLike, dt_s: float, cycle: SteadyCycle, h
     # the relay is piecewise constant: take the held value, no interpolation across a switch
     idx = np.minimum((t_dst / dt_s + 1e-9).astype(int), u.size - 1)
     out[1, -n:] = u[idx] / h
+    return out
+
+
+def coherent_average(x: ArrayLike) -> NDArray[np.float64]:
+    """One network input from several per-cycle ones ``(N, 2, L)``: their mean, with the
+    process output row normalised again (centred, over its half peak-to-peak) and the relay
+    row made two-level again (the cycles' mean high and low levels, split at their middle).
+
+    Each cycle is resampled over its own period, so the mean is a coherent average: white
+    output noise drops by ``sqrt(N)`` while the shape stays; the relay's switch inside the
+    cycle, which jitters by a sample or two, would otherwise be smeared over several input
+    samples (a shape the network never saw)."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 3 or x.shape[0] < 1 or x.shape[1] != 2:
+        raise CycleError(f"need per-cycle inputs of shape (N, 2, L), got {x.shape}")
+    m = x.mean(axis=0)
+    lo0, hi0 = float(m[0].min()), float(m[0].max())
+    if not hi0 > lo0:
+        raise CycleError("the averaged process output is constant")
+    out = np.empty_like(m)
+    out[0] = (m[0] - 0.5 * (hi0 + lo0)) / (0.5 * (hi0 - lo0))
+    hi, lo = float(x[:, 1].max(axis=1).mean()), float(x[:, 1].min(axis=1).mean())
+    out[1] = np.where(m[1] > 0.5 * (hi + lo), hi, lo)
     return out

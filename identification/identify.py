@@ -8,12 +8,33 @@
    ``rate_tolerance`` of the training rate. Steady cycles:
    :func:`~dynest.identification.cycles.detect_steady_cycle` with the manifest's settings,
    then the following complete cycles while they stay within the period and amplitude
-   tolerances of the first (at most ``max_cycles``, at least ``min_cycles``).
-2. **Classification.** Every steady cycle through the training feature function and the
-   ONNX network; the run's class maximises the product of the cycles' probabilities.
-   Agreement: the share of successive cycle pairs whose classes are equal or
-   near-equivalent (``J <= j_max`` between the two keys, from the manifest).
-3. **Time scale.** A class is a shape (ratios ``T1/T2``, ``tau/T2``); its representative's
+   tolerances of the first (at most ``max_cycles``, at least ``min_cycles``); a measured
+   period outside the box's range of MRFT periods is refused at once (step 4).
+2. **Noise.** The output noise (2 sigma over the amplitude, from the robust spread of the
+   second differences) must stay within ``noise_factor`` times the training data's largest
+   (the manifest's ``noise_max``): far above it the shapes cannot be classified.
+3. **Classification.** The steady cycles' network inputs (each resampled over its own
+   period) are averaged coherently (:func:`~dynest.identification.cycles.coherent_average`:
+   white noise drops by ``sqrt(N)``, the shape stays) and the average is classified
+   (``decision="average"``, default); ``decision="product"`` multiplies the cycles'
+   probabilities instead. Measured on ``dynest bench identification`` (500 random box
+   processes, 2 sigma = 2 % noise, seeds 0 / 1), the averaged cycle's class is within
+   ``J <= 1.10`` for 95.8 / 96.8 % of the runs, the product's (up to 12 cycles) for
+   92.0 / 95.0 %, a single cycle's for 80 %: the network classifies a clean cycle far
+   better than a noisy one, and the noisy cycles of one run share their error (their
+   product is confidently wrong). Every cycle is also classified on its own: the
+   classes per cycle, the share of successive pairs that are equal or near-equivalent
+   (``agreement``, ``J <= j_max`` between the two keys, from the manifest) and the product
+   are provenance; ``min_agreement > 0`` makes agreement a refusal rule again. A run is
+   refused as ambiguous only when the classes *not* near-equivalent to the most probable one
+   hold ``max_conflict`` (half) of the decision's probability or more (``conflict``).
+   Choosing among the top classes by how well each class model, simulated under the same
+   relay, reproduces the measured normalised cycle does *not* work on random box processes:
+   their shapes differ from every key's by more than the keys differ from each other (RMS
+   0.02-0.04 of the normalised cycle; the best-fitting key was within ``J <= 1.10`` in under
+   10 % of 200 bench runs), because ``J``-equivalence is not shape similarity. So the fit
+   is a validation step (below), not a selector.
+4. **Time scale.** A class is a shape (ratios ``T1/T2``, ``tau/T2``); its representative's
    time constants are multiplied by ``s`` so that its MRFT period, simulated under the same
    relay, equals the measured period. Harmonic balance gives the start; the unit-gain model
    is simulated at ``s (1 -/+ scan_spread)`` in one batch, ``log T`` and ``log a`` are
@@ -23,7 +44,7 @@
    period outside the box's range of MRFT periods (its fastest and slowest corners, widened
    by ``box_margin``) is refused at once; ``s`` is clipped to the same range, so a process
    just outside it fails the period check.
-4. **Exact gain.** The classified, time-scaled *unit-gain* model under the same relay (same
+5. **Exact gain.** The classified, time-scaled *unit-gain* model under the same relay (same
    ``h``, ``beta``, peak confirmation and hold-off, sampling, input bias and bias
    compensation; the peak band and error envelope divided by the gain, since the relay sees
    ``K`` times the unit model's error) gives the amplitude ``a_sim`` (interpolated at the
@@ -35,11 +56,13 @@
    ``K`` (off by 5-20 % on these plants; kept in the provenance for comparison), the
    second the first stage's, a third only if ``K`` still moved by more than
    ``gain_settle``.
-5. **Fit checks.** The model must reproduce the measured period within
+6. **Fit checks.** The model must reproduce the measured period within
    ``period_tolerance`` (the regression's period at the chosen scale, or the clipped one's)
    and the normalised cycle shape within ``shape_tolerance`` (RMS of the process-output
-   row, median over cycles). Otherwise, or when fewer than ``min_agreement`` of the
-   successive pairs agree, an
+   row, median over cycles). When the most probable class fails, the next ones (at most
+   ``fallback_classes``, each with at least ``fallback_probability``) are fitted in turn; the
+   first that passes is identified (``provenance.candidates`` lists those tried). When none
+   passes, or on any refusal above, an
    :class:`~dynest.identification.classifier.IdentificationError` (an ``InputError``) says
    why; no parameters are returned.
 
@@ -65,7 +88,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dynest.identification.classifier import Classifier, IdentificationError
-from dynest.identification.cycles import CycleError, SteadyCycle, detect_steady_cycle, up_switches
+from dynest.identification.cycles import (
+    CycleError,
+    SteadyCycle,
+    coherent_average,
+    detect_steady_cycle,
+    up_switches,
+)
 from dynest.identification.parameters import SoiptdModel
 from dynest.identification.processes import SoiptdBatch, mrft_point
 from dynest.identification.relay import MrftConfig, MrftTrace, simulate_mrft
@@ -89,8 +118,21 @@ class IdentifyConfig:
     """Acceptance and search settings of :func:`identify_loop`."""
 
     min_cycles: int = 2  # steady cycles needed (agreement needs two)
-    max_cycles: int = 6  # steady cycles classified at most
-    min_agreement: float = 0.5  # share of successive cycle pairs that must agree
+    max_cycles: int = 12  # steady cycles classified at most
+    # share of successive cycle pairs that must agree; 0: agreement is provenance only (a
+    # run's cycles are not independent draws, so one outlying cycle says little)
+    min_agreement: float = 0.0
+    # "average": classify the coherent average of the steady cycles (noise / sqrt(N));
+    # "product": the cycles' probabilities multiplied (tempered: geometric mean)
+    decision: str = "average"
+    # refuse when the classes not near-equivalent to the most probable one hold at least
+    # this share of the decision's probability (evidence truly ambiguous)
+    max_conflict: float = 0.5
+    fallback_classes: int = 2  # further candidates fitted when the first fails the checks
+    fallback_probability: float = 0.05  # ... if their decision probability reaches it
+    # refuse when the output noise (2 sigma, fraction of the amplitude) exceeds this many
+    # times the training data's largest (manifest ``training_ranges.noise_max``)
+    noise_factor: float = 5.0
     period_tolerance: float = 0.05  # |simulated / measured period - 1| accepted
     # RMS of the normalised output row, simulated vs measured: in-box runs at the training
     # noise (2 sigma = 2 % of the amplitude) reach 0.035, a 2nd harmonic of 5 % about 0.05
@@ -108,6 +150,14 @@ class IdentifyConfig:
             raise ValueError("need 2 <= min_cycles <= max_cycles")
         if not 0 <= self.min_agreement <= 1:
             raise ValueError("min_agreement must be in [0, 1]")
+        if not 0 < self.max_conflict <= 1 or not 0 <= self.fallback_probability <= 1:
+            raise ValueError("need 0 < max_conflict <= 1 and 0 <= fallback_probability <= 1")
+        if self.decision not in ("average", "product"):
+            raise ValueError(f"decision must be 'average' or 'product', got {self.decision!r}")
+        if self.fallback_classes < 0:
+            raise ValueError("fallback_classes must be >= 0")
+        if not self.noise_factor > 0:
+            raise ValueError("noise_factor must be > 0")
         for name in ("period_tolerance", "shape_tolerance", "rate_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
@@ -138,9 +188,14 @@ class Provenance:
 
     classifier: str  # manifest the classes came from
     class_index: int
-    probabilities: tuple[float, ...]  # the run's (normalised product over cycles)
+    probabilities: tuple[float, ...]  # the decision's: coherent average (or geometric mean)
+    cycle_product: tuple[float, ...]  # normalised product of the per-cycle probabilities
     cycle_classes: tuple[int, ...]  # argmax per steady cycle
     agreement: float  # share of successive cycle pairs with equal / near-equivalent classes
+    # probability of the classes not near-equivalent to the identified one (decision's)
+    conflict: float
+    candidates: tuple[int, ...]  # classes fitted, in order (the last one identified)
+    noise: float  # output noise estimate, 2 sigma over the amplitude
     cycles_used: int  # steady cycles classified
     cycles_to_steady: int  # complete cycles recorded up to the first steady one
     cycles_total: int  # complete cycles up to the last one used
@@ -170,6 +225,8 @@ class IdentifiedLoop:
         prov = asdict(self.provenance)
         prov["probabilities"] = list(prov["probabilities"])
         prov["cycle_classes"] = list(prov["cycle_classes"])
+        prov["candidates"] = list(prov["candidates"])
+        prov["cycle_product"] = list(prov["cycle_product"])
         return {"model": {k: float(v) for k, v in asdict(self.model).items()},
                 "controller": {k: float(v) for k, v in asdict(self.controller).items()},
                 "provenance": {k: (float(v) if isinstance(v, float | np.floating) else v)
@@ -381,15 +438,27 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
             f"class can reproduce it (the loop is {'faster' if period < p_lo else 'slower'} "
             "than the processes the classifier was trained on)")
 
-    # --- classification and agreement
+    noise = _noise(y[cycles[0].start:cycles[-1].stop], amp)
+    if clf.noise_max > 0 and noise > config.noise_factor * clf.noise_max:
+        raise IdentificationError(
+            f"output noise too high: 2 sigma = {noise:.1%} of the oscillation amplitude, "
+            f"more than {config.noise_factor:g} x the classifier's training noise "
+            f"({clf.noise_max:.1%}); the cycle shapes cannot be classified")
+
+    # --- classification: the coherent average of the cycles decides; per-cycle classes,
+    # their agreement and product are provenance
+    try:
+        avg = coherent_average(x)
+    except CycleError as exc:
+        raise IdentificationError(str(exc)) from exc
     t0 = time.perf_counter()
-    prob = clf.classify(x)
-    infer_ms = 1e3 * (time.perf_counter() - t0) / n
+    prob_all = clf.classify(np.concatenate([x, avg[None].astype(np.float32)]))
+    infer_ms = 1e3 * (time.perf_counter() - t0) / (n + 1)
+    prob, p_avg = prob_all[:n], prob_all[n]
     pred = np.argmax(prob, axis=1)
-    logp = np.sum(np.log(np.maximum(prob, 1e-12)), axis=0)
-    comb = np.exp(logp - logp.max())
-    comb /= comb.sum()
-    c = int(np.argmax(comb)) if force_class is None else int(force_class)
+    logp = np.log(np.maximum(prob, 1e-12))
+    product = _normalised_exp(logp.sum(axis=0))  # product of the cycles' probabilities
+    decide = p_avg if config.decision == "average" else _normalised_exp(logp.mean(axis=0))
     pairs = [clf.agree(int(a), int(b)) for a, b in zip(pred[:-1], pred[1:], strict=True)]
     agreement = float(np.mean(pairs))
     if force_class is None and agreement < config.min_agreement:
@@ -397,13 +466,116 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
             f"successive cycles disagree: classes {pred.tolist()}, {agreement:.0%} of "
             f"successive pairs equal or near-equivalent (J <= {clf.j_max:g}), need "
             f"{config.min_agreement:.0%}")
+    if force_class is not None:
+        candidates = [int(force_class)]
+    else:
+        order = [int(k) for k in np.argsort(-decide, kind="stable")]
+        candidates = [order[0]] + [k for k in order[1:1 + config.fallback_classes]
+                                   if decide[k] >= config.fallback_probability]
+        conflict = _conflict(clf, decide, candidates[0])
+        if conflict >= config.max_conflict:
+            raise IdentificationError(
+                f"ambiguous classification: the classes not near-equivalent to the most "
+                f"probable one ({candidates[0]}; J > {clf.j_max:g} between keys) hold "
+                f"{conflict:.0%} of the probability of the {config.decision} of {n} cycles "
+                f"(refused at {config.max_conflict:.0%}; per-cycle classes {pred.tolist()})")
 
     # --- bias as the plant saw it: integrating plant, periodic => mean(u + b) = 0
     if input_bias is None:
         lo, hi = cycles[0].start, cycles[-1].stop
         input_bias = -float(np.mean(u[lo:hi]))
 
-    # --- time scale (box-limited) and exact gain
+    # --- time scale, exact gain and the fit checks, per candidate class: the most probable
+    # one first, the next ones only when it does not reproduce the measured cycles
+    measured = _Measured(x=x, amps=amps, period=period, amp=amp, p_lo=p_lo, p_hi=p_hi,
+                         input_bias=float(input_bias), n=n)
+    failures: list[str] = []
+    fit = None
+    runs: list[int] = []  # batch simulations, one entry each
+    for c in candidates:
+        try:
+            fit = _fit_class(clf, c, measured, relay, dt_s, config, runs)
+            break
+        except IdentificationError as exc:
+            failures.append(str(exc))
+    if fit is None:
+        if len(failures) == 1:
+            raise IdentificationError(failures[0])
+        raise IdentificationError(
+            f"no candidate class reproduces the measured cycles (tried {candidates}): "
+            + "; ".join(failures))
+    c, s, gain = fit.c, fit.time_scale, fit.gain
+
+    model = clf.class_model(c, s, gain)
+    ident = SoiptdBatch.from_models([model])
+    w_d, mag_d = mrft_point(ident, clf.beta)
+    k = clf.class_controller(c)
+    ctrl = PdController(kc=k.kc_n / float(mag_d[0]), td_s=k.td_n / float(w_d[0]),
+                        kc_n=k.kc_n, td_n=k.td_n, beta=k.beta,
+                        phase_margin_deg=k.phase_margin_deg)
+    last = cycles[-1]
+    prov = Provenance(
+        classifier=clf.source, class_index=c, probabilities=tuple(float(p) for p in decide),
+        cycle_product=tuple(float(p) for p in product),
+        cycle_classes=tuple(int(p) for p in pred), agreement=agreement,
+        conflict=_conflict(clf, decide, c), candidates=tuple(candidates[:len(failures) + 1]),
+        noise=noise, cycles_used=n,
+        cycles_to_steady=cycles[0].cycles_to_steady, cycles_total=last.cycles_to_steady,
+        seconds=float(last.stop * dt_s), period_s=period, amplitude=amp,
+        period_error=fit.period_error, shape_rms=fit.shape_rms, time_scale=s,
+        gain_method=config.gain, gain_describing_function=float(fit.gain_df),
+        input_bias=float(input_bias), simulations=len(runs), inference_ms_per_cycle=infer_ms,
+        wall_s=time.perf_counter() - t_wall)
+    return IdentifiedLoop(model=model, controller=ctrl, provenance=prov)
+
+
+def _noise(y: NDArray, amp: float) -> float:
+    """2 sigma of white output noise over ``amp``, from the second differences of ``y``
+    (robust spread, ``var(d2) = 6 sigma^2``; at 1 kHz the oscillation itself adds less than
+    0.5 % of the amplitude)."""
+    d2 = np.diff(y, 2)
+    sigma = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0)
+    return 2.0 * sigma / amp
+
+
+def _normalised_exp(logp: NDArray) -> NDArray[np.float64]:
+    e = np.exp(logp - logp.max())
+    return e / e.sum()
+
+
+def _conflict(clf: Classifier, prob: NDArray, c: int) -> float:
+    """Probability held by the classes not near-equivalent to ``c`` (``J > j_max``)."""
+    return float(sum(prob[k] for k in range(len(prob)) if not clf.agree(c, k)))
+
+
+@dataclass(frozen=True)
+class _Measured:
+    x: NDArray  # network inputs of the steady cycles (N, 2, L)
+    amps: NDArray  # their half peak-to-peak
+    period: float  # mean
+    amp: float  # mean
+    p_lo: float  # the box's MRFT periods
+    p_hi: float
+    input_bias: float
+    n: int
+
+
+@dataclass(frozen=True)
+class _Fit:
+    c: int
+    time_scale: float
+    gain: float
+    gain_df: float
+    period_error: float
+    shape_rms: float
+
+
+def _fit_class(clf: Classifier, c: int, m: _Measured, relay: MrftConfig, dt_s: float,
+               config: IdentifyConfig, runs: list[int]) -> _Fit:
+    """Time scale and exact gain of class ``c`` on the measured cycles, then the period and
+    shape checks (module docstring, steps 3-5); :class:`IdentificationError` when it does
+    not reproduce them. Each batch simulation run appends ``c`` to ``runs``."""
+    period, amp, p_lo, p_hi = m.period, m.amp, m.p_lo, m.p_hi
     rep = clf.class_model(c)
     base = clf.class_period_s(c)
     s_lo = p_lo / config.box_margin / base
@@ -413,22 +585,20 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     _, mag_hb = mrft_point(scaled, relay.beta)
     gain = math.pi * amp / (4 * relay.h * float(mag_hb[0]))  # describing function
     gain_df = gain
-    ns = min(n, config.sim_cycles)
-    sims = 0
+    ns = min(m.n, config.sim_cycles)
     s = s0
-    model_period = model_amp = float("nan")
     sim = None
     for stage, spread in enumerate((config.scan_spread, config.fine_spread, config.fine_spread)):
         lo_s, hi_s = np.clip(s * np.array([1 - spread, 1 + spread]), s_lo, s_hi)
         scales = np.unique(np.array([lo_s, np.clip(s, s_lo, s_hi), hi_s]))
-        sim = _simulate(clf, c, scales, _unit_relay(relay, gain), dt_s, input_bias, ns,
+        sim = _simulate(clf, c, scales, _unit_relay(relay, gain), dt_s, m.input_bias, ns,
                         max(period, float(np.median(scales)) * base))
-        sims += 1
+        runs.append(c)
         s_new, model_amp, model_period = _interpolate(scales, sim, period)
         s_new = float(np.clip(s_new, s_lo, s_hi))
         if s_new == s_lo or s_new == s_hi:  # pinned at the box: the model period there
             model_amp, model_period = _at(scales, sim, s_new)
-        new_gain = _gain(config.gain, amp, model_amp, sim, x[:, 0] * amps[:, None])
+        new_gain = _gain(config.gain, amp, model_amp, sim, m.x[:, 0] * m.amps[:, None])
         inside = scales[0] * (1 - 1e-9) <= s_new <= scales[-1] * (1 + 1e-9)
         gain_free = relay.peak_noise_band == 0 and relay.error_envelope == 0
         settled = stage > 0 and inside and (
@@ -450,7 +620,7 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
             f"are {p_lo:.3f}-{p_hi:.3f} s, x/÷ {config.box_margin:g} allowed): the loop is "
             "outside the classifier's box or not a SOIPTD")
     ref = sim.rows[len(sim.rows) // 2].mean(axis=0)
-    shape = float(np.median(np.sqrt(np.mean((x[:, 0] - ref[None]) ** 2, axis=1))))
+    shape = float(np.median(np.sqrt(np.mean((m.x[:, 0] - ref[None]) ** 2, axis=1))))
     if shape > config.shape_tolerance:
         raise IdentificationError(
             f"class {c} does not reproduce the measured cycle shape (RMS {shape:.3f} of the "
@@ -458,25 +628,8 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
             "nonlinear, or too noisy")
     if not (math.isfinite(gain) and gain > 0):
         raise IdentificationError(f"gain recovery failed (K = {gain!r})")
-
-    model = clf.class_model(c, s, gain)
-    ident = SoiptdBatch.from_models([model])
-    w_d, mag_d = mrft_point(ident, clf.beta)
-    k = clf.class_controller(c)
-    ctrl = PdController(kc=k.kc_n / float(mag_d[0]), td_s=k.td_n / float(w_d[0]),
-                        kc_n=k.kc_n, td_n=k.td_n, beta=k.beta,
-                        phase_margin_deg=k.phase_margin_deg)
-    last = cycles[-1]
-    prov = Provenance(
-        classifier=clf.source, class_index=c, probabilities=tuple(float(p) for p in comb),
-        cycle_classes=tuple(int(p) for p in pred), agreement=agreement, cycles_used=n,
-        cycles_to_steady=cycles[0].cycles_to_steady, cycles_total=last.cycles_to_steady,
-        seconds=float(last.stop * dt_s), period_s=period, amplitude=amp,
-        period_error=period_error, shape_rms=shape, time_scale=s, gain_method=config.gain,
-        gain_describing_function=float(gain_df), input_bias=float(input_bias),
-        simulations=sims, inference_ms_per_cycle=infer_ms,
-        wall_s=time.perf_counter() - t_wall)
-    return IdentifiedLoop(model=model, controller=ctrl, provenance=prov)
+    return _Fit(c=c, time_scale=s, gain=gain, gain_df=gain_df, period_error=period_error,
+                shape_rms=shape)
 
 
 def _at(scales: NDArray, sim: _Sim, s: float) -> tuple[float, float]:

@@ -9,9 +9,9 @@ Paper Sec. IV-B: every process ``d`` of the box ``D`` must have a key process ``
   in the 2-D space of ratios ``(log T1/T2, log tau/T2)``. Radii along a ray (the authors'
   geometric spacing) carry no ``J`` information here: the time scale of an identified
   process comes from the measured period at run time (see ``classifier``). The FOIPTD box
-  is the same with the single ratio ``log tau/T``. (The lateral loop really is a FOIPTD
-  behind the closed inner loop, which has no such symmetry; a set on that cascade needs a
-  discrete simulation of it, still missing.)
+  is the same with the single ratio ``log tau/T``. The lateral box (:class:`LateralBox`)
+  is the FOIPTD behind the closed inner (attitude) loop modelled as a first-order lag, which
+  makes it SOIPTD-shaped: the same quotient, coordinates ``(log T_i/T, log tau/T_i)``.
 * **Greedy cover on a dense sample, verified on fresh random processes.** A dense sample of
   the box is thinned to one process per cell of a fine grid of those coordinates; ``J`` is
   computed for every pair; keys are chosen greedily (the candidate that covers most of the
@@ -51,6 +51,7 @@ from dynest.identification.tuning import OptimalPd, TuningConfig, normalise, opt
 __all__ = [
     "SoiptdBox",
     "FoiptdBox",
+    "LateralBox",
     "KeySetConfig",
     "KeySet",
     "build_keyset",
@@ -58,6 +59,7 @@ __all__ = [
     "cross_cost",
     "sorted_optimal_pd",
     "load_keyset",
+    "save_keyset",
 ]
 
 _FORMAT_VERSION = 1
@@ -99,9 +101,9 @@ class SoiptdBox:
 class FoiptdBox:
     """Lateral (outer-loop) box, unit gain: ``e^{-tau s} / ((T s + 1) s)``.
 
-    Built on the bare FOIPTD, not yet on the cascade with the closed inner loop (a discrete
-    simulation of the cascade is missing): normalised at its MRFT the box is a 1-D family
-    in ``tau / T`` and nearly degenerate (``T W >> 1``), so few classes cover it.
+    The bare FOIPTD, without the closed inner loop: normalised at its MRFT the box is a 1-D
+    family in ``tau / T`` and nearly degenerate (``T W >> 1``), so few classes cover it. The
+    lateral loop as the relay sees it, behind the closed inner loop, is :class:`LateralBox`.
     """
 
     T_s: tuple[float, float] = (0.2, 6.0)  # noqa: N815
@@ -125,6 +127,55 @@ class FoiptdBox:
     @staticmethod
     def table(p: FoiptdBatch) -> dict[str, list[float]]:
         return {"T_s": p.T.tolist(), "tau_s": p.tau.tolist()}
+
+
+@dataclass(frozen=True, slots=True)
+class LateralBox:
+    """Lateral (x / y) loop as the relay sees it, unit gain::
+
+        G(s) = e^{-tau s} / ((T_i s + 1)(T s + 1) s)
+
+    The relay drives the tilt-angle setpoint; the autopilot's attitude loop, closed, is
+    modelled as a first-order lag ``T_i`` plus an equivalent delay (lumped into ``tau`` with
+    the position measurement latency); ``T`` is the translational drag time constant
+    (eq. siso_outer). The form is the SOIPTD's, so the processes are
+    :class:`~dynest.identification.processes.SoiptdBatch` with ``T1 = T_i`` (``T1_s``) and
+    ``T2 = T`` (``T2_s``), kept ``T1 <= T2`` (a swap leaves the transfer function unchanged).
+
+    Ranges: ``T_i`` 0.03-0.4 s (closed attitude loops of real multirotors; the simulated FC's
+    pitch loop measures 0.096 s / 0.179 s for its two presets), ``T`` 0.2-6 s, total delay
+    0.5-150 ms.
+    """
+
+    T1_s: tuple[float, float] = (0.03, 0.4)  # noqa: N815 - closed inner loop lag T_i
+    T2_s: tuple[float, float] = (0.2, 6.0)  # noqa: N815 - translational drag T
+    tau_s: tuple[float, float] = (0.0005, 0.15)
+    kind: str = "lateral"
+
+    def __post_init__(self) -> None:
+        for name in ("T1_s", "T2_s", "tau_s"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name} must be 0 < lo <= hi, got {(lo, hi)!r}")
+
+    def sample(self, n: int, rng: np.random.Generator, *, log: bool = False) -> SoiptdBatch:
+        """``n`` processes drawn uniformly (``log``: log-uniformly); ``T1 = min(T_i, T)``."""
+        ti, t, d = (_draw(rng, r, n, log) for r in (self.T1_s, self.T2_s, self.tau_s))
+        return SoiptdBatch.of(1.0, np.minimum(ti, t), np.maximum(ti, t), d)
+
+    @staticmethod
+    def coordinates(p: SoiptdBatch) -> NDArray[np.float64]:
+        """Time-scale-free coordinates ``(log T_i/T, log tau/T_i)``, shape ``(P, 2)``: the MRFT
+        oscillates near ``1 / T_i``, so ``tau / T_i`` is the axis ``J`` varies most along."""
+        return np.column_stack([np.log(p.T1 / p.T2), np.log(p.tau / p.T1)])
+
+    @staticmethod
+    def table(p: SoiptdBatch) -> dict[str, list[float]]:
+        return {"T_i_s": p.T1.tolist(), "T_s": p.T2.tolist(), "tau_s": p.tau.tolist()}
+
+
+Box = SoiptdBox | FoiptdBox | LateralBox
+_BOXES: dict[str, type] = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
 
 
 def _draw(rng: np.random.Generator, bounds: tuple[float, float], n: int, log: bool
@@ -165,8 +216,8 @@ class KeySetConfig:
 class KeySet:
     """Key processes of a box (unit gain, physical representatives) and their controllers."""
 
-    kind: str  # "soiptd" | "foiptd"
-    box: SoiptdBox | FoiptdBox
+    kind: str  # "soiptd" | "foiptd" | "lateral"
+    box: Box
     beta: float  # distinguishing beta
     processes: SoiptdBatch | FoiptdBatch
     pd: OptimalPd
@@ -280,7 +331,7 @@ def _concat_pd(a: OptimalPd, b: OptimalPd) -> OptimalPd:
                         for k in a.__dataclass_fields__})
 
 
-def build_keyset(box: SoiptdBox | FoiptdBox = SoiptdBox(),  # noqa: B008
+def build_keyset(box: Box = SoiptdBox(),  # noqa: B008
                  config: KeySetConfig = KeySetConfig(),  # noqa: B008
                  cache_dir: str | Path | None = None,
                  progress: Callable[[str], None] | None = None) -> KeySet:
@@ -326,7 +377,7 @@ def build_keyset(box: SoiptdBox | FoiptdBox = SoiptdBox(),  # noqa: B008
     out = KeySet(kind=box.kind, box=box, beta=beta, processes=keys, pd=kpd, j_keys=jk,
                  coverage={**coverage, "beta_worst_case": worst}, build_s=time.perf_counter() - t0)
     if path is not None:
-        _save(out, path, config)
+        save_keyset(out, path, config)
     return out
 
 
@@ -351,7 +402,9 @@ def _cache_file(cache_dir: str | Path, box, config: KeySetConfig) -> Path:
     return Path(cache_dir) / f"keyset_{box.kind}_{digest}.npz"
 
 
-def _save(ks: KeySet, path: Path, config: KeySetConfig) -> None:
+def save_keyset(ks: KeySet, path: str | Path, config: KeySetConfig) -> None:
+    """Write ``ks`` as :func:`build_keyset` caches it (``.npz`` + ``.yaml`` summary), atomically."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"pd_{k}": getattr(ks.pd, k) for k in ks.pd.__dataclass_fields__}
     p = ks.processes
@@ -380,11 +433,13 @@ def load_keyset(path: str | Path) -> KeySet:
                              f"expected {_FORMAT_VERSION}")
         pd = OptimalPd(**{k[3:]: data[k] for k in data.files if k.startswith("pd_")})
         boxd = {k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["box"].items()}
-        if meta["kind"] == "soiptd":
-            box: SoiptdBox | FoiptdBox = SoiptdBox(**boxd)
-            proc = SoiptdBatch.of(data["K"], data["T1"], data["T2"], data["tau"])
+        if meta.get("kind") not in _BOXES:
+            raise ValueError(f"{path}: unknown key-set kind {meta.get('kind')!r}")
+        box: Box = _BOXES[meta["kind"]](**boxd)
+        if "T1" in data.files:
+            proc: SoiptdBatch | FoiptdBatch = SoiptdBatch.of(data["K"], data["T1"], data["T2"],
+                                                             data["tau"])
         else:
-            box = FoiptdBox(**boxd)
             proc = FoiptdBatch.of(data["K"], data["T"], data["tau"])
         return KeySet(kind=meta["kind"], box=box, beta=float(meta["beta"]), processes=proc,
                       pd=pd, j_keys=data["j_keys"], coverage=meta["coverage"],

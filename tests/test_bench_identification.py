@@ -15,7 +15,9 @@ from dynest.tools.cli import build_parser
 KEYS = ("j_within_1_10_fraction", "j_mean", "j_max", "cycles_to_steady_median",
         "inference_ms", "classes_soiptd", "classes_foiptd", "n", "refused", "noise", "seed",
         "errors", "refusal_reasons", "foiptd_note", "seconds_to_steady_median",
-        "identify_wall_s_median")
+        "identify_wall_s_median", "agreement_median", "conflict_median", "conflict_p90",
+        "fallback_class_used", "noise_estimate_median", "cycles_used_min",
+        "j_above_1_10_with_full_agreement", "j_above_1_10_with_partial_agreement")
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +33,8 @@ def test_small_run_returns_the_keys_with_sane_values(small):
     for key in KEYS:
         assert key in r, key
     assert r["n"] == 3 and r["seed"] == 1 and r["noise"] == 0.02
-    assert r["classes_soiptd"] == 6 and r["classes_foiptd"] == 1
-    assert "future work" in r["foiptd_note"]
+    assert r["classes_soiptd"] == 6 and r["classes_foiptd"] == 9
+    assert "cascade" in r["foiptd_note"]
     assert r["identified"] + r["refused"] == 3
     assert sum(r["refusal_reasons"].values()) == r["refused"]
     assert 0.0 <= r["j_within_1_10_fraction"] <= 1.0
@@ -46,6 +48,12 @@ def test_small_run_returns_the_keys_with_sane_values(small):
             s = r["errors"][name]
             assert 0.0 <= s["median_abs"] <= s["p90_abs"] <= s["max_abs"]
         assert r["errors"]["gain_at_w0"]["max_abs"] < 0.1
+        # confidence figures: a refusal happens at conflict >= 0.5, so identified ones are below
+        assert 0.0 <= r["agreement_median"] <= 1.0
+        assert 0.0 <= r["conflict_median"] <= r["conflict_p90"] < 0.5
+        assert 0.01 < r["noise_estimate_median"] < 0.03  # 2 sigma = 2 % simulated
+        assert (r["j_above_1_10_with_full_agreement"] + r["j_above_1_10_with_partial_agreement"]
+                == round(r["identified"] * (1 - r["j_within_1_10_fraction_of_identified"])))
     json.loads(json.dumps(r))  # JSON-able as is
     assert all(not isinstance(v, float) or math.isfinite(v) for v in r.values())
 
@@ -65,3 +73,17 @@ def test_cli_wiring():
 def test_bad_arguments_are_refused():
     with pytest.raises(InputError, match="n >= 1"):
         bench_identification(n=0, progress=False)
+
+
+def test_cli_prints_one_object_with_the_lateral_box(capsys):
+    from dynest.tools.cli import main
+
+    rc = main(["bench", "identification", "--n", "1", "--lateral-n", "1", "--no-vehicles",
+               "--seed", "4", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)  # exactly one JSON object
+    assert out["classes_foiptd"] == out["lateral"]["classes_foiptd"] == 9
+    assert out["lateral"]["n"] == 1 and out["n"] == 1
+    assert "vehicles" not in out
+    for key in ("j_within_1_10_fraction", "cycles_to_steady_median", "inference_ms"):
+        assert key in out["lateral"]

@@ -60,6 +60,20 @@ def test_bench_sim_json(capsys):
     assert result["disturbances"]["wind"]["enabled"] is True
 
 
+def test_bench_vehicle_identification_json(capsys):
+    rc = main(["bench", "vehicle-identification", "--preset", "small_1kg", "--loop",
+               "altitude", "--seed", "0", "--json"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)  # exactly one JSON object
+    assert result["disturbances_on"] is True
+    assert result["disturbances"]["small_1kg"]["wind"]["enabled"] is True
+    (row,) = result["rows"]
+    assert (row["preset"], row["loop"]) == ("small_1kg", "altitude")
+    assert row["phase"] in ("done", "aborted")
+    assert (row["abort_reason"] is not None) == (row["phase"] == "aborted")
+    assert row["true"]["K"] > 0 and row["relay_cycles"] > 0
+
+
 def test_console_script_installed():
     exe = shutil.which("dynest", path=str(Path(sys.executable).parent))
     assert exe is not None

@@ -295,19 +295,51 @@ def test_refuses_another_relay_or_sample_rate(one_run, clf):
     _refused("sample rate", y, u, 0.002, relay, sign=sign, classifier=clf)
 
 
-def test_refuses_disagreeing_cycles(one_run, clf, monkeypatch):
-    """Successive cycles of near-inequivalent classes (J = inf between keys 1 and 0)."""
-    y, u, sign, relay = one_run
+def _alternating(clf, monkeypatch, classes=(0, 1), split=False):
+    """The network made to call successive inputs alternately ``classes`` (certain), or,
+    with ``split``, to give every input the same probability for each of them."""
     real = clf.classify
 
-    def alternating(x):
+    def fake(x):
         p = np.zeros((len(x), clf.n_classes))
-        p[np.arange(len(x)), np.arange(len(x)) % 2] = 1.0
+        if split:
+            p[:, list(classes)] = 1.0 / len(classes)
+        else:
+            p[np.arange(len(x)), np.asarray(classes)[np.arange(len(x)) % len(classes)]] = 1.0
         real(x)  # still validated
         return p
 
-    monkeypatch.setattr(clf, "classify", alternating)
-    _refused("successive cycles disagree", y, u, DT, relay, sign=sign, classifier=clf)
+    monkeypatch.setattr(clf, "classify", fake)
+
+
+def test_refuses_ambiguous_cycles(one_run, clf, monkeypatch):
+    """The network undecided between classes that are not near-equivalent (J = inf between
+    keys 1 and 0), on every cycle and on their average: the run is refused."""
+    y, u, sign, relay = one_run
+    _alternating(clf, monkeypatch, (0, 1), split=True)
+    _refused("ambiguous classification", y, u, DT, relay, sign=sign, classifier=clf)
+    _refused("ambiguous classification", y, u, DT, relay, sign=sign, classifier=clf,
+             config=IdentifyConfig(decision="product"))
+
+
+def test_disagreement_between_near_equivalent_classes_is_not_a_refusal(one_run, clf,
+                                                                       monkeypatch):
+    """Classes 1 and 4 are near-equivalent (J 1.03 between keys): cycles alternating
+    between them agree, and the loop is identified as one of them."""
+    y, u, sign, relay = one_run
+    assert clf.agree(1, 4)
+    _alternating(clf, monkeypatch, (1, 4))
+    out = identify_loop(y, u, DT, relay, sign=sign, classifier=clf)
+    assert out.provenance.class_index in (1, 4)
+    assert out.provenance.agreement == 1.0 and out.provenance.conflict < 1e-3
+
+
+def test_agreement_rule_on_request(one_run, clf, monkeypatch):
+    """``min_agreement`` still refuses on disagreeing successive cycles when asked to."""
+    y, u, sign, relay = one_run
+    _alternating(clf, monkeypatch, (0, 3))  # J(0, 3) = 1.41 between the keys: disagree
+    _refused("successive cycles disagree", y, u, DT, relay, sign=sign, classifier=clf,
+             config=IdentifyConfig(min_agreement=0.9))
 
 
 def test_sign_derived_from_the_relay_output(one_run, clf):

@@ -10,6 +10,7 @@ import pytest
 from dynest.identification.keyset import (
     FoiptdBox,
     KeySetConfig,
+    LateralBox,
     SoiptdBox,
     build_keyset,
     cross_cost,
@@ -88,3 +89,32 @@ def test_config_validation():
         KeySetConfig(build_j=1.2)
     with pytest.raises(ValueError, match="T1_s"):
         SoiptdBox(T1_s=(0.3, 0.1))
+
+
+def test_lateral_box_is_soiptd_shaped_with_inner_lag_first():
+    """The lateral box (FOIPTD behind the closed inner loop) samples SOIPTD-shaped processes
+    with T1 = T_i <= T2 = T, inside its ranges, and time-scale-free coordinates."""
+    box = LateralBox()
+    p = box.sample(500, np.random.default_rng(7))
+    assert np.all(p.T1 <= p.T2)
+    assert p.T1.min() >= box.T1_s[0] and p.T1.max() <= box.T1_s[1]
+    assert p.T2.min() >= box.T2_s[0] and p.T2.max() <= box.T2_s[1]
+    assert p.tau.min() >= box.tau_s[0] and p.tau.max() <= box.tau_s[1]
+    c = box.coordinates(p)
+    np.testing.assert_allclose(box.coordinates(p.scaled(time=3.7)), c, atol=1e-12)
+    assert np.all(c[:, 0] <= 0)
+    assert set(box.table(p.take([0, 1]))) == {"T_i_s", "T_s", "tau_s"}
+    with pytest.raises(ValueError, match="tau_s"):
+        LateralBox(tau_s=(0.2, 0.1))
+
+
+def test_lateral_key_set_round_trips_through_the_cache(tmp_path):
+    small = LateralBox(T1_s=(0.05, 0.1), T2_s=(0.5, 1.5), tau_s=(0.005, 0.02))
+    cfg = KeySetConfig(dense_draws=100, grid_cells=4, verify_samples=10, verify_rounds=1,
+                       beta_probe_samples=4, beta_candidates=(-0.8,), tuning=FAST)
+    ks = build_keyset(small, cfg, cache_dir=tmp_path)
+    files = list(tmp_path.glob("keyset_lateral_*.npz"))
+    assert len(files) == 1
+    again = load_keyset(files[0])
+    assert again.kind == "lateral" and again.box == small and len(again) == len(ks)
+    np.testing.assert_array_equal(again.processes.T1, ks.processes.T1)

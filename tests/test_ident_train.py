@@ -116,3 +116,33 @@ def test_shipped_soiptd_model_matches_its_manifest_and_classifies():
     metrics = manifest["metrics"]
     assert metrics["held_out"]["j_accuracy"] >= 0.9  # one cycle
     assert metrics["held_out_per_run"]["j_accuracy"] >= 0.95  # a run's cycles combined
+
+
+def test_plan_by_kind_keeps_the_default_and_selects_the_lateral_box():
+    from dynest.identification.keyset import FoiptdBox, LateralBox
+    from dynest.tools.train.run import KINDS, TrainPlan
+
+    plan = TrainPlan()
+    assert plan.with_kind(None) == plan  # default unchanged: soiptd (+ the foiptd note)
+    assert [b.kind for b in plan.boxes] == ["soiptd", "foiptd"]
+    assert plan.with_kind("lateral").boxes == (LateralBox(),)
+    assert [b.kind for b in plan.with_kind("all").boxes] == ["soiptd", "foiptd", "lateral"]
+    assert set(KINDS) == {"soiptd", "foiptd", "lateral", "all"}
+    lat = plan.data_for(LateralBox())
+    assert lat.gain_range != plan.data.gain_range and lat.processes == plan.data.processes
+    assert plan.data_for(SoiptdBox()) == plan.data == plan.data_for(FoiptdBox())
+    with pytest.raises(ValueError, match="unknown kind"):
+        plan.with_kind("roll")
+
+
+def test_lateral_training_data_come_from_the_cascade_box():
+    from dynest.identification.keyset import LateralBox
+    from dynest.identification.processes import SoiptdBatch
+
+    box = LateralBox(T1_s=(0.03, 0.05), T2_s=(0.3, 0.6), tau_s=(0.001, 0.004))
+    keys = build_keyset(box, KEYS_CFG)
+    data = _generate(keys, DataConfig(processes=8, cycles_per_run=1, seed=3))
+    p = data.processes
+    assert keys.kind == "lateral" and isinstance(p, SoiptdBatch) and np.all(p.T1 <= p.T2)
+    assert p.T1.min() >= 0.03 and p.T2.max() <= 0.6 and p.tau.max() <= 0.004
+    assert data.x.shape[1:] == (2, 200) and len(data.x) >= 6

@@ -8,6 +8,7 @@ Subcommands (only ones that work exist):
 ``dynest bench accuracy`` dynest vs raw / low-pass / kinematic-EKF baselines on the simulator
 ``dynest bench filters`` microseconds per filter tick, against filterpy's EKF on the same model
 ``dynest bench identification`` DNN-MRFT identification of random box processes: J, errors, cycles
+``dynest bench vehicle-identification`` closed-loop MRFT on the simulated vehicles, loop by loop
 ``dynest config``        validate a configuration file and print it with defaults filled in
 ``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
 
@@ -157,10 +158,48 @@ def _cmd_bench_filters(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_identification(args: argparse.Namespace) -> int:
+    """SOIPTD box, then the lateral (cascade) box, then the simulated vehicles: one object."""
     from dynest.tools.bench.identification import bench_identification, format_report
 
     result = bench_identification(n=args.n, seed=args.seed, noise=args.noise,
                                   workers=args.workers)
+    parts = [format_report(result)]
+    if not args.no_lateral:
+        from dynest.tools.bench.identification_lateral import bench_lateral, format_lateral
+
+        n_lat = args.lateral_n if args.lateral_n is not None else args.n
+        result["lateral"] = lat = bench_lateral(n=n_lat, seed=args.seed, noise=args.noise)
+        parts.append(format_lateral(lat))
+    if not args.no_vehicles:
+        from dynest.tools.bench.identification_vehicle import (
+            bench_vehicle_identification,
+            identify_lateral_record,
+        )
+        from dynest.tools.bench.identification_vehicle import format_report as format_vehicles
+
+        result["vehicles"] = veh = bench_vehicle_identification(
+            seed=args.seed, lateral_identify=identify_lateral_record)
+        parts.append(format_vehicles(veh))
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    else:
+        print("\n\n".join(parts))
+    return 0
+
+
+def _cmd_bench_vehicle_identification(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.identification_vehicle import (
+        LOOPS,
+        PRESETS,
+        bench_vehicle_identification,
+        format_report,
+        identify_lateral_record,
+    )
+
+    result = bench_vehicle_identification(
+        presets=tuple(args.preset or PRESETS), seed=args.seed, calm=args.calm,
+        loops=tuple(args.loop or LOOPS),
+        lateral_identify=None if args.soiptd_lateral else identify_lateral_record)
     if args.json:
         print(json.dumps(result, sort_keys=True))
     else:
@@ -191,7 +230,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         ) from exc
     from dynest.tools.train.run import run_training
 
-    run_training(args.out, quick=args.quick, cache_dir=args.cache)
+    run_training(args.out, quick=args.quick, cache_dir=args.cache, kind=args.kind)
     return 0
 
 
@@ -269,8 +308,30 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output noise, 2 sigma as a fraction of the amplitude (default 0.02)")
     p_bid.add_argument("--workers", type=int, default=1,
                        help="parallel processes (default 1; >1 contends the inference timing)")
+    p_bid.add_argument("--lateral-n", type=int, default=None,
+                       help="random lateral (cascade) processes (default: --n)")
+    p_bid.add_argument("--no-lateral", action="store_true", help="skip the lateral box")
+    p_bid.add_argument("--no-vehicles", action="store_true",
+                       help="skip the closed-loop runs on the simulated vehicles")
     p_bid.add_argument("--json", action="store_true", help="print one JSON object")
     p_bid.set_defaults(func=_cmd_bench_identification)
+    p_bvid = bench_sub.add_parser(
+        "vehicle-identification",
+        help="closed-loop MRFT on the simulated vehicles (roll, pitch, altitude, x, y), "
+             "disturbances on: identified vs true lumped parameters, J")
+    p_bvid.add_argument("--preset", action="append", choices=("small_1kg", "heavy_4kg"),
+                        help="vehicle preset (repeatable; default: small_1kg and heavy_4kg)")
+    p_bvid.add_argument("--loop", action="append",
+                        choices=("roll", "pitch", "altitude", "x", "y"),
+                        help="loop (repeatable; default: all five)")
+    p_bvid.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    p_bvid.add_argument("--soiptd-lateral", action="store_true",
+                        help="x / y through the SOIPTD classifier (diagnosis; default: the "
+                             "lateral classifier built on the cascade)")
+    p_bvid.add_argument("--calm", action="store_true",
+                        help="wind off (diagnosis; every other disturbance stays on)")
+    p_bvid.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bvid.set_defaults(func=_cmd_bench_vehicle_identification)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)
@@ -282,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="output directory (default: the package's identification/models)")
     p_train.add_argument("--cache", metavar="DIR",
                          help="key-set cache (default ~/.cache/dynest/keysets)")
+    p_train.add_argument("--kind", choices=("soiptd", "foiptd", "lateral", "all"),
+                         help="train one box only (default: soiptd, plus the degenerate "
+                              "foiptd note; lateral: the cascade with the closed inner loop)")
     p_train.set_defaults(func=_cmd_train)
     return parser
 

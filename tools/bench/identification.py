@@ -19,7 +19,11 @@ fraction ``<= 1.10`` over *all* processes (a refusal counts as a failure, and re
 reported apart with their reasons), mean and max over the identified ones; relative errors of
 ``K``, ``T_prop``, ``T_drag``, ``tau`` (median and p90 of ``|error|``, plus the signed median),
 of ``K / T_drag`` and of ``|G(j W0)|`` at the measured oscillation frequency; cycles and
-seconds to steady state; network inference per cycle; identification wall time per loop.
+seconds to steady state; network inference per cycle; identification wall time per loop;
+the identified loops' confidence figures (provenance): agreement of successive cycles'
+classes, ``conflict`` (probability of the classes not near-equivalent to the identified
+one), how often a fallback class was fitted, the estimated output noise, and the runs with
+``J > 1.10`` split by whether their cycles all agreed.
 
 The class shape pins the process only up to ``J <= 1.10``: the gain at the oscillation
 frequency is what the exact gain recovery makes right, ``K`` and ``T_drag`` separately are
@@ -47,13 +51,20 @@ TARGETS = {  # issue 4, "Benchmark"
     "cycles_to_steady_median_max": 10,
     "inference_ms_max": 1.0,
 }
-CLASSES_FOIPTD = 1
 FOIPTD_NOTE = (
-    "FOIPTD (lateral x / y): the bare FOIPTD box normalised at its MRFT is degenerate, its key "
-    "set has 1 class (identification/models/README.md), so no network is trained or shipped "
-    "and there is nothing to benchmark; the lateral key set built on the cascade with the "
-    "closed inner loop, and its network, are future work. No lateral figures are reported."
+    "FOIPTD (lateral x / y): the bare FOIPTD box normalised at its MRFT is degenerate (1 class), "
+    "so the lateral key set and network are built on the FOIPTD in cascade with the closed "
+    "inner (attitude) loop (identification/models/README.md, 'lateral'); classes_foiptd counts "
+    "that set, and its figures are in the 'lateral' section of dynest bench identification."
 )
+
+
+def _classes_foiptd() -> int:
+    from dynest.identification.lateral import lateral_classifier
+
+    return int(lateral_classifier().n_classes)
+
+
 PERIODS = 14.0  # oscillation periods simulated per run (skip + steady cycles + margin)
 CHUNK = 50  # processes simulated per batch (sorted by period)
 
@@ -90,7 +101,8 @@ def _identify_one(task: tuple) -> dict:
             "model": (m.K, m.T_prop_s, m.T_drag_s, m.tau_s), "class": p.class_index,
             "cycles_to_steady": p.cycles_to_steady, "cycles_used": p.cycles_used,
             "seconds": p.seconds, "period_s": p.period_s,
-            "inference_ms": p.inference_ms_per_cycle}
+            "inference_ms": p.inference_ms_per_cycle, "agreement": p.agreement,
+            "conflict": p.conflict, "candidates": len(p.candidates), "noise": p.noise}
 
 
 def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator):
@@ -210,6 +222,9 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
     inf_ms = np.array([records[i]["inference_ms"] for i in ok])
     wall = np.array([records[i]["wall_s"] for i in range(n)])
     reasons = Counter(_reason_key(records[i]["refused"]) for i in refused)
+    agreement = np.array([records[i]["agreement"] for i in ok])
+    conflict = np.array([records[i]["conflict"] for i in ok])
+    fallback = np.array([records[i]["candidates"] > 1 for i in ok], dtype=bool)
 
     def med(a):
         return float(np.median(a)) if a.size else None
@@ -253,12 +268,23 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
         "seconds_identified_median": med(sec_used),
         "seconds_identified_max": mx(sec_used),
         "cycles_used_median": med(np.array([records[i]["cycles_used"] for i in ok], float)),
+        "cycles_used_min": (min(records[i]["cycles_used"] for i in ok) if ok else None),
+        # confidence figures of the identified loops (provenance): agreement of successive
+        # cycles, conflicting probability; J > 1.10 split by whether the cycles all agreed
+        "agreement_median": med(agreement),
+        "agreement_below_1_fraction": float(np.mean(agreement < 1)) if ok else None,
+        "conflict_median": med(conflict),
+        "conflict_p90": float(np.percentile(conflict, 90)) if ok else None,
+        "fallback_class_used": int(np.sum(fallback)),
+        "noise_estimate_median": med(np.array([records[i]["noise"] for i in ok])),
+        "j_above_1_10_with_full_agreement": int(np.sum((j_ok > clf.j_max) & (agreement == 1))),
+        "j_above_1_10_with_partial_agreement": int(np.sum((j_ok > clf.j_max) & (agreement < 1))),
         "inference_ms": med(inf_ms),
         "inference_ms_max": mx(inf_ms),
         "identify_wall_s_median": float(np.median(wall)),
         "identify_wall_s_max": float(np.max(wall)),
         "classes_soiptd": int(clf.n_classes),
-        "classes_foiptd": CLASSES_FOIPTD,
+        "classes_foiptd": _classes_foiptd(),
         "classes_per_identified": dict(sorted(Counter(
             str(records[i]["class"]) for i in ok).items())),
         "foiptd_note": FOIPTD_NOTE,
@@ -338,8 +364,14 @@ def format_report(result: dict[str, Any]) -> str:
         f"{_f(r['inference_ms_max'], '.3f')} (target <= {r['targets']['inference_ms_max']:g})",
         f"identify wall time   median {r['identify_wall_s_median']:.2f} s per loop, max "
         f"{r['identify_wall_s_max']:.2f} s",
+        f"confidence           agreement median {_f(r['agreement_median'], '.2f')} (below 1 "
+        f"in {_f(r['agreement_below_1_fraction'] and 100 * r['agreement_below_1_fraction'], '.0f')} "  # noqa: E501
+        f"%), conflict median {_f(r['conflict_median'], '.3f')}, p90 "
+        f"{_f(r['conflict_p90'], '.3f')}; fallback class used {r['fallback_class_used']}; "
+        f"J > 1.10 with full / partial agreement {r['j_above_1_10_with_full_agreement']} / "
+        f"{r['j_above_1_10_with_partial_agreement']}",
         f"classes              soiptd {r['classes_soiptd']}, foiptd {r['classes_foiptd']} "
-        "(degenerate bare box)",
+        "(the lateral cascade)",
     ]
     if r["refusal_reasons"]:
         lines.append("refusals by reason:")

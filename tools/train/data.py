@@ -45,6 +45,7 @@ from dynest.identification.cycles import (
 from dynest.identification.keyset import (
     FoiptdBox,
     KeySet,
+    LateralBox,
     SoiptdBox,
     cross_cost,
     sorted_optimal_pd,
@@ -137,7 +138,7 @@ def draw_processes(keys: KeySet, n: int, rng: np.random.Generator, cfg: DataConf
         return np.clip(t * scale * np.exp(rng.normal(0.0, cfg.near_key_spread, n_near)),
                        *bounds)
 
-    if isinstance(box, SoiptdBox):
+    if isinstance(box, SoiptdBox | LateralBox):  # lateral: SOIPTD-shaped, T1 = T_i, T2 = T
         t1, t2 = jiggle(kp.T1, box.T1_s), jiggle(kp.T2, box.T2_s)
         near = SoiptdBatch.of(1.0, np.minimum(t1, t2), np.maximum(t1, t2),
                               jiggle(kp.tau, box.tau_s))

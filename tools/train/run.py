@@ -1,4 +1,15 @@
-"""``dynest train``: key sets -> simulated cycles -> network -> ONNX + manifest, per box."""
+"""``dynest train``: key sets -> simulated cycles -> network -> ONNX + manifest, per box.
+
+Boxes by kind (``run_training(kind=...)``, CLI ``--kind``): ``soiptd`` (attitude, altitude),
+``foiptd`` (bare lateral FOIPTD: a degenerate one-class set, nothing shipped), ``lateral``
+(the FOIPTD behind the closed inner loop, :class:`~dynest.identification.keyset.LateralBox`),
+``all``. No kind: the plan's default boxes (``soiptd`` and ``foiptd``, as before).
+
+Manifest ``kind`` is the transfer-function form of the classes, what the run-time
+classifier simulates (``soiptd`` for the SOIPTD and the SOIPTD-shaped lateral box);
+``box_kind`` names the box (``soiptd`` | ``lateral``), as do the file names
+(``<box_kind>.onnx``, ``.yaml``, ``_heldout_sample.npz``, ``_keyset.npz``).
+"""
 
 from __future__ import annotations
 
@@ -13,15 +24,29 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from dynest.identification.keyset import FoiptdBox, KeySet, KeySetConfig, SoiptdBox, build_keyset
+from dynest.identification.keyset import (
+    FoiptdBox,
+    KeySet,
+    KeySetConfig,
+    LateralBox,
+    SoiptdBox,
+    build_keyset,
+    save_keyset,
+)
 from dynest.identification.processes import SoiptdBatch
 from dynest.tools.train.data import CycleSet, DataConfig, generate
 from dynest.tools.train.model import NetConfig, evaluate, export_onnx, predict, soft_targets, train
 
-__all__ = ["MANIFEST_FORMAT", "TrainPlan", "run_training", "class_table"]
+__all__ = ["MANIFEST_FORMAT", "KINDS", "TrainPlan", "run_training", "class_table"]
 
 MANIFEST_FORMAT = "dynest-classifier/1"
 PACKAGE_MODELS = Path(__file__).resolve().parents[2] / "identification" / "models"
+BOXES = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
+KINDS = (*BOXES, "all")  # the CLI's --kind choices
+# lateral: K = g T (m/s per rad, T 0.2-6 s); the relay commands a tilt angle of 0.05-0.2 rad
+# (position relays in flight configs: 0.1-0.2). Both only set units (the features are
+# amplitude-normalised), recorded in the manifest's training ranges
+_LATERAL_DATA = {"gain_range": (2.0, 60.0), "h_range": (0.05, 0.2)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +63,22 @@ class TrainPlan:
                                        verify_rounds=1, beta_probe_samples=16),
                    data=DataConfig(processes=300), net=NetConfig(epochs=10))
 
+    def data_for(self, box) -> DataConfig:
+        """The data configuration of one box (lateral: its gain and relay ranges)."""
+        if isinstance(box, LateralBox):
+            return dataclasses.replace(self.data, **_LATERAL_DATA)
+        return self.data
+
+    def with_kind(self, kind: str | None) -> TrainPlan:
+        """The plan restricted to one kind (``all``: every box; ``None``: unchanged)."""
+        if kind is None:
+            return self
+        if kind == "all":
+            return dataclasses.replace(self, boxes=tuple(b() for b in BOXES.values()))
+        if kind not in BOXES:
+            raise ValueError(f"unknown kind {kind!r}; choose one of {', '.join(KINDS)}")
+        return dataclasses.replace(self, boxes=(BOXES[kind](),))
+
 
 def class_table(keys: KeySet) -> list[dict]:
     """One entry per class: unit-gain representative, normalised model, optimal PD."""
@@ -45,16 +86,20 @@ def class_table(keys: KeySet) -> list[dict]:
     w = pd.w_d_rad_s
     rows = []
     for i in range(len(keys)):
+        extra = {}
         if isinstance(p, SoiptdBatch):
             model = {"T_prop_s": float(p.T1[i]), "T_drag_s": float(p.T2[i]),
                      "tau_s": float(p.tau[i])}
+            if isinstance(keys.box, LateralBox):  # the same model in the lateral loop's terms
+                extra = {"model_lateral": {"T_i_s": float(p.T1[i]), "T_s": float(p.T2[i]),
+                                           "tau_s": float(p.tau[i])}}
             norm = {"T_prop": float(p.T1[i] * w[i]), "T_drag": float(p.T2[i] * w[i]),
                     "tau": float(p.tau[i] * w[i])}
         else:
             model = {"T_s": float(p.T[i]), "tau_s": float(p.tau[i])}
             norm = {"T": float(p.T[i] * w[i]), "tau": float(p.tau[i] * w[i])}
         rows.append({
-            "class": i, "model_unit_gain": model, "model_normalised": norm,
+            "class": i, "model_unit_gain": model, **extra, "model_normalised": norm,
             "w_d_rad_s": float(w[i]), "mag_d": float(pd.mag_d[i]),
             "controller": {"kc_n": float(pd.kc_n[i]), "td_n": float(pd.td_n[i]),
                            "kc": float(pd.kc[i]), "td_s": float(pd.td_s[i]),
@@ -109,12 +154,13 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
     if len(keys) < 2:
         note = (f"[{box.kind}] key set has {len(keys)} class(es): the box is degenerate for "
                 "this relay (bare FOIPTD normalised at its MRFT); no network trained or "
-                "shipped. The lateral loop needs the set built on the cascade with the closed "
-                "inner loop (future work).")
+                "shipped. The lateral loop is classified on the cascade with the closed "
+                "inner loop instead: kind 'lateral'.")
         say(note)
         return {"kind": box.kind, "classes": len(keys), "shipped": False, "reason": note,
                 "keyset": keys.summary()}
-    data: CycleSet = generate(keys, plan.data, progress=say)
+    dcfg = plan.data_for(box)
+    data: CycleSet = generate(keys, dcfg, progress=say)
     tr, ho = data.split(False), data.split(True)
     targets = soft_targets(data.j[data.process], plan.net.temperature)
     jrows = data.j[data.process]
@@ -137,27 +183,32 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
     check = _onnx_check(onnx_path, data.x[ho], prob_ho)
     held = {"x": data.x[ho[:64]], "label": data.label[ho[:64]], "j": jrows[ho[:64]]}
     np.savez_compressed(out_dir / f"{box.kind}_heldout_sample.npz", **held)
-    feats = data.features if hasattr(data, "features") else plan.data.features
+    save_keyset(keys, out_dir / f"{box.kind}_keyset.npz", plan.keyset)
+    feats = data.features if hasattr(data, "features") else dcfg.features
+    form = "soiptd" if isinstance(keys.processes, SoiptdBatch) else "foiptd"
     manifest = {
-        "format": MANIFEST_FORMAT, "kind": box.kind, "model_file": onnx_path.name,
+        "format": MANIFEST_FORMAT, "kind": form, "box_kind": box.kind,
+        "model_file": onnx_path.name,
         "beta": keys.beta, "j_max": plan.keyset.j_max,
         "input": {"name": "cycle", "shape": [2, int(data.x.shape[2])], "dtype": "float32",
                   "rows": ["process output (centred, / half peak-to-peak)",
                            "relay output / h"]},
         "output": {"name": "probabilities", "classes": len(keys)},
         "features": dataclasses.asdict(feats),
-        "relay": {**dataclasses.asdict(plan.data.relay), "beta": keys.beta,
+        "relay": {**dataclasses.asdict(dcfg.relay), "beta": keys.beta,
                   "peak_noise_band": None,
-                  "peak_noise_band_fraction_of_amplitude": plan.data.peak_band},
-        "sample_rate_hz": 1.0 / plan.data.dt_s,
+                  "peak_noise_band_fraction_of_amplitude": dcfg.peak_band},
+        "sample_rate_hz": 1.0 / dcfg.dt_s,
         "training_ranges": {"box": keys.summary()["box"],
-                            "gain": list(plan.data.gain_range), "h": list(plan.data.h_range),
-                            "bias_max_h": plan.data.bias_max, "noise_max": plan.data.noise_max,
-                            "sample_time_jitter": plan.data.jitter},
+                            "gain": list(dcfg.gain_range), "h": list(dcfg.h_range),
+                            "bias_max_h": dcfg.bias_max, "noise_max": dcfg.noise_max,
+                            "sample_time_jitter": dcfg.jitter},
         "classes": class_table(keys),
         "keyset": {"classes": len(keys), "coverage": keys.coverage, "build_s": keys.build_s,
                    "j_keys": np.where(np.isfinite(keys.j_keys), keys.j_keys, 1e9).tolist()},
-        "seed": {"data": plan.data.seed, "net": plan.net.seed, "keyset": plan.keyset.seed},
+        "seed": {"data": dcfg.seed, "net": plan.net.seed, "keyset": plan.keyset.seed},
+        "data": {"processes": dcfg.processes, "holdout_fraction": dcfg.holdout_fraction,
+                 "cycles_per_run": dcfg.cycles_per_run, "peak_band": dcfg.peak_band},
         "network": dataclasses.asdict(plan.net),
         "versions": _versions(),
         "metrics": {**metrics, **check,
@@ -178,10 +229,12 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
 
 def run_training(out_dir: str | Path | None = None, *, quick: bool = False,
                  cache_dir: str | Path | None = None,
-                 progress: Callable[[str], None] = print) -> list[dict]:
-    """Train every box of the plan; ONNX models and manifests into ``out_dir``
-    (default: the package's ``identification/models``)."""
-    plan = TrainPlan.quick() if quick else TrainPlan()
+                 progress: Callable[[str], None] = print,
+                 kind: str | None = None) -> list[dict]:
+    """Train every box of the plan (``kind``: only that box, see the module docstring);
+    ONNX models and manifests into ``out_dir`` (default: the package's
+    ``identification/models``)."""
+    plan = (TrainPlan.quick() if quick else TrainPlan()).with_kind(kind)
     out = Path(out_dir) if out_dir is not None else PACKAGE_MODELS
     cache = (Path(cache_dir) if cache_dir is not None
              else Path.home() / ".cache" / "dynest" / "keysets")

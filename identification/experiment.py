@@ -1,0 +1,725 @@
+"""One loop's MRFT experiment in flight: a pure, sample-driven state machine.
+
+:class:`MrftExperiment` is fed the product's samples (:mod:`dynest.companion.samples`) in
+arrival order and answers every sample with what to command *now*::
+
+    SETTLE  -> Hold()              the autopilot flies; trim learned, wait for a quiet start
+    EXCITE  -> ActuatorSetpoint    roll / pitch / altitude: relay on the differential
+                                   command or the collective, NaN axes left to the autopilot
+                                   (SET_ACTUATOR_CONTROL_TARGET group 0)
+            -> AttitudeSetpoint    x / y: relay on the tilt angle, the autopilot holds the
+                                   altitude (SET_ATTITUDE_TARGET, thrust None)
+    DONE / ABORTED -> Release(reason)  stop injecting and hand control back at once
+
+No I/O and no wall clock: time is the samples' ``t_us`` (measurement time).
+
+**Loops and units.** The process output ``y`` is the Euler roll / pitch angle (rad, ZYX
+from the attitude estimate; positive right wing down / nose up), the height up
+``-z_ned`` (m) or the NED ``x`` / ``y`` position (m). The relay output ``u`` is in the unit
+the lumped model's ``K`` is defined in (paper eqs. siso_attitude, siso_altitude,
+siso_outer): the normalised differential command of the unit-factor quad-X mixer
+(``m_i = T + ROLL_i u_roll + ...``, as the autopilot's mixer applies an actuator override),
+the normalised collective, or the tilt angle (rad). What is applied is ``trim + s u`` with
+``s = sign(K)`` of the loop (``x``: nose up accelerates backwards, ``K < 0``, so ``s = -1``),
+so that the relay always sees a positive-gain process (the ``identification.processes``
+convention); the recorded ``y`` is the output minus the reference: the output at the start of the
+excitation (for roll / pitch its mean over the quiet window, i.e. the lean the autopilot
+was holding, so that the relay does not set the vehicle drifting).
+
+**Trim.** ``trim=None`` learns it in the settle phase: the mean of the autopilot's own
+command of that axis (:class:`CommandSample`, from the motor outputs: differential command
+or hover collective) for roll / pitch / altitude, the mean tilt angle for x / y (the lean
+that holds the vehicle against the wind). Roll / pitch fall back to 0 when no command
+sample arrived; altitude then aborts (the hover collective is not known).
+
+**Fixed-rate relay.** The relay runs on a fixed grid at ``rate_hz`` (the classifier's
+training rate), anchored at the first sample of the excitation: a sample stamped ``t``
+advances every grid tick ``t_k <= t`` with its value (sample-and-hold of the newest
+measurement; samples at the grid rate give exactly one tick each, a slower or jittery stream
+repeats the value). The recorded ``(y, u, sign)`` are on that grid, ``dt = 1 / rate_hz``, so
+:func:`~dynest.identification.identify.identify_loop` gets the uniform record and the same
+relay it will simulate. Running the relay at each sample instead would make the peak
+confirmation and hold-off depend on the stream rate and leave a non-uniform record.
+
+**Peak band.** The relay's peak band (:class:`~dynest.identification.relay.MrftConfig`) is
+set from the data: ``peak_band_fraction`` of the last complete cycle's half peak-to-peak (the
+classifier's manifest uses 0.1 of the amplitude), never below ``band_noise_factor`` times the
+settle-phase noise (white-noise std from first differences), which is also the start value;
+the final band is in :attr:`ExperimentRecord.relay` (the identification simulates with it).
+
+**Done** when the steady-cycle detection of :mod:`~dynest.identification.cycles` (the
+classifier's feature settings: ``skip_cycles`` start-up cycles, then ``steady_cycles``
+cycles agreeing with their predecessor) finds a steady cycle and ``cycles_after_steady``
+further cycles stay within its period / amplitude tolerances of it, as the identification
+will check. A disturbed cycle (a gust) that breaks the run moves the window past it; the
+record keeps everything and :meth:`ExperimentRecord.window` gives the part to identify
+(``skip_cycles`` relay cycles before the steady run, so start-up is still skipped).
+
+**Abort** (and release at once) when: a sample leaves the :class:`SafetyEnvelope` (tilt,
+altitude or lateral excursion from the start, duration), a non-finite sample, a timestamp
+going backwards or a gap longer than ``max_sample_gap_s`` on the loop's stream, a needed
+stream missing for longer than that, no quiet start within ``max_settle_s``, the operator
+(:meth:`abort`), or a mode change reported by the caller (:meth:`report_mode`). Every
+setpoint stays inside the envelope: ``|u|`` is clamped to ``max_relay_amplitude`` (the bias
+compensation is held to ``max_bias_compensation h`` and to ``max_relay_amplitude - h``, so
+the clamp never cuts a relay level) and an injected tilt to ``max_angle_rad``.
+
+**Lateral extras.** While the relay drives one tilt axis, the autopilot's position loop is
+off: the other horizontal axis is held by a slow PD on its tilt (``off_axis_*``) from the
+position samples. ``output_lpf_tc_s`` (default off) low-passes the loop's output before the
+relay (for a noisy position source); the filter is then part of the identified loop (about
+``tc`` more delay than the bare process).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dynest.companion.errors import ConfigError, InputError
+from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
+from dynest.identification.relay import MrftBatch, MrftConfig
+
+__all__ = [
+    "LOOPS",
+    "LOOP_SIGN",
+    "Phase",
+    "SafetyEnvelope",
+    "ExperimentConfig",
+    "ActuatorSetpoint",
+    "AttitudeSetpoint",
+    "Hold",
+    "Release",
+    "Setpoint",
+    "ExperimentRecord",
+    "MrftExperiment",
+    "euler_from_quat",
+    "quat_from_euler",
+]
+
+LOOPS = ("roll", "pitch", "altitude", "x", "y")
+ATTITUDE_LOOPS = ("roll", "pitch")
+LATERAL_LOOPS = ("x", "y")
+#: sign of the lumped gain K of each loop (x: nose up accelerates backwards)
+LOOP_SIGN = {"roll": 1, "pitch": 1, "altitude": 1, "x": -1, "y": 1}
+_NAN = float("nan")
+_G = 9.80665
+
+
+class Phase(Enum):
+    SETTLE = "settle"
+    EXCITE = "excite"
+    DONE = "done"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEnvelope:
+    """Limits of one experiment; altitude and lateral excursions are from the position at
+    the start of the excitation, tilt is from level."""
+
+    max_angle_rad: float = 0.35  # |roll|, |pitch| of the attitude estimate, every loop
+    max_altitude_excursion_m: float = 0.5
+    max_lateral_excursion_m: float = 3.0  # horizontal distance
+    max_duration_s: float = 30.0  # settle + excitation
+    # |u| (relay level + bias compensation): command units, or rad of tilt for x / y
+    max_relay_amplitude: float = 0.15
+    max_sample_gap_s: float = 0.05  # on the loop's stream, and staleness of the others
+
+    def __post_init__(self) -> None:
+        for name in ("max_angle_rad", "max_altitude_excursion_m", "max_lateral_excursion_m",
+                     "max_duration_s", "max_relay_amplitude", "max_sample_gap_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"envelope.{name} must be finite and > 0, got {v!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class ExperimentConfig:
+    """One loop's experiment; :meth:`for_loop` gives per-loop defaults."""
+
+    loop: str
+    relay: MrftConfig
+    envelope: SafetyEnvelope = field(default_factory=SafetyEnvelope)
+    trim: float | None = None  # None: learned in the settle phase (module docstring)
+    rate_hz: float = 1000.0  # relay grid = the classifier's sample rate
+    cycles: CycleConfig = field(default_factory=CycleConfig)  # steadiness (the manifest's)
+    cycles_after_steady: int = 3  # further complete cycles recorded once steady
+    settle_min_s: float = 0.5  # quiet window: the output's peak-to-peak over it
+    quiet_band: float = 0.02  # output units: max peak-to-peak over the quiet window
+    max_settle_s: float = 5.0
+    peak_band_fraction: float = 0.1  # of the last cycle's half peak-to-peak
+    band_noise_factor: float = 3.0  # initial band (and floor): times the settle-phase noise (std)
+    max_excite_cycles: int = 40  # no steady oscillation after this many cycles: abort
+    max_bias_compensation: float = 0.5  # |relay bias compensation| <= this times h
+    # x / y: position hold of the other horizontal axis (PD on its tilt), see _command
+    off_axis_kp: float = 1.0  # (m/s^2) per m
+    off_axis_kd: float = 1.5  # (m/s^2) per m/s
+    off_axis_max_rad: float = 0.1
+    velocity_tc_s: float = 0.05  # low-pass of the position differences (off-axis hold)
+    # first-order low-pass of the loop's output before the relay (0 = off); it becomes part
+    # of the identified loop (about tc more delay), see the module docstring
+    output_lpf_tc_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.loop not in LOOPS:
+            raise ConfigError(f"experiment.loop must be one of {LOOPS}, got {self.loop!r}")
+        if not isinstance(self.relay, MrftConfig):
+            raise ConfigError("experiment.relay must be an MrftConfig")
+        if self.relay.h > self.envelope.max_relay_amplitude:
+            raise ConfigError(f"experiment.relay.h = {self.relay.h:g} exceeds the envelope's "
+                              f"max_relay_amplitude {self.envelope.max_relay_amplitude:g}")
+        for name in ("rate_hz", "settle_min_s", "quiet_band", "max_settle_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"experiment.{name} must be finite and > 0, got {v!r}")
+        if self.trim is not None and not math.isfinite(self.trim):
+            raise ConfigError(f"experiment.trim must be finite or None, got {self.trim!r}")
+        if self.cycles_after_steady < 0 or self.max_excite_cycles < 2:
+            raise ConfigError("experiment: cycles_after_steady >= 0, max_excite_cycles >= 2")
+        if not 0 <= self.peak_band_fraction < 1 or not self.band_noise_factor >= 0:
+            raise ConfigError("experiment: 0 <= peak_band_fraction < 1, band_noise_factor >= 0")
+        if not 0 <= self.max_bias_compensation <= 1:
+            raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
+        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"experiment.{name} must be finite and >= 0, got {v!r}")
+        if not (math.isfinite(self.velocity_tc_s) and self.velocity_tc_s > 0):
+            raise ConfigError(f"experiment.velocity_tc_s must be > 0, got {self.velocity_tc_s!r}")
+
+    @classmethod
+    def for_loop(cls, loop: str, relay: MrftConfig, **kw) -> ExperimentConfig:
+        """Defaults per loop: the quiet band (peak-to-peak over the quiet window) is 0.03 rad
+        for attitude, 0.05 m for altitude, 0.1 m for lateral; relay amplitude limit 0.15
+        (command) or 0.2 rad (tilt)."""
+        quiet = {"roll": 0.03, "pitch": 0.03, "altitude": 0.05, "x": 0.1, "y": 0.1}
+        if loop in quiet:
+            kw.setdefault("quiet_band", quiet[loop])
+        if "envelope" not in kw and loop in LATERAL_LOOPS:
+            kw["envelope"] = SafetyEnvelope(max_relay_amplitude=0.2)
+        return cls(loop=loop, relay=relay, **kw)
+
+
+# ---------------------------------------------------------------------------- outputs
+@dataclass(frozen=True, slots=True)
+class ActuatorSetpoint:
+    """Normalised actuator controls (SET_ACTUATOR_CONTROL_TARGET group 0): roll, pitch, yaw
+    in -1..1 (unit-factor mixer), thrust 0..1; NaN = left to the autopilot."""
+
+    roll: float = _NAN
+    pitch: float = _NAN
+    yaw: float = _NAN
+    thrust: float = _NAN
+
+    def as_controls(self) -> tuple[float, float, float, float]:
+        return (self.roll, self.pitch, self.yaw, self.thrust)
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """Attitude target (SET_ATTITUDE_TARGET); ``thrust=None``: the autopilot holds height."""
+
+    q_ned_from_body: tuple[float, float, float, float]
+    thrust: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Hold:
+    """Inject nothing: the autopilot flies (settle phase)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Release:
+    """Stop injecting and hand control back now; ``reason`` is '' when done."""
+
+    reason: str = ""
+
+
+Setpoint = ActuatorSetpoint | AttitudeSetpoint | Hold | Release
+
+
+@dataclass(frozen=True)
+class ExperimentRecord:
+    """What identification needs, on the relay grid: ``y`` (output minus reference), ``u``
+    (relay output as applied, before trim and loop sign), relay ``sign``, ``dt_s``, and the
+    relay settings as they ran (final peak band)."""
+
+    loop: str
+    y: NDArray[np.float64]
+    u: NDArray[np.float64]
+    sign: NDArray[np.int8]
+    dt_s: float
+    relay: MrftConfig
+    loop_sign: int  # applied input = trim + loop_sign * u
+    trim: float
+    reference: float
+    t_start_us: int  # first grid tick (sample time)
+    cycles: int  # complete relay cycles
+    steady_cycle: int | None  # cycles recorded up to the first steady one
+    excite_s: float
+    settle_s: float
+    max_excursion: dict[str, float]  # tilt (rad), altitude (m), lateral (m) over the run
+    window_start: int = 0  # sample index: identification window (see :meth:`window`)
+
+    def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
+        """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
+        identification finds the run the experiment completed on as its first (the cycles
+        before a disturbed one are cut, the relay's start-up cycles kept in front)."""
+        k = self.window_start
+        return self.y[k:], self.u[k:], self.sign[k:]
+
+
+# ---------------------------------------------------------------------------- helpers
+def euler_from_quat(q) -> tuple[float, float, float]:
+    """ZYX Euler (roll, pitch, yaw) of ``q_ned_from_body`` (w, x, y, z), rad."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """``q_ned_from_body`` of ZYX Euler angles (rad)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def _finite(*vals: float) -> bool:
+    return all(v - v == 0.0 for v in vals)
+
+
+# ---------------------------------------------------------------------------- the machine
+class MrftExperiment:
+    """The experiment of one loop (see the module docstring)."""
+
+    def __init__(self, config: ExperimentConfig) -> None:
+        self.config = config
+        c = config
+        self.loop = c.loop
+        self.loop_sign = LOOP_SIGN[c.loop]
+        self.dt_s = 1.0 / c.rate_hz
+        self._dt_us = 1e6 / c.rate_hz
+        env = c.envelope
+        limit = env.max_relay_amplitude
+        if c.relay.output_limit > 0:
+            limit = min(limit, c.relay.output_limit)
+        self._relay_cfg = replace(c.relay, output_limit=limit)
+        # |comp| + h <= the output limit: the clamp never cuts a relay level (the classifier
+        # and the identification's simulation expect two levels 2 h apart)
+        self._comp_max = max(0.0, min(c.max_bias_compensation * c.relay.h, limit - c.relay.h))
+        self._gap_us = env.max_sample_gap_s * 1e6
+        self.phase = Phase.SETTLE
+        self.reason = ""
+        self._out: Setpoint = Hold()
+        # stream state: last time per stream, last values
+        self._last_t: dict[str, int] = {}
+        self._t_first: int | None = None
+        self._att: tuple[float, float, float] | None = None  # roll, pitch, yaw
+        self._pos: tuple[float, float, float] | None = None
+        self._pos_t: int | None = None
+        self._lpf: float | None = None
+        self._lpf_t: int | None = None
+        self._vel: tuple[float, ...] = (0.0, 0.0, 0.0)  # NED, low-passed differences
+        self._start_pos: tuple[float, float, float] | None = None
+        # settle statistics
+        self._win: list[tuple[int, float]] = []  # (t_us, y) over the quiet window
+        self._cmd: list[tuple[int, float]] = []  # (t_us, autopilot command of the axis)
+        self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
+        # excitation
+        self._relay: MrftBatch | None = None
+        self._y: list[float] = []
+        self._u: list[float] = []
+        self._sign: list[int] = []
+        self._t0: int = 0
+        self._k = 0
+        self.trim = _NAN
+        self.reference = _NAN
+        self._hold_angles = (0.0, 0.0, 0.0)
+        self._ups: list[int] = []  # sample index of each -h -> +h switch
+        self._periods: list[float] = []  # per complete cycle
+        self._amps: list[float] = []
+        self._win_cycle = 0  # first cycle of the identification window
+        self._band_floor = 0.0
+        self._cycles_seen = 0
+        self._steady_at: int | None = None
+        self._max = {"tilt_rad": 0.0, "altitude_m": 0.0, "lateral_m": 0.0}
+
+    # ------------------------------------------------------------------ operator / caller
+    @property
+    def active(self) -> bool:
+        return self.phase in (Phase.SETTLE, Phase.EXCITE)
+
+    @property
+    def setpoint(self) -> Setpoint:
+        """The current command (what the last sample returned)."""
+        return self._out
+
+    def abort(self, reason: str = "operator abort") -> Release:
+        """Abort at once (operator); returns the release."""
+        return self._abort(reason or "operator abort")
+
+    def report_mode(self, guided: bool, mode: str = "") -> Setpoint:
+        """The caller reports the autopilot mode; leaving the external-control mode aborts."""
+        if self.active and not guided:
+            return self._abort(f"mode change: autopilot left the external-control mode"
+                               f"{' (' + mode + ')' if mode else ''}")
+        return self._out
+
+    # ------------------------------------------------------------------ samples
+    def step(self, sample) -> Setpoint:
+        """Feed one sample; returns the setpoint to apply now."""
+        if not self.active:
+            return self._out
+        if isinstance(sample, AttitudeSample):
+            return self._on_attitude(sample)
+        if isinstance(sample, PositionSample):
+            return self._on_position(sample)
+        if isinstance(sample, CommandSample):
+            return self._on_command(sample)
+        if isinstance(sample, ImuSample):
+            return self._out  # not used by the experiment
+        raise InputError(f"experiment: unsupported sample type {type(sample).__name__}")
+
+    def _clock(self, stream: str, t_us: int) -> bool:
+        """Per-stream time checks; False when the experiment aborted."""
+        try:
+            t = int(t_us)
+        except (TypeError, ValueError):
+            self._abort(f"{stream} sample with a bad timestamp {t_us!r}")
+            return False
+        last = self._last_t.get(stream)
+        if last is not None:
+            if t < last:
+                self._abort(f"{stream} timestamps went backwards ({last} -> {t} us)")
+                return False
+            if t - last > self._gap_us and self._is_primary(stream):
+                self._abort(f"{stream} sample gap {(t - last) * 1e-3:.1f} ms > "
+                            f"{self._gap_us * 1e-3:.1f} ms")
+                return False
+        self._last_t[stream] = t
+        if self._t_first is None:
+            self._t_first = t
+        elif (t - self._t_first) * 1e-6 > self.config.envelope.max_duration_s:
+            self._abort(f"max duration {self.config.envelope.max_duration_s:g} s exceeded")
+            return False
+        return True
+
+    def _is_primary(self, stream: str) -> bool:
+        return stream == ("attitude" if self.loop in ATTITUDE_LOOPS else "position")
+
+    def _on_attitude(self, s: AttitudeSample) -> Setpoint:
+        q = s.q_ned_from_body
+        if len(q) != 4 or not _finite(*q):
+            return self._abort("non-finite attitude sample")
+        n = math.sqrt(sum(c * c for c in q))
+        if not 0.5 < n < 1.5:
+            return self._abort(f"attitude sample is not a unit quaternion (norm {n:.3g})")
+        if not self._clock("attitude", s.t_us):
+            return self._out
+        att = euler_from_quat(tuple(c / n for c in q))
+        self._att = att
+        tilt = max(abs(att[0]), abs(att[1]))
+        self._max["tilt_rad"] = max(self._max["tilt_rad"], tilt)
+        if tilt > self.config.envelope.max_angle_rad:
+            return self._abort(f"tilt {math.degrees(tilt):.1f} deg beyond the envelope "
+                               f"{math.degrees(self.config.envelope.max_angle_rad):.1f} deg")
+        if self.loop in LATERAL_LOOPS and self.phase == Phase.SETTLE:
+            self._tilt.append((int(s.t_us), att[0], att[1]))
+        if self.loop in ATTITUDE_LOOPS:
+            return self._on_output(int(s.t_us), att[0] if self.loop == "roll" else att[1])
+        return self._check_stale(int(s.t_us))
+
+    def _on_position(self, s: PositionSample) -> Setpoint:
+        p = s.pos_ned_m
+        if len(p) != 3 or not _finite(*p):
+            return self._abort("non-finite position sample")
+        if not self._clock("position", s.t_us):
+            return self._out
+        p = (float(p[0]), float(p[1]), float(p[2]))
+        prev, t_prev = self._pos, self._pos_t
+        if prev is not None and t_prev is not None and s.t_us > t_prev:
+            dt = (s.t_us - t_prev) * 1e-6
+            a = dt / (self.config.velocity_tc_s + dt)
+            self._vel = tuple(v + a * ((pn - po) / dt - v)
+                              for v, pn, po in zip(self._vel, p, prev, strict=True))
+        self._pos, self._pos_t = p, int(s.t_us)
+        if self._start_pos is not None:
+            env = self.config.envelope
+            dz = abs(p[2] - self._start_pos[2])
+            dxy = math.hypot(p[0] - self._start_pos[0], p[1] - self._start_pos[1])
+            self._max["altitude_m"] = max(self._max["altitude_m"], dz)
+            self._max["lateral_m"] = max(self._max["lateral_m"], dxy)
+            if dz > env.max_altitude_excursion_m:
+                return self._abort(f"altitude excursion {dz:.2f} m beyond the envelope "
+                                   f"{env.max_altitude_excursion_m:g} m")
+            if dxy > env.max_lateral_excursion_m:
+                return self._abort(f"lateral excursion {dxy:.2f} m beyond the envelope "
+                                   f"{env.max_lateral_excursion_m:g} m")
+        if self.loop == "altitude":
+            return self._on_output(int(s.t_us), -p[2])
+        if self.loop in LATERAL_LOOPS:
+            return self._on_output(int(s.t_us), p[0] if self.loop == "x" else p[1])
+        return self._check_stale(int(s.t_us))
+
+    def _on_command(self, s: CommandSample) -> Setpoint:
+        if self.phase != Phase.SETTLE or self.loop in LATERAL_LOOPS:
+            return self._out
+        v = {"roll": s.roll, "pitch": s.pitch, "altitude": s.thrust}[self.loop]
+        if not _finite(v):
+            return self._abort("non-finite command sample")
+        self._cmd.append((int(s.t_us), float(v)))
+        return self._out
+
+    def _check_stale(self, t_us: int) -> Setpoint:
+        """The streams the loop needs must stay fresh while the relay runs."""
+        if self.phase != Phase.EXCITE:
+            return self._out
+        need = ["attitude", "position"]
+        for stream in need:
+            last = self._last_t.get(stream)
+            if last is None or t_us - last > self._gap_us:
+                if last is None and stream == "position" and self.loop in ATTITUDE_LOOPS:
+                    continue  # attitude loops run without a position source
+                return self._abort(f"{stream} samples missing for more than "
+                                   f"{self._gap_us * 1e-3:.0f} ms")
+        return self._out
+
+    # ------------------------------------------------------------------ the loop output
+    def _on_output(self, t_us: int, y: float) -> Setpoint:
+        tc = self.config.output_lpf_tc_s
+        if tc > 0:  # first-order low-pass of the loop's output (exact for the sample interval)
+            last = self._lpf_t
+            if self._lpf is None or last is None:
+                self._lpf = y
+            elif t_us > last:
+                self._lpf += (1.0 - math.exp(-(t_us - last) * 1e-6 / tc)) * (y - self._lpf)
+            self._lpf_t = t_us
+            y = self._lpf
+        if self.phase == Phase.SETTLE:
+            return self._settle(t_us, y)
+        stale = self._check_stale(t_us)
+        if not self.active:
+            return stale
+        return self._excite(t_us, y)
+
+    def _settle(self, t_us: int, y: float) -> Setpoint:
+        c = self.config
+        self._win.append((t_us, y))
+        win_us = c.settle_min_s * 1e6
+        while self._win and t_us - self._win[0][0] > win_us:
+            self._win.pop(0)
+        assert self._t_first is not None
+        elapsed = (t_us - self._t_first) * 1e-6
+        if elapsed < c.settle_min_s:
+            return self._out
+        ys = np.array([v for _, v in self._win])
+        if np.ptp(ys) <= c.quiet_band and self._start_ready():
+            self._start(t_us, y, ys)
+            return self._out
+        if elapsed > c.max_settle_s:
+            return self._abort(f"no quiet start within {c.max_settle_s:g} s (output "
+                               f"peak-to-peak {np.ptp(ys):.3g} > {c.quiet_band:g} over "
+                               f"{c.settle_min_s:g} s)")
+        return self._out
+
+    def _start_ready(self) -> bool:
+        if self._att is None:
+            return False
+        return self._pos is not None or self.loop in ATTITUDE_LOOPS
+
+    def _start(self, t_us: int, y: float, ys: NDArray) -> None:
+        c = self.config
+        t_lo = t_us - c.settle_min_s * 1e6
+        if c.trim is not None:
+            trim = float(c.trim)
+        elif self.loop in LATERAL_LOOPS:
+            tl = [(r, p) for t, r, p in self._tilt if t >= t_lo] or [self._att[:2]]
+            arr = np.array(tl)
+            trim = float(np.mean(arr[:, 1] if self.loop == "x" else arr[:, 0]))
+        else:
+            cmd = [v for t, v in self._cmd if t >= t_lo] or [v for _, v in self._cmd]
+            if cmd:
+                trim = float(np.mean(cmd))
+            elif self.loop == "altitude":
+                self._abort("no command samples to learn the hover collective (trim); "
+                            "give experiment.trim")
+                return
+            else:
+                trim = 0.0
+        self.trim = trim
+        # attitude: the mean angle over the quiet window (the lean the autopilot holds, so
+        # the relay does not start the vehicle drifting); position: the last sample
+        self.reference = float(np.mean(ys)) if self.loop in ATTITUDE_LOOPS else y
+        assert self._att is not None
+        roll, pitch, yaw = self._att
+        if self.loop in LATERAL_LOOPS:
+            tl = [(r, p) for t, r, p in self._tilt if t >= t_lo] or [(roll, pitch)]
+            arr = np.array(tl)
+            self._hold_angles = (float(np.mean(arr[:, 0])), float(np.mean(arr[:, 1])), yaw)
+        # initial peak band from the settle-phase noise (detrended by first differences)
+        noise = float(np.std(np.diff(ys)) / math.sqrt(2)) if ys.size > 2 else 0.0
+        band = c.band_noise_factor * noise
+        self._band_floor = band  # the adapted band never drops below the noise (chatter)
+        self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
+        self._relay = MrftBatch(self._relay_cfg, 1, self.dt_s)
+        self._start_pos = self._pos if self._pos is not None else None
+        self._t0 = t_us
+        self._k = 0
+        self.phase = Phase.EXCITE
+        self._excite(t_us, y)
+
+    def _excite(self, t_us: int, y: float) -> Setpoint:
+        relay = self._relay
+        assert relay is not None
+        c = self.config
+        e_sign = 1.0  # relay on e = r - y of the positive-gain loop (input carries the sign)
+        u = 0.0
+        ticks = 0
+        while self._t0 + self._k * self._dt_us <= t_us + 1e-6:
+            yr = y - self.reference
+            u = float(relay.step(e_sign * -yr)[0])
+            # the bias compensation integrates the duty cycle: a disturbance larger than the
+            # relay (a gust) would wind it past h and the relay could no longer reverse
+            cmax = self._comp_max
+            if abs(relay.compensation[0]) > cmax:
+                relay.compensation[0] = cmax if relay.compensation[0] > 0 else -cmax
+            self._y.append(yr)
+            self._u.append(u)
+            self._sign.append(int(relay.sign[0]))
+            self._k += 1
+            ticks += 1
+            if len(self._sign) >= 2 and self._sign[-2] < 0 < self._sign[-1]:
+                self._on_up_switch()
+                if not self.active:
+                    return self._out
+        if ticks == 0:
+            return self._out
+        if relay.abort[0]:
+            return self._abort(f"relay aborted: {relay.abort_reasons[0]}")
+        self._out = self._command(u)
+        if self._cycles_seen >= c.max_excite_cycles:
+            return self._abort(f"no {c.cycles_after_steady + 1} steady cycles in a row after "
+                               f"{self._cycles_seen} relay cycles (disturbed or not periodic)")
+        return self._out
+
+    def _on_up_switch(self) -> None:
+        """A -h -> +h switch (the newest sample): a cycle boundary. Update the peak band and
+        look for an identifiable window."""
+        c = self.config
+        self._ups.append(len(self._sign) - 1)
+        self._cycles_seen = len(self._ups) - 1
+        if len(self._ups) < 2:
+            return
+        a, b = self._ups[-2], self._ups[-1]
+        seg = np.asarray(self._y[a:b])
+        amp = 0.5 * float(np.ptp(seg))
+        self._periods.append((b - a) * self.dt_s)
+        self._amps.append(amp)
+        assert self._relay is not None
+        if c.peak_band_fraction > 0 and amp > 0:
+            band = max(self._band_floor, c.peak_band_fraction * amp)
+            self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
+            self._relay.config = self._relay_cfg
+        self._find_window()
+
+    def _find_window(self) -> None:
+        """The identification's steady-cycle run on the cycles from the window's start:
+        :func:`~dynest.identification.cycles.detect_steady_cycle`, then the following cycles
+        while they stay within the period / amplitude tolerances of the first steady one (as
+        ``identify.steady_cycle_run``). A cycle that breaks the run moves the window so that
+        the next cycle is its first compared one. Done once ``cycles_after_steady + 1``
+        cycles of one run are in."""
+        c = self.config
+        cc = c.cycles
+        if len(self._periods) - self._win_cycle < cc.skip_cycles + cc.steady_cycles + 1:
+            return
+        k0 = max(0, self._ups[self._win_cycle] - 1)  # keep the -h sample before the switch
+        try:
+            st = detect_steady_cycle(np.asarray(self._y[k0:]), np.asarray(self._sign[k0:]),
+                                     self.dt_s, cc)
+        except CycleError:
+            return
+        if self._steady_at is None:
+            self._steady_at = self._win_cycle + st.cycles_to_steady
+        first = st.cycles_to_steady - 1  # index of the steady cycle within the window
+        per, amp = st.periods_s, st.amplitudes
+        count = 1
+        for k in range(first + 1, per.size):
+            if (abs(per[k] / per[first] - 1) > cc.period_tolerance
+                    or abs(amp[k] / amp[first] - 1) > cc.amplitude_tolerance):
+                self._win_cycle = max(self._win_cycle + 1,
+                                      self._win_cycle + k + 1 - cc.skip_cycles)
+                self._find_window()
+                return
+            count += 1
+        if count >= c.cycles_after_steady + 1:
+            self.phase = Phase.DONE
+            self.reason = ""
+            self._out = Release("")
+
+    def _command(self, u: float) -> Setpoint:
+        """The setpoint for relay output ``u`` (already within +/- max_relay_amplitude)."""
+        lim = self.config.envelope.max_relay_amplitude
+        u = lim if u > lim else (-lim if u < -lim else u)
+        v = self.trim + self.loop_sign * u
+        if self.loop == "roll":
+            return ActuatorSetpoint(roll=min(1.0, max(-1.0, v)))
+        if self.loop == "pitch":
+            return ActuatorSetpoint(pitch=min(1.0, max(-1.0, v)))
+        if self.loop == "altitude":
+            return ActuatorSetpoint(thrust=min(1.0, max(0.0, v)))
+        amax = self.config.envelope.max_angle_rad
+        v = min(amax, max(-amax, v))
+        roll, pitch, yaw = self._hold_angles
+        # the other horizontal axis: a slow PD position hold on its tilt (the autopilot's
+        # position loop is off while the attitude is commanded), at most off_axis_max_rad
+        c = self.config
+        off = 0.0
+        if self._pos is not None and self._start_pos is not None and c.off_axis_kp > 0:
+            i = 1 if self.loop == "x" else 0
+            acc = (c.off_axis_kp * (self._start_pos[i] - self._pos[i])
+                   - c.off_axis_kd * self._vel[i])  # wanted acceleration, m/s^2
+            off = acc / _G
+            off = min(c.off_axis_max_rad, max(-c.off_axis_max_rad, off))
+        if self.loop == "x":
+            pitch = v
+            roll = min(amax, max(-amax, roll + off))  # +roll accelerates +y (east)
+        else:
+            roll = v
+            pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
+        return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), None)
+
+    def _abort(self, reason: str) -> Release:
+        if self.active:
+            self.phase = Phase.ABORTED
+            self.reason = reason
+            self._out = Release(reason)
+        return self._out  # type: ignore[return-value]
+
+    # ------------------------------------------------------------------ the result
+    def record(self) -> ExperimentRecord:
+        """The recorded run (after DONE; also available after an abort, for diagnosis)."""
+        if self.phase == Phase.SETTLE or not self._y:
+            raise InputError(f"experiment ({self.loop}): nothing recorded "
+                             f"({self.phase.value}{': ' + self.reason if self.reason else ''})")
+        n = len(self._y)
+        t_first = self._t_first or self._t0
+        return ExperimentRecord(
+            loop=self.loop, y=np.asarray(self._y, dtype=float),
+            u=np.asarray(self._u, dtype=float), sign=np.asarray(self._sign, dtype=np.int8),
+            dt_s=self.dt_s, relay=self._relay_cfg, loop_sign=self.loop_sign, trim=self.trim,
+            reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
+            steady_cycle=self._steady_at, excite_s=n * self.dt_s,
+            settle_s=(self._t0 - t_first) * 1e-6, max_excursion=dict(self._max),
+            window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0)

@@ -1,0 +1,303 @@
+"""The in-flight MRFT experiment (identification/experiment.py) and its simulator driver."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from dynest.companion.errors import ConfigError, InputError
+from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.identification.cycles import detect_steady_cycle
+from dynest.identification.experiment import (
+    ActuatorSetpoint,
+    AttitudeSetpoint,
+    ExperimentConfig,
+    Hold,
+    MrftExperiment,
+    Phase,
+    Release,
+    SafetyEnvelope,
+    euler_from_quat,
+    quat_from_euler,
+)
+from dynest.identification.identify import default_classifier, identify_loop
+from dynest.identification.processes import DiscreteBatch, SoiptdBatch
+from dynest.identification.relay import MrftConfig
+
+ROLL = (146.18, 0.03, 0.25, 0.0035)  # small_1kg's true roll loop (K, T_prop, T_drag, tau)
+
+
+def _relay(h: float = 0.05) -> MrftConfig:
+    clf = default_classifier()
+    return dataclasses.replace(clf.relay, beta=clf.beta, h=h, peak_noise_band=0.0)
+
+
+def _config(loop: str = "roll", h: float = 0.05, **kw) -> ExperimentConfig:
+    clf = default_classifier()
+    kw.setdefault("trim", 0.0 if loop != "altitude" else 0.5)
+    return ExperimentConfig.for_loop(loop, _relay(h), rate_hz=clf.sample_rate_hz,
+                                     cycles=clf.feature_config,
+                                     peak_band_fraction=clf.peak_band_fraction, **kw)
+
+
+def _att(t_us: int, roll: float = 0.0, pitch: float = 0.0) -> AttitudeSample:
+    return AttitudeSample(t_us, quat_from_euler(roll, pitch, 0.3))
+
+
+def _to_excite(exp: MrftExperiment, t_us: int = 0, dt_us: int = 1000) -> int:
+    """Level, quiet attitude samples until the relay starts; returns the next time."""
+    while exp.phase == Phase.SETTLE:
+        out = exp.step(_att(t_us))
+        t_us += dt_us
+        assert t_us < 2_000_000, "never left the settle phase"
+    assert isinstance(out, ActuatorSetpoint)
+    return t_us
+
+
+def _run_linear(exp: MrftExperiment, process=ROLL, *, bias: float = 0.0, dt_us=None,
+                t_max_s: float = 8.0):
+    """The experiment in closed loop with a SOIPTD roll loop simulated at 1 kHz; samples
+    every ``dt_us(k)`` us (default 1000). Returns the applied relay inputs."""
+    sim = DiscreteBatch(SoiptdBatch.of(*process), 1e-3)
+    t_us, applied, next_sample = 0, [], 0
+    u, relay = 0.0, False
+    for _ in range(int(t_max_s * 1000)):
+        if t_us >= next_sample:
+            out = exp.step(_att(t_us, float(sim.output()[0])))
+            if isinstance(out, Release):
+                break
+            relay = isinstance(out, ActuatorSetpoint)
+            u = out.roll - exp.trim if relay else 0.0
+            applied.append(u)
+            next_sample = t_us + (dt_us(len(applied)) if dt_us else 1000)
+        # the input disturbance acts once the autopilot's roll loop is overridden
+        sim.advance(u + (bias if relay else 0.0))
+        t_us += 1000
+    return np.array(applied)
+
+
+# ---------------------------------------------------------------------------- helpers
+def test_euler_round_trip():
+    for rpy in [(0.1, -0.2, 0.3), (-0.5, 0.4, -2.0), (0.0, 0.0, 3.0)]:
+        assert np.allclose(euler_from_quat(quat_from_euler(*rpy)), rpy, atol=1e-12)
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match="loop"):
+        ExperimentConfig(loop="yaw", relay=_relay())
+    with pytest.raises(ConfigError, match="max_relay_amplitude"):
+        _config(h=0.1, envelope=SafetyEnvelope(max_relay_amplitude=0.08))
+    with pytest.raises(ConfigError, match="max_angle_rad"):
+        SafetyEnvelope(max_angle_rad=float("nan"))
+    exp = MrftExperiment(_config())
+    with pytest.raises(InputError, match="unsupported sample"):
+        exp.step("not a sample")
+    with pytest.raises(InputError, match="nothing recorded"):
+        exp.record()
+
+
+# ---------------------------------------------------------------------------- envelope
+def test_settle_holds_then_relay_starts_at_plus_h():
+    exp = MrftExperiment(_config(h=0.05))
+    assert isinstance(exp.step(_att(0)), Hold)
+    assert isinstance(exp.step(ImuSample(0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0))), Hold)
+    _to_excite(exp)
+    sp = exp.setpoint
+    assert sp.roll == pytest.approx(0.05) and math.isnan(sp.pitch) and math.isnan(sp.thrust)
+
+
+def test_sample_beyond_envelope_aborts_and_releases_at_once():
+    exp = MrftExperiment(_config(envelope=SafetyEnvelope(max_angle_rad=0.2)))
+    t = _to_excite(exp)
+    assert isinstance(exp.step(_att(t, roll=0.01)), ActuatorSetpoint)
+    out = exp.step(_att(t + 1000, roll=0.01, pitch=0.25))  # tilt beyond 0.2 rad
+    assert isinstance(out, Release) and "tilt" in out.reason
+    assert exp.phase == Phase.ABORTED
+    assert isinstance(exp.step(_att(t + 2000)), Release)  # stays released
+
+
+def test_position_envelopes_abort():
+    for pos, word in (((0.0, 0.0, -1.0 - 0.6), "altitude"), ((2.0, 2.5, -1.0), "lateral")):
+        exp = MrftExperiment(_config())
+        t = 0
+        exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+        while exp.phase == Phase.SETTLE:
+            exp.step(_att(t))
+            if t % 4000 == 0:
+                exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+            t += 1000
+        out = exp.step(PositionSample(t, pos))
+        assert isinstance(out, Release) and word in out.reason
+
+
+def test_setpoints_stay_inside_the_relay_envelope_under_large_bias():
+    # an input disturbance of 0.8 h: the bias compensation winds up against its limit
+    # (0.07 - h here), and the injected command never leaves +/- max_relay_amplitude
+    env = SafetyEnvelope(max_relay_amplitude=0.07)
+    exp = MrftExperiment(_config(h=0.05, envelope=env))
+    u = _run_linear(exp, bias=-0.04, t_max_s=6.0)
+    assert u.size > 1000
+    assert np.max(np.abs(u)) <= 0.07 + 1e-12
+    assert np.max(u) == pytest.approx(0.07)  # the compensation moved the levels up to it
+    assert np.ptp(u[-500:]) == pytest.approx(0.1)  # both relay levels, still 2 h apart
+
+
+# ---------------------------------------------------------------------------- aborts
+def test_operator_abort_releases():
+    exp = MrftExperiment(_config())
+    t = _to_excite(exp)
+    out = exp.abort()
+    assert isinstance(out, Release) and out.reason == "operator abort"
+    assert isinstance(exp.step(_att(t)), Release)
+
+
+def test_mode_change_aborts():
+    exp = MrftExperiment(_config())
+    _to_excite(exp)
+    assert isinstance(exp.report_mode(True, "GUIDED"), ActuatorSetpoint)
+    out = exp.report_mode(False, "LOITER")
+    assert isinstance(out, Release) and "mode change" in out.reason and "LOITER" in out.reason
+
+
+@pytest.mark.parametrize("bad, word", [
+    (lambda t: AttitudeSample(t, (float("nan"), 0.0, 0.0, 1.0)), "non-finite"),
+    (lambda t: AttitudeSample(t - 5000, (1.0, 0.0, 0.0, 0.0)), "backwards"),
+    (lambda t: AttitudeSample(t + 80_000, (1.0, 0.0, 0.0, 0.0)), "gap"),
+    (lambda t: AttitudeSample(t, (2.0, 0.0, 0.0, 0.0)), "unit quaternion"),
+])
+def test_bad_samples_abort(bad, word):
+    exp = MrftExperiment(_config())
+    t = _to_excite(exp)
+    out = exp.step(bad(t))
+    assert isinstance(out, Release) and word in out.reason
+    assert exp.phase == Phase.ABORTED
+
+
+def test_missing_position_stream_aborts_a_lateral_loop():
+    exp = MrftExperiment(_config("y"))
+    t = 0
+    while exp.phase == Phase.SETTLE:  # position at 250 Hz, attitude at 1 kHz
+        exp.step(_att(t))
+        if t % 4000 == 0:
+            exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+        t += 1000
+    assert isinstance(exp.setpoint, AttitudeSetpoint)
+    for k in range(60):  # attitude keeps coming, position stops
+        out = exp.step(_att(t + 1000 * k))
+    assert isinstance(out, Release) and "position samples missing" in out.reason
+
+
+def test_altitude_without_trim_or_commands_aborts_clearly():
+    exp = MrftExperiment(_config("altitude", trim=None))
+    t = 0
+    while exp.active and t < 2_000_000:
+        exp.step(_att(t))
+        exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+        t += 2000
+    assert exp.phase == Phase.ABORTED and "hover collective" in exp.reason
+
+
+def test_trim_learned_from_commands_and_lateral_sign():
+    # altitude: trim = mean autopilot collective over the quiet window
+    exp = MrftExperiment(_config("altitude", h=0.08, trim=None))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        exp.step(_att(t))
+        exp.step(CommandSample(t, 0.47, 0.0, 0.0, 0.0))
+        exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+        t += 2000
+    assert exp.trim == pytest.approx(0.47)
+    assert exp.setpoint.thrust == pytest.approx(0.47 + 0.08)
+    # x: K < 0, the relay's +h is a nose-down tilt (pitch = trim - h); y: roll = trim + h
+    for loop, axis, sign in (("x", 1, -1), ("y", 0, 1)):
+        exp = MrftExperiment(_config(loop, h=0.1, trim=None))
+        t = 0
+        while exp.phase == Phase.SETTLE:
+            exp.step(_att(t, roll=0.02, pitch=0.05))
+            if t % 4000 == 0:
+                exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+            t += 1000
+        sp = exp.setpoint
+        assert isinstance(sp, AttitudeSetpoint) and sp.thrust is None
+        rpy = euler_from_quat(sp.q_ned_from_body)
+        trim = (0.02, 0.05)[axis]
+        assert exp.trim == pytest.approx(trim)
+        assert rpy[axis] == pytest.approx(trim + sign * 0.1, abs=1e-9)
+        assert rpy[2] == pytest.approx(0.3)  # heading held
+
+
+def test_lateral_holds_the_other_axis():
+    # y loop: x drifts north -> the injected pitch goes nose up (accelerates south), bounded
+    exp = MrftExperiment(_config("y", h=0.1, off_axis_max_rad=0.05))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        exp.step(_att(t))
+        if t % 4000 == 0:
+            exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+        t += 1000
+    pitches = []
+    for k in range(1, 40):
+        t += 4000
+        exp.step(_att(t))
+        sp = exp.step(PositionSample(t, (0.01 * k, 0.0, -1.0)))
+        pitches.append(euler_from_quat(sp.q_ned_from_body)[1])
+    assert pitches[-1] > 0.01 and max(pitches) <= 0.05 + 1e-9
+    assert all(b >= a - 1e-9 for a, b in zip(pitches[5:], pitches[6:], strict=False))
+
+
+# ---------------------------------------------------------------------------- completion
+def test_completes_on_a_linear_loop_and_identifies_it():
+    exp = MrftExperiment(_config(h=0.05))
+    _run_linear(exp, bias=0.01)
+    assert exp.phase == Phase.DONE, exp.reason
+    assert isinstance(exp.setpoint, Release) and exp.setpoint.reason == ""
+    rec = exp.record()
+    assert rec.dt_s == pytest.approx(1e-3)
+    assert rec.y.shape == rec.u.shape == rec.sign.shape
+    y, u, sign = rec.window()
+    st = detect_steady_cycle(y, sign, rec.dt_s, exp.config.cycles)
+    assert st.cycles_to_steady >= exp.config.cycles.skip_cycles + 1
+    assert rec.cycles >= st.cycles_to_steady + exp.config.cycles_after_steady
+    assert rec.relay.peak_noise_band == pytest.approx(0.1 * st.amplitude, rel=0.2)
+    out = identify_loop(y, u, rec.dt_s, rec.relay, sign=sign)
+    k_true, _, t2_true, _ = ROLL
+    # K / T_drag (the gain at the oscillation frequency) is what a class pins down
+    assert out.model.K / out.model.T_drag_s == pytest.approx(k_true / t2_true, rel=0.25)
+
+
+def test_non_uniform_samples_are_held_on_the_relay_grid():
+    rng = np.random.default_rng(3)
+    exp = MrftExperiment(_config(h=0.05))
+    _run_linear(exp, dt_us=lambda k: int(rng.choice([1000, 2000, 3000])), t_max_s=8.0)
+    assert exp.phase == Phase.DONE, exp.reason
+    rec = exp.record()
+    # one record entry per 1 ms grid tick, whatever the sample spacing (the last sample
+    # may end the run before its remaining ticks)
+    last_t = max(exp._last_t.values())
+    assert 0 <= last_t - (rec.t_start_us + (rec.y.size - 1) * 1000) < 3000
+    assert rec.y.size > 1000
+
+
+# ---------------------------------------------------------------------------- simulator
+def test_closed_loop_roll_on_the_simulated_vehicle():
+    from dynest.identification.identify import default_classifier
+    from dynest.tools.bench.identification_vehicle import _j_pairs, identify_record, run_loop
+
+    run = run_loop("heavy_4kg", "roll", seed=1, h=0.1)
+    assert run.phase == "done", run.abort_reason
+    rec = run.record
+    assert run.sim_seconds < 10.0
+    assert rec.max_excursion["tilt_rad"] < 0.35
+    out = identify_record(rec)
+    true = run.world.lumped.roll
+    # what a class pins down: the gain at the oscillation frequency (K / T_drag) and the
+    # controller's performance (J); K and T_drag apart only as well as the class shape fits
+    assert out.model.K / out.model.T_drag_s == pytest.approx(true.K / true.T_drag_s, rel=0.3)
+    m = out.model
+    (j,) = _j_pairs([((m.K, m.T_prop_s, m.T_drag_s, m.tau_s),
+                      (true.K, true.T_prop_s, true.T_drag_s, true.tau_s))],
+                    default_classifier().beta)
+    assert j < 1.2

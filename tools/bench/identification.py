@@ -105,8 +105,13 @@ def _identify_one(task: tuple) -> dict:
             "conflict": p.conflict, "candidates": len(p.candidates), "noise": p.noise}
 
 
-def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator):
-    """MRFT runs, as in training: yields ``(index, y, u, sign, relay)`` per process."""
+def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator,
+              gain_sign: np.ndarray | None = None):
+    """MRFT runs, as in training: yields ``(index, y, u, sign, relay, dt)`` per process.
+
+    ``gain_sign`` (per process, +/-1): the relay ran on ``gain_sign * y`` (a loop with a
+    negative gain, run with the relay sign flipped), so the measured output is that times
+    the sign (the lateral bench's x loops)."""
     from dynest.identification.processes import SoiptdBatch, mrft_point
     from dynest.identification.relay import simulate_mrft
 
@@ -127,7 +132,10 @@ def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator
         scale = gain[idx] * h[idx] / k_n  # output units of the physical loop
         for r, i in enumerate(idx):
             relay = replace(unit_relay, h=float(h[i]), peak_noise_band=float(band * scale[r]))
-            yield (int(i), tr.y[r] * scale[r], tr.u[r] * h[i], tr.sign[r].copy(), relay, dt)
+            y = tr.y[r] * scale[r]
+            if gain_sign is not None:
+                y = gain_sign[i] * y
+            yield (int(i), y, tr.u[r] * h[i], tr.sign[r].copy(), relay, dt)
 
 
 def _stats(err: np.ndarray) -> dict[str, float | None]:
@@ -319,8 +327,11 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
 
 def _finite_or_none(obj: Any) -> Any:
     """Strict JSON: a non-finite float (e.g. a percentile that lands on an infinite J)
-    becomes None."""
-    if isinstance(obj, float):
+    becomes None; numpy scalars become Python numbers."""
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        obj = float(obj)
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
         return {k: _finite_or_none(v) for k, v in obj.items()}

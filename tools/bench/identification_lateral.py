@@ -34,7 +34,6 @@ from __future__ import annotations
 import math
 import os
 import platform
-import re
 import sys
 import time
 from collections import Counter
@@ -44,62 +43,12 @@ from typing import Any
 import numpy as np
 
 from dynest.tools.bench.identification import TARGETS
+from dynest.tools.bench.identification import _finite_or_none as _finite
+from dynest.tools.bench.identification import _reason_key as _reason
+from dynest.tools.bench.identification import PERIODS, _simulate, _stats
 
 __all__ = ["bench_lateral", "bench_lateral_vehicles", "inner_loop_step", "format_lateral"]
 
-PERIODS = 14.0  # oscillation periods simulated per run (skip + steady cycles + margin)
-CHUNK = 50  # processes simulated per batch (sorted by period)
-
-
-def _reason(message: str) -> str:
-    """A refusal's message with its numbers blanked (refusals grouped by reason)."""
-    return re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", message)[:160]
-
-
-def _stats(err: np.ndarray) -> dict[str, float | None]:
-    if err.size == 0:
-        return {"median_abs": None, "p90_abs": None, "max_abs": None, "median_signed": None}
-    a = np.abs(err)
-    return {"median_abs": float(np.median(a)), "p90_abs": float(np.percentile(a, 90)),
-            "max_abs": float(np.max(a)), "median_signed": float(np.median(err))}
-
-
-def _finite(obj: Any) -> Any:
-    """Strict JSON: non-finite floats become None."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def _runs(clf, unit, gain, h, bias_h, gain_sign, noise: float, rng: np.random.Generator):
-    """MRFT runs in physical units: ``(index, y, u, sign, relay, dt)`` per process."""
-    from dynest.identification.processes import SoiptdBatch, mrft_point
-    from dynest.identification.relay import simulate_mrft
-
-    dt = 1.0 / clf.sample_rate_hz
-    band = clf.peak_band_fraction
-    w0, mag = mrft_point(unit, clf.beta)
-    period = 2 * np.pi / w0
-    order = np.argsort(period, kind="stable")
-    unit_relay = replace(clf.relay, beta=clf.beta, h=1.0, bias_compensation=True,
-                         peak_noise_band=band)
-    for s in range(0, len(order), CHUNK):
-        idx = order[s:s + CHUNK]
-        k_n = np.pi / (4.0 * mag[idx])  # unit relay -> describing-function amplitude 1
-        proc = SoiptdBatch.of(k_n, unit.T1[idx], unit.T2[idx], unit.tau[idx])
-        n_samples = int(math.ceil(PERIODS * period[idx].max() / dt))
-        tr = simulate_mrft(proc, unit_relay, dt, n_samples, input_bias=bias_h[idx],
-                           noise_std=np.full(idx.size, noise / 2.0), rng=rng)
-        scale = gain[idx] * h[idx] / k_n  # |K| h: output units of the physical loop
-        for r, i in enumerate(idx):
-            relay = replace(unit_relay, h=float(h[i]), peak_noise_band=float(band * scale[r]))
-            # the relay ran on gain_sign * position: the measured position is that times sign
-            y = gain_sign[i] * tr.y[r] * scale[r]
-            yield int(i), y, tr.u[r] * h[i], tr.sign[r].copy(), relay, dt
 
 
 def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
@@ -133,8 +82,8 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
     bias_h = rng.uniform(-tr["bias_max_h"], tr["bias_max_h"], n)
     gain_sign = np.where(np.arange(n) % 2 == 0, -1, 1)  # x, y, x, ...
     records: dict[int, dict] = {}
-    for i, y, u, sg, relay, dt in _runs(clf, unit, gain, h, bias_h, gain_sign, noise,
-                                        np.random.default_rng([seed, 1])):
+    for i, y, u, sg, relay, dt in _simulate(clf, unit, gain, h, bias_h, noise,
+                                            np.random.default_rng([seed, 1]), gain_sign):
         t0 = time.perf_counter()
         try:
             out = identify_lateral_loop(y, u, dt, relay, gain_sign=int(gain_sign[i]), sign=sg,

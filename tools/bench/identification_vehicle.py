@@ -55,6 +55,8 @@ from typing import Any
 
 import numpy as np
 
+from dynest.tools.bench.identification import _finite_or_none
+
 __all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record",
            "identify_lateral_record", "bench_vehicle_identification", "format_report"]
 
@@ -413,20 +415,6 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
         "wall_seconds": time.perf_counter() - t_start,
         "python": platform.python_version(),
     })
-
-
-def _finite_or_none(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, np.floating):
-        return _finite_or_none(float(obj))
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite_or_none(v) for v in obj]
-    return obj
 
 
 def _g(x, fmt: str = ".4g") -> str:

@@ -65,6 +65,13 @@ __all__ = [
 _FORMAT_VERSION = 1
 
 
+def _check_ranges(box, names: tuple[str, ...]) -> None:
+    for name in names:
+        lo, hi = getattr(box, name)
+        if not 0 < lo <= hi:
+            raise ValueError(f"{name} must be 0 < lo <= hi, got {(lo, hi)!r}")
+
+
 @dataclass(frozen=True, slots=True)
 class SoiptdBox:
     """Attitude / altitude box, unit gain. Defaults: the authors' random-test ranges."""
@@ -75,10 +82,7 @@ class SoiptdBox:
     kind: str = "soiptd"
 
     def __post_init__(self) -> None:
-        for name in ("T1_s", "T2_s", "tau_s"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise ValueError(f"{name} must be 0 < lo <= hi, got {(lo, hi)!r}")
+        _check_ranges(self, ("T1_s", "T2_s", "tau_s"))
 
     def sample(self, n: int, rng: np.random.Generator, *, log: bool = False) -> SoiptdBatch:
         """``n`` processes drawn uniformly (``log``: log-uniformly), ``T1 <= T2`` (a swap
@@ -111,10 +115,7 @@ class FoiptdBox:
     kind: str = "foiptd"
 
     def __post_init__(self) -> None:
-        for name in ("T_s", "tau_s"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise ValueError(f"{name} must be 0 < lo <= hi, got {(lo, hi)!r}")
+        _check_ranges(self, ("T_s", "tau_s"))
 
     def sample(self, n: int, rng: np.random.Generator, *, log: bool = False) -> FoiptdBatch:
         return FoiptdBatch.of(1.0, _draw(rng, self.T_s, n, log), _draw(rng, self.tau_s, n, log))
@@ -153,10 +154,7 @@ class LateralBox:
     kind: str = "lateral"
 
     def __post_init__(self) -> None:
-        for name in ("T1_s", "T2_s", "tau_s"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise ValueError(f"{name} must be 0 < lo <= hi, got {(lo, hi)!r}")
+        _check_ranges(self, ("T1_s", "T2_s", "tau_s"))
 
     def sample(self, n: int, rng: np.random.Generator, *, log: bool = False) -> SoiptdBatch:
         """``n`` processes drawn uniformly (``log``: log-uniformly); ``T1 = min(T_i, T)``."""

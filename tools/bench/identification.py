@@ -138,6 +138,25 @@ def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator
             yield (int(i), y, tr.u[r] * h[i], tr.sign[r].copy(), relay, dt)
 
 
+def j_summary(j_identified: np.ndarray, n: int, j_max: float) -> dict[str, Any]:
+    """The J figures of a bench: ``j_identified`` over the identified runs of ``n`` (a
+    refusal counts as a failure); mean / max over the finite J, an infinite J (the identified
+    model's optimal controller destabilises the true process) is counted apart."""
+    j = np.asarray(j_identified, dtype=float)
+    fin = j[np.isfinite(j)]
+    within = int(np.sum(j <= j_max))
+    return {
+        "j_max_threshold": j_max,
+        "j_within_1_10_fraction": within / n,
+        "j_within_1_10_fraction_of_identified": within / j.size if j.size else None,
+        "j_mean": float(np.mean(fin)) if fin.size else None,
+        "j_median": float(np.median(j)) if j.size else None,
+        "j_p90": float(np.percentile(j, 90)) if j.size else None,
+        "j_max": float(np.max(fin)) if fin.size else None,
+        "j_infinite": int(np.sum(~np.isfinite(j))),
+    }
+
+
 def _stats(err: np.ndarray) -> dict[str, float | None]:
     if err.size == 0:
         return {"median_abs": None, "p90_abs": None, "max_abs": None, "median_signed": None}
@@ -240,8 +259,6 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
     def mx(a):
         return float(np.max(a)) if a.size else None
 
-    within = int(np.sum(j_ok <= clf.j_max))
-    j_fin = j_ok[np.isfinite(j_ok)]
     result: dict[str, Any] = {
         "n": n, "seed": seed, "noise": noise, "workers": workers,
         "identified": len(ok),
@@ -250,17 +267,8 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
         "refusal_reasons": dict(reasons.most_common()),
         "refusal_examples": [{"index": i, "reason": records[i]["refused"]}
                              for i in refused[:10]],
-        "j_max_threshold": clf.j_max,
-        "j_within_1_10_fraction": within / n,  # refusals count as failures
-        "j_within_1_10_fraction_of_identified": within / len(ok) if ok else None,
-        # mean / max over the finite J; an infinite J (the identified model's optimal
-        # controller destabilises the true process) is counted in j_infinite
-        "j_mean": float(np.mean(j_fin)) if j_fin.size else None,
-        "j_median": med(j_ok),
-        "j_p90": float(np.percentile(j_ok, 90)) if ok else None,
-        "j_max": mx(j_fin),
+        **j_summary(j_ok, n, clf.j_max),
         "j_finite_fraction_of_identified": float(np.mean(np.isfinite(j_ok))) if ok else None,
-        "j_infinite": int(np.sum(~np.isfinite(j_ok))),
         "errors": {
             "K": _stats(rel(0, gain)),
             "T_prop": _stats(rel(1, unit.T1)),
@@ -344,6 +352,20 @@ def _f(x, fmt: str = ".3f") -> str:
     return "n/a" if x is None else format(x, fmt)
 
 
+def _j_error_lines(r: dict[str, Any]) -> list[str]:
+    """The J statistics and the relative-error table of a bench result (shared by the
+    SOIPTD and lateral reports)."""
+    lines = [
+        f"J identified         mean {_f(r['j_mean'], '.4f')}, median {_f(r['j_median'], '.4f')}, "
+        f"p90 {_f(r['j_p90'], '.4f')}, max {_f(r['j_max'], '.4f')}",
+        "relative errors      |median|   |p90|    |max|    signed median",
+    ]
+    for name, s in r["errors"].items():
+        lines.append(f"  {name:<18} {_f(s['median_abs'], '8.4f')} {_f(s['p90_abs'], '8.4f')} "
+                     f"{_f(s['max_abs'], '8.4f')} {_f(s['median_signed'], '+8.4f')}")
+    return lines
+
+
 def format_report(result: dict[str, Any]) -> str:
     """Human-readable summary of :func:`bench_identification`'s dict."""
     r = result
@@ -357,13 +379,8 @@ def format_report(result: dict[str, Any]) -> str:
         f"{100 * r['targets']['j_within_1_10_fraction_min']:.0f} %), "
         f"{_f(r['j_within_1_10_fraction_of_identified'] and 100 * r['j_within_1_10_fraction_of_identified'], '.1f')} "  # noqa: E501
         "% of identified",
-        f"J identified         mean {_f(r['j_mean'], '.4f')}, median {_f(r['j_median'], '.4f')}, "
-        f"p90 {_f(r['j_p90'], '.4f')}, max {_f(r['j_max'], '.4f')}",
-        "relative errors      |median|   |p90|    |max|    signed median",
+        *_j_error_lines(r),
     ]
-    for name, s in r["errors"].items():
-        lines.append(f"  {name:<18} {_f(s['median_abs'], '8.4f')} {_f(s['p90_abs'], '8.4f')} "
-                     f"{_f(s['max_abs'], '8.4f')} {_f(s['median_signed'], '+8.4f')}")
     lines += [
         f"cycles to steady     median {_f(r['cycles_to_steady_median'], 'g')}, max "
         f"{_f(r['cycles_to_steady_max'], 'g')} (target <= "

@@ -45,7 +45,14 @@ import numpy as np
 from dynest.tools.bench.identification import TARGETS
 from dynest.tools.bench.identification import _finite_or_none as _finite
 from dynest.tools.bench.identification import _reason_key as _reason
-from dynest.tools.bench.identification import PERIODS, _simulate, _stats
+from dynest.tools.bench.identification import (
+    PERIODS,
+    _f,
+    _j_error_lines,
+    _simulate,
+    _stats,
+    j_summary,
+)
 
 __all__ = ["bench_lateral", "bench_lateral_vehicles", "inner_loop_step", "format_lateral"]
 
@@ -117,7 +124,6 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
         j[ok] = joint_cost(ident, sorted_optimal_pd(ident, tun), tsub,
                            sorted_optimal_pd(tsub, tun), tun)
     j_ok = j[ok]
-    j_fin = j_ok[np.isfinite(j_ok)]
 
     def rel(col: int, truth: np.ndarray) -> np.ndarray:
         return np.array([records[i]["model"][col] / truth[i] - 1.0 for i in ok])
@@ -143,7 +149,6 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
     def mx(a):
         return float(np.max(a)) if a.size else None
 
-    within = int(np.sum(j_ok <= clf.j_max))
     ks = clf.manifest["keyset"]
     result = {
         "n": n, "seed": seed, "noise": noise,
@@ -152,14 +157,7 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
                                         for i in refused).most_common()),
         "refusal_examples": [{"index": i, "reason": records[i]["refused"]}
                              for i in refused[:10]],
-        "j_max_threshold": clf.j_max,
-        "j_within_1_10_fraction": within / n,  # refusals count as failures
-        "j_within_1_10_fraction_of_identified": within / len(ok) if ok else None,
-        "j_mean": float(np.mean(j_fin)) if j_fin.size else None,
-        "j_median": med(j_ok),
-        "j_p90": float(np.percentile(j_ok, 90)) if ok else None,
-        "j_max": mx(j_fin),
-        "j_infinite": int(np.sum(~np.isfinite(j_ok))),
+        **j_summary(j_ok, n, clf.j_max),
         "gain_sign_correct_fraction": float(np.mean(sign_ok)) if ok else None,
         "errors": {
             "K": _stats(rel(0, k_true)),
@@ -332,10 +330,6 @@ def bench_lateral_vehicles(presets: tuple[str, ...] = ("small_1kg", "heavy_4kg")
                               "attitude-target step; truth position, no latency, no noise"]})
 
 
-def _f(x, fmt: str = ".3f") -> str:
-    return "n/a" if x is None else format(x, fmt)
-
-
 def format_lateral(r: dict[str, Any]) -> str:
     """Human-readable summary of :func:`bench_lateral`'s dict."""
     lines = [
@@ -345,13 +339,8 @@ def format_lateral(r: dict[str, Any]) -> str:
         f"identified / refused {r['identified']} / {r['refused']}",
         f"J <= {r['j_max_threshold']:.2f}            {100 * r['j_within_1_10_fraction']:.1f} % "
         "of all (refusals fail)",
-        f"J identified         mean {_f(r['j_mean'], '.4f')}, median {_f(r['j_median'], '.4f')}, "
-        f"p90 {_f(r['j_p90'], '.4f')}, max {_f(r['j_max'], '.4f')}",
-        "relative errors      |median|   |p90|    |max|    signed median",
+        *_j_error_lines(r),
     ]
-    for name, s in r["errors"].items():
-        lines.append(f"  {name:<18} {_f(s['median_abs'], '8.4f')} {_f(s['p90_abs'], '8.4f')} "
-                     f"{_f(s['max_abs'], '8.4f')} {_f(s['median_signed'], '+8.4f')}")
     lines += [
         f"cycles to steady     median {_f(r['cycles_to_steady_median'], 'g')}, max "
         f"{_f(r['cycles_to_steady_max'], 'g')}; seconds median "

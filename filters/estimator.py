@@ -200,7 +200,8 @@ class DynamicEstimator:
                 return
             if age > 0:  # carry the sample to the filter's time with the estimated rate
                 rot = self.rot
-                w0, w1 = rot.xk.item(0), rot.xk.item(1)
+                w0 = rot.xk.item(Rot.OMEGA_X - Rot.KIN0)
+                w1 = rot.xk.item(Rot.OMEGA_Y - Rot.KIN0)
                 dt = age * 1e-6
                 q = qexp_mul(q, w0 * dt, w1 * dt, rot.omega_z * dt)
         self.rot.fuse_attitude(s.t_us, q)

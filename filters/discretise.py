@@ -10,10 +10,32 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TypeVar
+
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ["zoh", "van_loan"]
+__all__ = ["zoh", "van_loan", "StepCache"]
+
+T = TypeVar("T")
+
+
+class StepCache(dict[int, T]):
+    """Discretisations keyed by step size (us), built on first use: the nominal IMU step
+    plus the few others a jittery or gapped stream brings. Cleared past ``max_entries`` so
+    a stream with ever-new steps cannot grow it without bound."""
+
+    max_entries = 16
+
+    def get_or_build(self, dt_us: int, build: Callable[[float], T]) -> T:
+        """The entry for ``dt_us``; ``build(dt_s)`` makes it when missing."""
+        entry = self.get(dt_us)
+        if entry is None:
+            if len(self) > self.max_entries:
+                self.clear()
+            entry = self[dt_us] = build(dt_us * 1e-6)
+        return entry
 
 
 def zoh(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ import math
 
 import numpy as np
 
+from dynest.filters.discretise import StepCache
 from dynest.identification.parameters import AirframeMode
 
 __all__ = ["AirframeResonator", "resonator_gains"]
@@ -85,31 +86,29 @@ class AirframeResonator:
             (mode.accel_rms_m_s2[0], r_accel), (mode.accel_rms_m_s2[1], r_accel),
             (mode.accel_rms_m_s2[2], r_accel),
         )
-        self._cache: dict[int, tuple] = {}
+        self._cache: StepCache[tuple] = StepCache()
         self._dt_us = -1
         self.coef: tuple[tuple[float, ...], ...] = ()  # real (phi00, phi01, phi10, phi11, k0, k1)
         self._lam: tuple[complex, ...] = ()
         self._g: tuple[complex, ...] = ()
         self.u = [0j] * 5  # modal state per channel: the sensor sees Re(u)
 
+    def _build(self, dt_s: float) -> tuple:
+        """Real gains per channel, then the modal form's ``lambda`` and ``g``."""
+        m = self.mode
+        coef = tuple(resonator_gains(m.freq_hz, m.damping, rms, r, dt_s)
+                     for rms, r in self._spec)
+        lam, gain = [], []
+        for p00, p01, p10, p11, k0, k1 in coef:
+            w, V = np.linalg.eig(np.array([[p00, p01], [p10, p11]]))
+            i = int(np.argmax(w.imag))  # the eigenvalue with positive imaginary part
+            c = 2.0 * V[1, i]
+            lam.append(complex(w[i]))
+            gain.append(complex(c * np.linalg.solve(V, np.array([k0, k1]))[i]))
+        return coef, tuple(lam), tuple(gain)
+
     def _set_step(self, dt_us: int) -> None:
-        entry = self._cache.get(dt_us)
-        if entry is None:
-            if len(self._cache) > 16:
-                self._cache.clear()
-            m = self.mode
-            coef = tuple(resonator_gains(m.freq_hz, m.damping, rms, r, dt_us * 1e-6)
-                         for rms, r in self._spec)
-            lam, gain = [], []
-            for p00, p01, p10, p11, k0, k1 in coef:
-                w, V = np.linalg.eig(np.array([[p00, p01], [p10, p11]]))
-                i = int(np.argmax(w.imag))  # the eigenvalue with positive imaginary part
-                c = 2.0 * V[1, i]
-                lam.append(complex(w[i]))
-                gain.append(complex(c * np.linalg.solve(V, np.array([k0, k1]))[i]))
-            entry = (coef, tuple(lam), tuple(gain))
-            self._cache[dt_us] = entry
-        self.coef, self._lam, self._g = entry
+        self.coef, self._lam, self._g = self._cache.get_or_build(dt_us, self._build)
         self._dt_us = dt_us
 
     def predict(self, dt_us: int) -> tuple[float, float, float, float, float]:

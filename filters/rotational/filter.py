@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from dynest.filters.config import FilterConfig
+from dynest.filters.discretise import StepCache
 from dynest.filters.layout import Rot
 from dynest.filters.quat import Quat, qexp_mul, rotmat
 from dynest.filters.rotational.attitude import fuse_attitude
@@ -30,7 +31,7 @@ class RotationalFilter:
     def __init__(self, vehicle: VehicleModel, cfg: FilterConfig, q0: Quat = (1.0, 0.0, 0.0, 0.0)):
         self.vehicle = vehicle
         self.cfg = cfg
-        self._models: dict[int, RotationalModel] = {}
+        self._models: StepCache[RotationalModel] = StepCache()
         self.q: Quat = q0
         self.omega_z = 0.0
         self.xk = np.zeros(Rot.N_KIN)
@@ -81,12 +82,8 @@ class RotationalFilter:
 
     def set_step(self, dt_us: int) -> None:
         """Select (building and caching if new) the discretisation for ``dt_us``."""
-        m = self._models.get(dt_us)
-        if m is None:
-            if len(self._models) > 16:
-                self._models.clear()
-            m = RotationalModel.build(self.vehicle, self.cfg, dt_us * 1e-6)
-            self._models[dt_us] = m
+        m = self._models.get_or_build(
+            dt_us, lambda dt: RotationalModel.build(self.vehicle, self.cfg, dt))
         self.model = m
         self.dt_us = dt_us
         self.F = m.F0.copy()

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from dynest.filters.config import FilterConfig
+from dynest.filters.discretise import StepCache
 from dynest.filters.layout import Trans
 from dynest.filters.status import AidSourceStatus
 from dynest.filters.translational.accel import fuse_accel, set_accel_rows
@@ -94,7 +95,7 @@ class TranslationalFilter:
         self.status_accel = AidSourceStatus("accel")
         self.status_position = AidSourceStatus("position")
         self.n_acc_updates = 0
-        self._models: dict[int, tuple] = {}
+        self._models: StepCache[tuple] = StepCache()
         self.dt_us = 0
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
         self.head = 0
@@ -145,14 +146,9 @@ class TranslationalFilter:
 
     def set_step(self, dt_us: int) -> None:
         """Select (building and caching if new) the discretisation for ``dt_us``."""
-        entry = self._models.get(dt_us)
-        if entry is None:
-            if len(self._models) > 16:
-                self._models.clear()
-            dt = dt_us * 1e-6
-            entry = (TranslationalModel.build(self.vehicle, self.cfg, dt),
-                     thrust_integrals(self.vehicle, dt))
-            self._models[dt_us] = entry
+        entry = self._models.get_or_build(
+            dt_us, lambda dt: (TranslationalModel.build(self.vehicle, self.cfg, dt),
+                               thrust_integrals(self.vehicle, dt)))
         m, ints = entry
         self.model = m
         self.dt_us = dt_us

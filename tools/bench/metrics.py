@@ -286,13 +286,9 @@ def _fmt(v: float) -> str:
     return f"{v:.4f}" if abs(v) < 10 else f"{v:.2f}"
 
 
-def format_rmse_table(
-    results: Mapping[str, Mapping[str, Mapping]], estimators: Sequence[str] | None = None,
-    title: str = "RMSE",
-) -> str:
-    """The paper's RMSE table: rows p/v/a x,y,z, roll, pitch, omega x,y; one column per
-    estimator and position rate. ``results[estimator][rate_label]`` is :func:`accuracy`'s
-    dict (rate labels such as ``"300 Hz"``)."""
+def _columns(results: Mapping[str, Mapping[str, Mapping]],
+             estimators: Sequence[str] | None) -> tuple[list[tuple[str, str]], list[str]]:
+    """Table columns ``(estimator, rate label)`` in first-seen order, and their headers."""
     names = list(estimators or results)
     rates: list[str] = []
     for n in names:
@@ -300,7 +296,17 @@ def format_rmse_table(
             if r not in rates:
                 rates.append(r)
     cols = [(n, r) for n in names for r in rates]
-    head = [f"{n} {r}" for n, r in cols]
+    return cols, [f"{n} {r}" for n, r in cols]
+
+
+def format_rmse_table(
+    results: Mapping[str, Mapping[str, Mapping]], estimators: Sequence[str] | None = None,
+    title: str = "RMSE",
+) -> str:
+    """The paper's RMSE table: rows p/v/a x,y,z, roll, pitch, omega x,y; one column per
+    estimator and position rate. ``results[estimator][rate_label]`` is :func:`accuracy`'s
+    dict (rate labels such as ``"300 Hz"``)."""
+    cols, head = _columns(results, estimators)
     w0 = max(len(label) + len(UNITS[q]) + 3 for q, _, label in ROWS)
     ws = [max(9, len(h)) for h in head]
     lines = [title, " " * w0 + "  ".join(h.rjust(w) for h, w in zip(head, ws, strict=True))]
@@ -325,14 +331,7 @@ def format_lag_table(results: Mapping[str, Mapping[str, Mapping]],
                      estimators: Sequence[str] | None = None,
                      title: str = "lag [ms] (+ = estimate lags truth)") -> str:
     """Lag (ms) per axis of acceleration and rate; ``results[estimator][rate] = lags()``."""
-    names = list(estimators or results)
-    rates: list[str] = []
-    for n in names:
-        for r in results[n]:
-            if r not in rates:
-                rates.append(r)
-    cols = [(n, r) for n in names for r in rates]
-    head = [f"{n} {r}" for n, r in cols]
+    cols, head = _columns(results, estimators)
     ws = [max(9, len(h)) for h in head]
     w0 = 16
     lines = [title,

@@ -44,7 +44,10 @@ class FilterConfig:
     trans_vel_psd: float = 1e-4  # unmodelled world acceleration ((m/s^2)^2 / s)
     trans_dist_psd: float = 0.5  # body specific-acceleration disturbance
     trans_dist_tau_s: float = 0.5  # its correlation time
-    trans_thrust_psd: float = 5.0  # thrust noise on a_T
+    # thrust noise on a_T ((m/s^2)^2 / s): the propulsion model carries the thrust; at 5.0 the
+    # accelerometer's z noise (rotor lines) leaked through (bench: acc z RMSE 0.174 -> 0.135
+    # m/s^2 at 1.0; on the climb-and-descend ramp the z lag against the raw sensor +0.8 ms)
+    trans_thrust_psd: float = 1.0
     trans_u_bias_psd: float = 1e-6  # collective-command bias random walk (1/s)
     # tilt error of the attitude source (rad^2/s random walk): the autopilot's attitude
     # leans toward the apparent vertical in accelerated flight; position fixes observe it
@@ -61,6 +64,9 @@ class FilterConfig:
     gyro_std_rad_s: float = 0.1
     attitude_std_rad: float = 0.02
     accel_std_m_s2: float = 0.8
+    # the model's measured per-axis IMU noise (VehicleModel.imu_noise, from a hover) replaces
+    # gyro_std_rad_s / accel_std_m_s2 when present; those two then only apply without one
+    use_measured_imu_noise: bool = True
     position_std_m: float = 0.001  # used when the sample carries no std_m (mocap class)
     # -- innovation gates (sigmas) ---------------------------------------------------------
     gyro_gate: float = 5.0

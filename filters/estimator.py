@@ -138,7 +138,7 @@ class DynamicEstimator:
         if mode is not None and not cfg.airframe_mode_accel:
             mode = replace(mode, accel_rms_m_s2=(0.0, 0.0, 0.0))
         self._resonator = (
-            AirframeResonator(mode, cfg.gyro_std_rad_s**2, cfg.accel_std_m_s2**2)
+            AirframeResonator(mode, self.rot.r2_gyro, self.trans.r3_acc)
             if mode is not None and (cfg.airframe_mode_gyro or cfg.airframe_mode_accel)
             else None
         )

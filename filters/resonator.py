@@ -62,7 +62,8 @@ def resonator_gains(freq_hz: float, damping: float, rms: float, r: float,
 
 
 class AirframeResonator:
-    """Five channel resonators: gyro x, y (noise ``r_gyro``), accel x, y, z (``r_accel``).
+    """Five channel resonators: gyro x, y (noise variance ``r_gyro``), accel x, y, z
+    (``r_accel``); a variance per channel or one for the sensor.
 
     Per tick: :meth:`predict` (advance by ``dt_us``; returns the predicted mode on each
     channel, to subtract from the sample) then :meth:`correct` with the main filters' prior
@@ -79,12 +80,15 @@ class AirframeResonator:
     recursion; ``tests/test_filters_airframe_mode.py`` checks it against the real form).
     """
 
-    def __init__(self, mode: AirframeMode, r_gyro: float, r_accel: float) -> None:
+    def __init__(self, mode: AirframeMode, r_gyro: float | tuple[float, float],
+                 r_accel: float | tuple[float, float, float]) -> None:
         self.mode = mode
+        rg = (r_gyro, r_gyro) if isinstance(r_gyro, int | float) else tuple(r_gyro)
+        ra = (r_accel,) * 3 if isinstance(r_accel, int | float) else tuple(r_accel)
         self._spec = (
-            (mode.gyro_rms_rad_s[0], r_gyro), (mode.gyro_rms_rad_s[1], r_gyro),
-            (mode.accel_rms_m_s2[0], r_accel), (mode.accel_rms_m_s2[1], r_accel),
-            (mode.accel_rms_m_s2[2], r_accel),
+            (mode.gyro_rms_rad_s[0], rg[0]), (mode.gyro_rms_rad_s[1], rg[1]),
+            (mode.accel_rms_m_s2[0], ra[0]), (mode.accel_rms_m_s2[1], ra[1]),
+            (mode.accel_rms_m_s2[2], ra[2]),
         )
         self._cache: StepCache[tuple] = StepCache()
         self._dt_us = -1

@@ -13,6 +13,8 @@ from::
     hover_command: 0.47           # optional: collective at hover, if known
     airframe_mode: {freq_hz: ..., damping: ..., accel_rms_m_s2: [..], gyro_rms_rad_s: [..]}
                                   # optional: the low-frequency airframe vibration mode
+    imu_noise: {accel_std_m_s2: [x, y, z], gyro_std_rad_s: [x, y, z]}
+                                  # optional: the IMU's noise per axis, measured at hover
 
 Conventions (the same as the simulator's true lumped parameters): roll / pitch input is the
 normalised differential command of the quad-X mixer (u_roll, u_pitch), output the Euler angle
@@ -44,6 +46,7 @@ __all__ = [
     "SoiptdModel",
     "FoiptdModel",
     "AirframeMode",
+    "ImuNoise",
     "VehicleModel",
     "load_parameters",
     "save_parameters",
@@ -125,6 +128,28 @@ class AirframeMode:
 
 
 @dataclass(frozen=True, slots=True)
+class ImuNoise:
+    """The IMU's measurement noise per body FRD axis as the filters see it: the standard
+    deviation of everything in the samples that is neither the vehicle's motion nor the
+    :class:`AirframeMode` (rotor lines, broadband vibration, sensor noise), per sample at
+    the IMU's rate. Measured from IMU samples at hover
+    (:func:`dynest.identification.imu_noise.measure_imu_noise`); the filters use it as the
+    accelerometer and gyro measurement noise (``FilterConfig.use_measured_imu_noise``)."""
+
+    accel_std_m_s2: tuple[float, float, float]
+    gyro_std_rad_s: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        for name in ("accel_std_m_s2", "gyro_std_rad_s"):
+            v = getattr(self, name)
+            if len(v) != 3:
+                raise ValueError(f"{name} must have 3 entries (x, y, z), got {len(v)}")
+            for e in v:
+                if not (math.isfinite(e) and e > 0.0):
+                    raise ValueError(f"{name} entries must be finite and > 0, got {e!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleModel:
     """Lumped models of all five loops, as the filters and the service consume them."""
 
@@ -135,6 +160,7 @@ class VehicleModel:
     y: FoiptdModel
     hover_command: float | None = None
     airframe_mode: AirframeMode | None = None
+    imu_noise: ImuNoise | None = None
     source: Literal["identified", "simulator_truth", "manual"] = "manual"
     format: str = FORMAT
     notes: str = ""

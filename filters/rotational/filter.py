@@ -13,6 +13,7 @@ import numpy as np
 from dynest.filters.config import FilterConfig
 from dynest.filters.discretise import StepCache
 from dynest.filters.layout import Rot
+from dynest.filters.noise import gyro_variances
 from dynest.filters.quat import Quat, qexp_mul, rotmat
 from dynest.filters.rotational.attitude import fuse_attitude
 from dynest.filters.rotational.gyro import fuse_gyro
@@ -40,8 +41,7 @@ class RotationalFilter:
         self.n_since_sym = 0
         self.work = np.zeros((Rot.N, Rot.N))
         self.fuser = ScalarFuser(Rot.N)
-        self.r_gyro = cfg.gyro_std_rad_s**2
-        self.r2_gyro = (self.r_gyro, self.r_gyro)
+        self.r2_gyro = gyro_variances(vehicle, cfg)  # x, y (filters.noise)
         self.r_att = cfg.attitude_std_rad**2
         self.gate_gyro = cfg.gyro_gate
         self.gate_att = cfg.attitude_gate

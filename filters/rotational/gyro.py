@@ -39,12 +39,12 @@ _sqrt = math.sqrt
 
 def _fuse_sequential(f: RotationalFilter, t_us: int, gx: float, gy: float) -> bool:
     """Two scalar updates, each gated on its own (sequential) innovation."""
-    P, xk, r, gate = f.P, f.xk, f.r_gyro, f.gate_gyro
+    P, xk, gate = f.P, f.xk, f.gate_gyro
     fu, dx = f.fuser, f.dx
     g2 = gate * gate
     innovs, svars = [], []
     n = 0
-    for i, z in ((_OX, gx), (_OY, gy)):
+    for i, z, r in ((_OX, gx, f.r2_gyro[0]), (_OY, gy, f.r2_gyro[1])):
         s = fu.prepare_unit(P, i, r)
         v = z - xk.item(i - Rot.KIN0) - dx.item(i)
         innovs.append(v)
@@ -62,12 +62,13 @@ def _fuse_sequential(f: RotationalFilter, t_us: int, gx: float, gy: float) -> bo
 
 def fuse_gyro(f: RotationalFilter, t_us: int, gx: float, gy: float) -> bool:
     """Fuse one gyro sample (x, y); returns True when both axes were fused."""
-    P, xk, r = f.P, f.xk, f.r_gyro
+    P, xk = f.P, f.xk
+    r0, r1 = f.r2_gyro
     ix = gx - xk.item(_WX)
     iy = gy - xk.item(_WY)
-    s00 = P.item(_OX, _OX) + r
+    s00 = P.item(_OX, _OX) + r0
     s01 = P.item(_OX, _OY)
-    s11 = P.item(_OY, _OY) + r
+    s11 = P.item(_OY, _OY) + r1
     g2 = f.gate_gyro * f.gate_gyro
     if not (ix * ix <= g2 * s00 and iy * iy <= g2 * s11):
         return _fuse_sequential(f, t_us, gx, gy)

@@ -51,7 +51,7 @@ def _fuse_sequential(f: TranslationalFilter, t_us: int, z: tuple[float, float, f
     buffers (``P - c c^T / S``, the Joseph form for the optimal gain), the gain written
     straight into the history ring.
     """
-    P, x, H, r, gate = f.P, f.x, f.H, f.r_acc, f.gate_acc
+    P, x, H, r3, gate = f.P, f.x, f.H, f.r3_acc, f.gate_acc
     fu = f.fuser
     c, o, cc, cr, tmp = fu.c, fu.outer, fu._cc, fu._cr, f.xtmp
     slot = f.head
@@ -63,7 +63,7 @@ def _fuse_sequential(f: TranslationalFilter, t_us: int, z: tuple[float, float, f
     for j in range(3):
         h = H[j]
         dot(P, h, out=c)
-        s = float(dot(h, c)) + r
+        s = float(dot(h, c)) + r3[j]
         v = z[j] - float(dot(h, x))
         innovs.append(v)
         svars.append(s)
@@ -82,7 +82,7 @@ def _fuse_sequential(f: TranslationalFilter, t_us: int, z: tuple[float, float, f
     f.ring_block[slot] = False
     f.n_acc_updates = n
     st = f.status_accel
-    fill_status(st, t_us, z, (r, r, r), tuple(innovs), tuple(svars), gate)
+    fill_status(st, t_us, z, r3, tuple(innovs), tuple(svars), gate)
     if n:
         mark_fused(st, t_us)
     return n
@@ -103,14 +103,14 @@ def fuse_accel(f: TranslationalFilter, t_us: int, z: tuple[float, float, float])
     If any axis fails its gate, the passing axes are fused sequentially
     (:func:`_fuse_sequential`).
     """
-    r, gate = f.r_acc, f.gate_acc
+    (r0, r1, r2), gate = f.r3_acc, f.gate_acc
     Cx = f.Cx
     np.dot(f.Px, f.H_T, out=Cx)  # [P H^T; (H x)^T]
     (s00, s01, s02), (_, s11, s12), (_, _, s22), (h0, h1, h2) = (
         np.dot(f.Ha, Cx, out=f.S4).tolist())
-    s00 += r
-    s11 += r
-    s22 += r
+    s00 += r0
+    s11 += r1
+    s22 += r2
     z0, z1, z2 = z
     v0, v1, v2 = z0 - h0, z1 - h1, z2 - h2
     g2 = gate * gate

@@ -15,6 +15,7 @@ import numpy as np
 from dynest.filters.config import FilterConfig
 from dynest.filters.discretise import StepCache
 from dynest.filters.layout import Trans
+from dynest.filters.noise import accel_variances
 from dynest.filters.status import AidSourceStatus
 from dynest.filters.translational.accel import fuse_accel, set_accel_rows
 from dynest.filters.translational.model import (
@@ -85,8 +86,7 @@ class TranslationalFilter:
         self.n_since_sym = 0
         self.fuser = ScalarFuser(n)
         self.xtmp = np.zeros(n)
-        self.r_acc = cfg.accel_std_m_s2**2
-        self.r3_acc = (self.r_acc,) * 3
+        self.r3_acc = accel_variances(vehicle, cfg)  # x, y, z (filters.noise)
         self.gate_acc = cfg.accel_gate
         self.gate_pos = cfg.position_gate
         self.reset_timeout_us = int(round(cfg.position_reset_timeout_s * 1e6))

@@ -43,7 +43,7 @@ from dynest.tools.bench.scenario import (
     EstimateArrays,
     ScenarioRecord,
     ScenarioSpec,
-    identified_airframe_mode,
+    identified_hover_imu,
     record_scenario,
     replay,
 )
@@ -189,12 +189,14 @@ def bench_accuracy(
     base_config=None,
     duration_s: float | None = None,
     airframe_mode: bool = True,
+    imu_noise: bool = True,
 ) -> dict[str, Any]:
     """Run the accuracy benchmark (see the module docstring); a JSON-ready dict.
 
-    ``airframe_mode``: identify the airframe mode from a separate hover flight first
-    (:func:`~dynest.tools.bench.scenario.identified_airframe_mode`) and give it to dynest's
-    model, as the product learns it; False runs dynest without it.
+    ``airframe_mode``, ``imu_noise``: identify the airframe mode and measure the IMU's
+    per-axis noise from a separate hover flight first
+    (:func:`~dynest.tools.bench.scenario.identified_hover_imu`) and give them to dynest's
+    model, as the product learns them; False runs dynest without (the configured noise).
 
     ``duration_s`` None flies each trajectory to its end (plus the spec's tail)."""
     from dynest.filters.baselines import LowPassConfig
@@ -208,17 +210,21 @@ def bench_accuracy(
     ref_key = ("figure_eight", 300.0) if ("figure_eight", 300.0) in records else next(
         iter(records))
 
-    mode, mode_info = None, None
-    if include_dynest and airframe_mode:
-        fit, mode_info = identified_airframe_mode(seed, base_config=base_config)
-        mode = fit.mode
+    mode, noise, mode_info = None, None, None
+    if include_dynest and (airframe_mode or imu_noise):
+        fit, noise, mode_info = identified_hover_imu(seed, base_config=base_config)
+        mode = fit.mode if airframe_mode else None
+        noise = noise if imu_noise else None
+        mode_info = {**mode_info, "used": {"airframe_mode": airframe_mode,
+                                           "imu_noise": imu_noise}}
 
     runs: dict[tuple[str, float], dict[str, Any]] = {}
     base = _baseline_factories()
     for key, rec in records.items():
         fac: dict[str, Callable[[], Any]] = {"raw": base["raw"]}
         if include_dynest:
-            model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode)
+            model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode,
+                                        imu_noise=noise)
             fac["dynest"] = dynest_factory(model, filter_config)
         fac["kinematic_ekf"] = base["kinematic_ekf"]
         runs[key] = _run(rec, fac, warmup_s)
@@ -302,7 +308,7 @@ def bench_accuracy(
         out["sensitivity"] = {
             _rate_label(r): sensitivity_sweep(records[("figure_eight", float(r))],
                                               config=filter_config, warmup_s=warmup_s,
-                                              airframe_mode=mode)
+                                              airframe_mode=mode, imu_noise=noise)
             for r in rates if ("figure_eight", float(r)) in records
         }
     return out
@@ -372,16 +378,18 @@ def sensitivity_sweep(
     config=None,
     warmup_s: float = 0.25,
     airframe_mode=None,
+    imu_noise=None,
 ) -> dict[str, Any]:
     """dynest's RMSE (mean over axes) with mis-scaled parameters and process noise, and the
-    change in percent against the nominal run (``airframe_mode``: the identified mode given
-    to every run's model)."""
+    change in percent against the nominal run (``airframe_mode``, ``imu_noise``: the
+    identified hover IMU characteristics given to every run's model)."""
     try:
         from dynest.filters.config import FilterConfig
     except ImportError as exc:
         raise EstimatorUnavailableError(f"dynest's FilterConfig is not available ({exc})") from exc
     cfg = config or FilterConfig()
-    model = dataclasses.replace(rec.lumped_model(), airframe_mode=airframe_mode)
+    model = dataclasses.replace(rec.lumped_model(), airframe_mode=airframe_mode,
+                                imu_noise=imu_noise)
     keys = ("acc", "omega", "pos", "vel", "angle")
 
     def measure(m, c) -> dict[str, float]:

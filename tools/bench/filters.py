@@ -106,7 +106,7 @@ class TdekfModelFunctions:
         self.n = Trans.N
         self.dt_s = m.dt_s
         self.Q = np.array(m.Q, dtype=float)
-        self.R_acc = cfg.accel_std_m_s2**2 * np.eye(3)
+        self.R_acc = np.diag(p.r3_acc)  # the TDEKF's per-axis variances (filters.noise)
         self.F = p.F  # views of the probe's [F | u] and H buffers, rewritten by step()
         self.u = p.gu
         self.H = p.H
@@ -236,15 +236,17 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
     spec = ScenarioSpec("figure_eight", 300.0, seed=seed,
                         duration_s=(ticks + warmup + 3) * cfg.imu_dt_s)
     rec = record_scenario(spec)
-    # the airframe mode as the product learns it, from this flight's IMU samples: the
-    # estimator's tick then includes the resonator (filters.resonator)
+    # the airframe mode and the IMU noise as the product learns them, from this flight's IMU
+    # samples: the estimator's tick then includes the resonator (filters.resonator)
     from dynest.identification.airframe_mode import AirframeModeConfig, identify_airframe_mode
     from dynest.identification.classifier import IdentificationError
+    from dynest.identification.imu_noise import measure_imu_noise
 
     try:
         mode = identify_airframe_mode(rec.imu_t_us, rec.imu_accel, rec.imu_gyro,
                                       AirframeModeConfig(segment_s=4.0)).mode
-        model = dataclasses.replace(model, airframe_mode=mode)
+        noise = measure_imu_noise(rec.imu_t_us, rec.imu_accel, rec.imu_gyro, mode)
+        model = dataclasses.replace(model, airframe_mode=mode, imu_noise=noise)
         mode_info: Any = {"freq_hz": round(mode.freq_hz, 3), "damping": round(mode.damping, 4),
                           "source": "identified from the timed flight's IMU samples"}
     except IdentificationError as exc:  # a short run: timed without the resonator

@@ -375,20 +375,24 @@ def _to_arrays(name: str, out: list, n_imu: int, wall: float) -> EstimateArrays:
     )
 
 
-def identified_airframe_mode(seed: int, *, base_config=None, duration_s: float = 10.0,
-                             skip_s: float = 1.0):
-    """The airframe mode as the product would learn it: a separate ``duration_s`` hover of
-    the same airframe (seed ``seed + 1000``, every disturbance on), identified from its IMU
-    samples alone (:func:`dynest.identification.airframe_mode.identify_airframe_mode`,
-    4 s segments) after ``skip_s`` of take-over. Returns ``(fit, info)``."""
+def identified_hover_imu(seed: int, *, base_config=None, duration_s: float = 10.0,
+                         skip_s: float = 1.0):
+    """The airframe mode and the IMU noise as the product would learn them: a separate
+    ``duration_s`` hover of the same airframe (seed ``seed + 1000``, every disturbance on),
+    from its IMU samples alone after ``skip_s`` of take-over
+    (:func:`dynest.identification.airframe_mode.identify_airframe_mode`, 4 s segments, and
+    :func:`dynest.identification.imu_noise.measure_imu_noise`). Returns
+    ``(mode_fit, noise, info)``."""
     from dynest.identification.airframe_mode import AirframeModeConfig, identify_airframe_mode
+    from dynest.identification.imu_noise import measure_imu_noise
 
     hover_seed = seed + 1000
     rec = record_scenario(ScenarioSpec(trajectory="hover", seed=hover_seed,
                                        duration_s=duration_s), base_config=base_config)
     m = rec.imu_t_us >= int(round(skip_s * 1e6))
-    fit = identify_airframe_mode(rec.imu_t_us[m], rec.imu_accel[m], rec.imu_gyro[m],
-                                 AirframeModeConfig(segment_s=4.0))
+    t, acc, gyr = rec.imu_t_us[m], rec.imu_accel[m], rec.imu_gyro[m]
+    fit = identify_airframe_mode(t, acc, gyr, AirframeModeConfig(segment_s=4.0))
+    noise = measure_imu_noise(t, acc, gyr, fit.mode)
     mode = fit.mode
     info = {
         "freq_hz": round(mode.freq_hz, 3),
@@ -397,7 +401,9 @@ def identified_airframe_mode(seed: int, *, base_config=None, duration_s: float =
         "gyro_rms_rad_s": [round(v, 4) for v in mode.gyro_rms_rad_s],
         "prominence": round(fit.prominence, 1),
         "resolution_limited": fit.resolution_limited,
+        "imu_noise": {"accel_std_m_s2": [round(v, 4) for v in noise.accel_std_m_s2],
+                      "gyro_std_rad_s": [round(v, 4) for v in noise.gyro_std_rad_s]},
         "source": (f"identified from the IMU of a {fit.duration_s:.1f} s hover "
                    f"(seed {hover_seed}, disturbances on)"),
     }
-    return fit, info
+    return fit, noise, info

@@ -49,6 +49,7 @@ class RotationalFilter:
         self.status_attitude = AidSourceStatus("attitude")
         self.P = np.diag(self.initial_variances())
         self.gyro_G = np.zeros((3, 2))
+        self.F_att_buf = np.zeros(9)  # the predict's attitude block, flat, then copied in
         self.gyro_Y3 = np.zeros((3, Rot.N))
         self.R_pred = rotmat(q0)
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
@@ -65,6 +66,7 @@ class RotationalFilter:
         self.gyro_dkin = Y3[2, Rot.KIN]
         self.F_T = self.F.T
         self.F_att = self.F[Rot.THETA, Rot.THETA]
+        self.F_att_src = self.F_att_buf.reshape(3, 3)
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)

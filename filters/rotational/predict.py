@@ -103,11 +103,12 @@ def predict(f: RotationalFilter, u_roll: float, u_pitch: float, gyro_z: float) -
     f.omega_z = gyro_z
     # attitude block exp(-[w]x dt) to second order (attitude_block), same angles
     hxy, hxz, hyz = 0.5 * rx * ry, 0.5 * rx * rz, 0.5 * ry * rz
-    f.F_att[:] = (
-        (1.0 - 0.5 * (yy + zz), rz + hxy, -ry + hxz),
-        (-rz + hxy, 1.0 - 0.5 * (xx + zz), rx + hyz),
-        (ry + hxz, -rx + hyz, 1.0 - 0.5 * (xx + yy)),
+    f.F_att_buf[:] = (  # flat, then one view copy: faster than a nested-tuple assignment
+        1.0 - 0.5 * (yy + zz), rz + hxy, -ry + hxz,
+        -rz + hxy, 1.0 - 0.5 * (xx + zz), rx + hyz,
+        ry + hxz, -rx + hyz, 1.0 - 0.5 * (xx + yy),
     )
+    f.F_att[...] = f.F_att_src
     P, T = f.P, f.work
     np.dot(f.F, P, out=T)
     np.dot(T, f.F_T, out=P)

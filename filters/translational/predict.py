@@ -44,7 +44,6 @@ __all__ = ["predict", "step_model"]
 
 _dot = np.dot
 _add = np.add
-_copyto = np.copyto
 
 
 def step_model(
@@ -98,8 +97,8 @@ def step_model(
     )
     # [F_p; F_v] = [[dt/2 I, dt/2 I], [0, I]] [[I 0]; F_v]  (F_p = dt/2 (F_v + [I 0]))
     _dot(f.rows_map, f.rows_src, out=f.rows_pv)
-    _copyto(f.Fpv, f.rows_pv)
-    _copyto(f.Hv, f.rows_h)
+    f.Fpv[...] = f.rows_pv  # (a view assignment: less call overhead than np.copyto)
+    f.Hv[...] = f.rows_h
     Fa = f.Fa
     Fa[Trans.A_T, Trans.N] = f.gamma_u0 * u_t + f.gamma_10
     Fa[Trans.U_BIAS, Trans.N] = f.gamma_u1 * u_t + f.gamma_11

@@ -37,7 +37,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,7 @@ __all__ = [
     "distinguishing_beta",
     "cross_cost",
     "sorted_optimal_pd",
+    "shape_optimal_pd",
     "load_keyset",
     "save_keyset",
 ]
@@ -292,6 +293,20 @@ def sorted_optimal_pd(processes, tuning: TuningConfig, chunk: int = 48) -> Optim
     inverse = np.empty_like(order)
     inverse[order] = np.arange(order.size)
     return take(merged, inverse)
+
+
+def shape_optimal_pd(processes, tuning: TuningConfig, chunk: int = 48) -> OptimalPd:
+    """:func:`sorted_optimal_pd` computed once per distinct shape (every parameter but the
+    gain ``K``): the normalised controller and cost do not depend on the gain, which only
+    scales ``|G(jW_d)|`` and the physical ``kc``. Identified models are key-set classes
+    with a recovered gain, so a batch of them holds a few shapes (the benches' J step)."""
+    names = [f.name for f in fields(processes) if f.name != "K"]
+    shape = np.column_stack([np.asarray(getattr(processes, k), dtype=float) for k in names])
+    _, first, inverse = np.unique(shape, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    rep = take(sorted_optimal_pd(processes.take(first), tuning, chunk), inverse)
+    ratio = np.abs(np.asarray(processes.K, dtype=float) / np.asarray(processes.K)[first][inverse])
+    return replace(rep, kc=rep.kc / ratio, mag_d=rep.mag_d * ratio)
 
 
 def _thin(coords: NDArray, cells: int, rng: np.random.Generator) -> NDArray[np.int64]:

@@ -16,6 +16,7 @@ from dynest.identification.keyset import (
     cross_cost,
     distinguishing_beta,
     load_keyset,
+    shape_optimal_pd,
     sorted_optimal_pd,
 )
 from dynest.identification.tuning import TuningConfig
@@ -118,3 +119,16 @@ def test_lateral_key_set_round_trips_through_the_cache(tmp_path):
     again = load_keyset(files[0])
     assert again.kind == "lateral" and again.box == small and len(again) == len(ks)
     np.testing.assert_array_equal(again.processes.T1, ks.processes.T1)
+
+
+def test_shape_optimal_pd_equals_the_full_search_for_repeated_shapes():
+    from dynest.identification.processes import SoiptdBatch
+
+    # three processes, two of one shape with different gains (identified classes)
+    p = SoiptdBatch.of([2.0, 0.5, 1.0], [0.03, 0.03, 0.05], [0.5, 0.5, 0.9],
+                       [0.004, 0.004, 0.008])
+    full = sorted_optimal_pd(p, FAST)
+    fast = shape_optimal_pd(p, FAST)
+    for k, v in full.__dict__.items():
+        np.testing.assert_allclose(getattr(fast, k), v, rtol=1e-12, err_msg=k)
+    assert fast.kc[0] == pytest.approx(fast.kc[1] / 4.0)  # the gain scales kc only

@@ -173,7 +173,7 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
                          progress: bool = True) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); one JSON-able dict."""
     from dynest.identification.cost import joint_cost
-    from dynest.identification.keyset import SoiptdBox, sorted_optimal_pd
+    from dynest.identification.keyset import SoiptdBox, shape_optimal_pd, sorted_optimal_pd
     from dynest.identification.processes import SoiptdBatch
     from dynest.identification.tuning import TuningConfig
 
@@ -226,7 +226,7 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
                                  for k in range(4)))
         tun = TuningConfig(beta_distinguishing=clf.beta)
         tsub = true.take(ok)
-        j[ok] = joint_cost(ident, sorted_optimal_pd(ident, tun), tsub,
+        j[ok] = joint_cost(ident, shape_optimal_pd(ident, tun), tsub,
                            sorted_optimal_pd(tsub, tun), tun)
     j_ok = j[ok]
 

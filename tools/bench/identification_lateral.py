@@ -64,7 +64,7 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
     from dynest.companion.errors import InputError
     from dynest.identification.classifier import IdentificationError
     from dynest.identification.cost import joint_cost
-    from dynest.identification.keyset import LateralBox, sorted_optimal_pd
+    from dynest.identification.keyset import LateralBox, shape_optimal_pd, sorted_optimal_pd
     from dynest.identification.lateral import identify_lateral_loop, lateral_classifier
     from dynest.identification.processes import SoiptdBatch
     from dynest.identification.tuning import TuningConfig
@@ -121,7 +121,7 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
         ident = SoiptdBatch.of(np.abs(m[:, 0]), m[:, 1], m[:, 2], m[:, 3])
         tun = TuningConfig(beta_distinguishing=clf.beta)
         tsub = true.take(ok)
-        j[ok] = joint_cost(ident, sorted_optimal_pd(ident, tun), tsub,
+        j[ok] = joint_cost(ident, shape_optimal_pd(ident, tun), tsub,
                            sorted_optimal_pd(tsub, tun), tun)
     j_ok = j[ok]
 

@@ -39,3 +39,21 @@ def test_scale_process_noise_touches_only_psd_fields():
     s = A.scale_process_noise(c, 10.0)
     assert s.trans_vel_psd == pytest.approx(10.0 * c.trans_vel_psd)
     assert s.gyro_std_rad_s == c.gyro_std_rad_s
+
+
+def test_combined_parameter_groups_keep_the_acceleration_per_command():
+    from dynest.tools.sim.config import SimConfig
+    from dynest.tools.sim.world import sim_lumped_parameters
+    from dynest.identification.parameters import VehicleModel
+
+    lumped, _ = sim_lumped_parameters(SimConfig())
+    m = VehicleModel.from_simulator_truth(lumped.to_mapping())
+    s = A._scaled_model(m, "attitude.K,T_drag_s", 0.8)
+    for loop in ("roll", "pitch"):
+        a, b = getattr(m, loop), getattr(s, loop)
+        assert b.T_drag_s == pytest.approx(0.8 * a.T_drag_s)
+        assert b.accel_per_command == pytest.approx(a.accel_per_command)
+        assert b.T_prop_s == a.T_prop_s
+    assert s.altitude == m.altitude
+    t = A._scaled_model(m, "attitude.T_drag_s", 0.8)
+    assert t.roll.accel_per_command == pytest.approx(m.roll.accel_per_command / 0.8)

@@ -25,7 +25,9 @@ as the mean over axes, SI) are taken on the figure-eight: ``acc_rmse_300hz``,
 ``raw_acc_rmse_300hz``, ``lowpass_acc_lag_ms``, ``kinematic_pos_rmse_10hz``.
 
 :func:`sensitivity_sweep` re-runs dynest with each lumped parameter group scaled by
-0.8 / 1.2 and with every process-noise PSD of :class:`FilterConfig` scaled 0.1x..10x.
+0.8 / 1.2 (each parameter alone, and K with T_drag: the acceleration per command kept, the
+direction identification leaves open) and with every process-noise PSD of
+:class:`FilterConfig` scaled 0.1x..10x.
 """
 
 from __future__ import annotations
@@ -74,6 +76,12 @@ PARAMETER_GROUPS: dict[str, tuple[tuple[str, str], ...]] = {
     "altitude.T_drag_s": (("altitude", "T_drag_s"),),
     "lateral.K": (("x", "K"), ("y", "K")),
     "lateral.T_s": (("x", "T_s"), ("y", "T_s")),
+    # K and T_drag together (K / T_drag, the acceleration per command, kept): the direction
+    # a J-equivalent key-process class leaves open (DNN-MRFT pins K / T_drag far better than
+    # K and T_drag apart; `dynest bench identification`)
+    "attitude.K,T_drag_s": (("roll", "K"), ("pitch", "K"), ("roll", "T_drag_s"),
+                            ("pitch", "T_drag_s")),
+    "altitude.K,T_drag_s": (("altitude", "K"), ("altitude", "T_drag_s")),
 }
 
 

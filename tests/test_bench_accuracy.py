@@ -42,9 +42,9 @@ def test_scale_process_noise_touches_only_psd_fields():
 
 
 def test_combined_parameter_groups_keep_the_acceleration_per_command():
+    from dynest.identification.parameters import VehicleModel
     from dynest.tools.sim.config import SimConfig
     from dynest.tools.sim.world import sim_lumped_parameters
-    from dynest.identification.parameters import VehicleModel
 
     lumped, _ = sim_lumped_parameters(SimConfig())
     m = VehicleModel.from_simulator_truth(lumped.to_mapping())

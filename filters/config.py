@@ -41,7 +41,12 @@ class FilterConfig:
     rot_alpha_dist_tau_s: float = 0.05  # its correlation time
     rot_u_bias_psd: float = 1e-6  # differential-command bias random walk (1/s)
     # -- TDEKF process noise (PSD) ---------------------------------------------------------
-    trans_vel_psd: float = 1e-4  # unmodelled world acceleration ((m/s^2)^2 / s)
+    # unmodelled world acceleration on the velocity ((m/s^2)^2 / s): lets position fixes
+    # move the velocity without going through the (lagged) body-force states. Chosen on a
+    # calibration flight (figure-eight, seed 2; 1e-4 .. 3e-2), as the kinematic baseline's
+    # q_a: the position and velocity RMSE minimum at 10 and 300 Hz fixes (10 Hz position
+    # 1.08 -> 0.79 mm there, acceleration +2 %)
+    trans_vel_psd: float = 3e-3
     trans_dist_psd: float = 0.5  # body specific-acceleration disturbance
     trans_dist_tau_s: float = 0.5  # its correlation time
     # thrust noise on a_T ((m/s^2)^2 / s): the propulsion model carries the thrust; at 5.0 the

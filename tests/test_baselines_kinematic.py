@@ -14,7 +14,9 @@ G = 9.80665
 A = np.array([0.5, -0.3, 0.2])  # constant NED acceleration
 V0 = np.array([2.0, 1.0, 0.0])
 BIAS = np.array([0.1, -0.05, 0.08])  # body accelerometer bias
-MOVING = dict(init_vel_std_m_s=3.0)  # the synthetic flight starts at 2.2 m/s
+# the synthetic flight starts at 2.2 m/s; its IMU is clean (0.05 m/s^2 white, no vibration or
+# attitude error), so its q_a is lower than the default (tuned for the simulated vehicle)
+MOVING = dict(init_vel_std_m_s=3.0, accel_noise_psd=1e-3)
 
 
 def cfg(**kw) -> KinematicEkfConfig:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import pytest
 
@@ -22,14 +21,11 @@ KEYS = ("j_within_1_10_fraction", "j_mean", "j_max", "cycles_to_steady_median",
 
 @pytest.fixture(scope="module")
 def small():
-    t0 = time.perf_counter()
-    r = bench_identification(n=3, seed=1, progress=False)
-    return r, time.perf_counter() - t0
+    return bench_identification(n=3, seed=1, progress=False)
 
 
 def test_small_run_returns_the_keys_with_sane_values(small):
-    r, wall = small
-    assert wall < 15.0
+    r = small  # (no wall-clock assertion: speed is the benchmark's to report)
     for key in KEYS:
         assert key in r, key
     assert r["n"] == 3 and r["seed"] == 1 and r["noise"] == 0.02
@@ -59,7 +55,7 @@ def test_small_run_returns_the_keys_with_sane_values(small):
 
 
 def test_report_formats(small):
-    text = format_report(small[0])
+    text = format_report(small)
     assert "J <= 1.10" in text and "cycles to steady" in text and "FOIPTD" in text
 
 

@@ -72,7 +72,12 @@ _I3 = np.eye(3)
 
 @dataclass(frozen=True, slots=True)
 class KinematicEkfConfig:
-    accel_noise_psd: float = 1.0e-3  # q_a, (m/s^2)^2/Hz: white noise + vibration of the accel
+    # q_a, (m/s^2)^2/Hz: white noise + vibration of the accel + the attitude source's error
+    # (g x tilt). The baseline's best case: the minimum of its position and velocity RMSE
+    # in a sweep (3e-3 .. 0.3) on a calibration flight (figure-eight, seed 2, 10 and 300 Hz
+    # fixes), not the accuracy bench's seed. At 1e-3 (the white-noise level) it was
+    # overconfident: 10 Hz fixes failed its gate and it reset (36 mm instead of 0.9 mm).
+    accel_noise_psd: float = 0.03
     accel_bias_psd: float = 1.0e-5  # q_b, (m/s^2)^2/s
     position_std_m: float = 0.001  # when a fix does not state its own
     gate_sigma: float = 5.0

@@ -32,12 +32,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from dynest.identification.classifier import IdentificationError
 from dynest.identification.parameters import AirframeMode
 
-__all__ = ["AirframeModeConfig", "AirframeModeFit", "identify_airframe_mode"]
+__all__ = ["AirframeModeConfig", "AirframeModeFit", "identify_airframe_mode", "imu_record"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,16 +69,15 @@ class AirframeModeFit:
     duration_s: float
 
 
-def identify_airframe_mode(
-    t_us: ArrayLike,
-    accel_frd_m_s2: ArrayLike,
-    gyro_frd_rad_s: ArrayLike,
-    config: AirframeModeConfig = AirframeModeConfig(),  # noqa: B008
-) -> AirframeModeFit:
-    """The airframe mode of IMU samples ``(N,)`` / ``(N, 3)`` / ``(N, 3)`` (see the module
-    docstring); a hover or gentle flight of a few seconds is enough."""
-    from scipy.signal import welch
-
+def imu_record(t_us: ArrayLike, accel_frd_m_s2: ArrayLike, gyro_frd_rad_s: ArrayLike,
+               min_duration_s: float, max_rate_jitter: float
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float,
+                          float]:
+    """IMU samples ``(N,)`` / ``(N, 3)`` / ``(N, 3)`` checked for a spectrum: shapes, finite
+    values, strictly increasing times, at most ``max_rate_jitter`` relative step jitter on 95 %
+    of the steps, at least ``min_duration_s``; IdentificationError naming the problem.
+    Returns ``(t_us, accel, gyro, rate_hz, duration_s)`` as float arrays (rate from the
+    median step of the samples' own timestamps)."""
     t = np.asarray(t_us, dtype=float)
     acc = np.asarray(accel_frd_m_s2, dtype=float)
     gyr = np.asarray(gyro_frd_rad_s, dtype=float)
@@ -93,14 +92,27 @@ def identify_airframe_mode(
     if np.any(dt <= 0):
         raise IdentificationError("IMU timestamps are not strictly increasing")
     dt_med = float(np.median(dt))
-    jitter = np.abs(dt / dt_med - 1.0)
-    if np.quantile(jitter, 0.95) > config.max_rate_jitter:
+    if np.quantile(np.abs(dt / dt_med - 1.0), 0.95) > max_rate_jitter:
         raise IdentificationError("IMU sample times too irregular for a spectrum")
-    rate = 1.0 / dt_med
     duration = float(t[-1] - t[0]) * 1e-6
-    if duration < config.min_duration_s:
+    if duration < min_duration_s:
         raise IdentificationError(
-            f"too short: {duration:.2f} s of IMU data, need {config.min_duration_s:g} s")
+            f"too short: {duration:.2f} s of IMU data, need {min_duration_s:g} s")
+    return t, acc, gyr, 1.0 / dt_med, duration
+
+
+def identify_airframe_mode(
+    t_us: ArrayLike,
+    accel_frd_m_s2: ArrayLike,
+    gyro_frd_rad_s: ArrayLike,
+    config: AirframeModeConfig = AirframeModeConfig(),  # noqa: B008
+) -> AirframeModeFit:
+    """The airframe mode of IMU samples ``(N,)`` / ``(N, 3)`` / ``(N, 3)`` (see the module
+    docstring); a hover or gentle flight of a few seconds is enough."""
+    from scipy.signal import welch
+
+    t, acc, gyr, rate, duration = imu_record(t_us, accel_frd_m_s2, gyro_frd_rad_s,
+                                             config.min_duration_s, config.max_rate_jitter)
     lo, hi = config.band_hz
     if hi > 0.45 * rate:
         raise IdentificationError(f"IMU rate {rate:.0f} Hz too low for the band up to {hi:g} Hz")

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from dynest.identification.airframe_mode import imu_record
 from dynest.identification.classifier import IdentificationError
 from dynest.identification.parameters import AirframeMode, ImuNoise
 
@@ -59,27 +60,8 @@ def measure_imu_noise(
     whose power is left out. Raises IdentificationError with the reason on bad input."""
     from scipy.signal import welch
 
-    t = np.asarray(t_us, dtype=float)
-    acc = np.asarray(accel_frd_m_s2, dtype=float)
-    gyr = np.asarray(gyro_frd_rad_s, dtype=float)
-    if t.ndim != 1 or acc.shape != (t.size, 3) or gyr.shape != (t.size, 3):
-        raise IdentificationError(
-            f"need t (N,), accel (N, 3), gyro (N, 3); got {t.shape}, {acc.shape}, {gyr.shape}")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(acc)) and np.all(np.isfinite(gyr))):
-        raise IdentificationError("IMU samples contain non-finite values")
-    if t.size < 16:
-        raise IdentificationError(f"too short: {t.size} IMU samples")
-    dt = np.diff(t) * 1e-6
-    if np.any(dt <= 0):
-        raise IdentificationError("IMU timestamps are not strictly increasing")
-    dt_med = float(np.median(dt))
-    if np.quantile(np.abs(dt / dt_med - 1.0), 0.95) > config.max_rate_jitter:
-        raise IdentificationError("IMU sample times too irregular for a spectrum")
-    rate = 1.0 / dt_med
-    duration = float(t[-1] - t[0]) * 1e-6
-    if duration < config.min_duration_s:
-        raise IdentificationError(
-            f"too short: {duration:.2f} s of IMU data, need {config.min_duration_s:g} s")
+    t, acc, gyr, rate, _ = imu_record(t_us, accel_frd_m_s2, gyro_frd_rad_s,
+                                      config.min_duration_s, config.max_rate_jitter)
     fc = config.motion_cutoff_hz
     if fc >= 0.25 * rate:
         raise IdentificationError(

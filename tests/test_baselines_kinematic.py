@@ -121,3 +121,24 @@ def test_outliers_are_gated_then_the_position_resets():
     st = ekf.status
     assert st.rejections.get("gate", 0) >= 20 and st.resets == 1
     assert out[-1].pos_ned_m[0] - truth(out[-1].t_us * 1e-6)[0][0] == pytest.approx(1.0, abs=0.05)
+
+
+def test_default_tuning_is_not_handicapped_on_the_simulated_vehicle():
+    """The comparison baseline at its defaults on the simulated figure-eight with 10 Hz fixes
+    (every disturbance on): it must fuse its fixes, not reject them and reset (as it did at
+    q_a = 1e-3, which made it look 40x worse than it is)."""
+    from dynest.tools.bench.metrics import accuracy
+    from dynest.tools.bench.scenario import ScenarioSpec, record_scenario, replay
+
+    rec = record_scenario(ScenarioSpec("figure_eight", 10.0, seed=3, duration_s=4.0))
+    holder = {}
+
+    def make():
+        holder["ekf"] = KinematicEkf()
+        return holder["ekf"]
+
+    est = replay(rec, make)
+    st = holder["ekf"].status
+    assert st.resets == 0 and st.rejections.get("gate", 0) == 0
+    assert st.fused >= 35
+    assert accuracy(est, rec, 0.5)["pos"]["mean"] < 0.003

@@ -13,14 +13,16 @@ then resampled (linear interpolation) to ``rate_hz`` and zero-padded at the fron
 ``length`` samples over the one cycle (a time-scale-free input: the key-process sets are
 classes of time-scale-free shapes, and the time scale comes from the measured period).
 :func:`coherent_average` makes one input of several steady cycles' (noise down by
-``sqrt(N)``), which is what the identification classifies.
+``sqrt(N)``), which is what the identification classifies. :func:`remove_drift` takes a
+linear drift out of one cycle (a periodic cycle ends where it started; a slow disturbance
+such as a gust adds a ramp that would otherwise read as shape).
 Every malformed input (too short, non-periodic, saturated, NaN) raises :class:`CycleError`,
 an :class:`~dynest.companion.errors.InputError`, whose message says which.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,6 +36,7 @@ __all__ = [
     "coherent_average",
     "detect_steady_cycle",
     "network_input",
+    "remove_drift",
     "up_switches",
 ]
 
@@ -176,6 +179,30 @@ def network_input(y: ArrayLike, u: ArrayLike, dt_s: float, cycle: SteadyCycle, h
     idx = np.minimum((t_dst / dt_s + 1e-9).astype(int), u.size - 1)
     out[1, -n:] = u[idx] / h
     return out
+
+
+def remove_drift(y: ArrayLike, cycle: SteadyCycle,
+                 samples: int = 2) -> tuple[NDArray[np.float64], SteadyCycle]:
+    """``y`` with the cycle's linear drift removed, and the cycle with its centre and
+    amplitude taken again on the corrected samples.
+
+    A steady cycle is periodic: the output at its closing ``-h -> +h`` switch equals the one at
+    its opening switch. The difference (each the mean over ``+/- samples`` around the switch,
+    against output noise) is drift from a slow disturbance; the ramp from 0 at ``start`` to
+    that difference at ``stop`` is subtracted over the cycle (only the cycle's samples change;
+    the copy is the full length so the cycle's indices stay valid)."""
+    y = np.array(y, dtype=float)
+    a, b = cycle.start, cycle.stop
+    if not 0 <= a < b <= y.size or samples < 0:
+        raise CycleError(f"cycle [{a}, {b}) outside the record of {y.size} samples")
+    lo = float(np.mean(y[max(0, a - samples):a + samples + 1]))
+    hi = float(np.mean(y[max(0, b - samples):min(y.size, b + samples + 1)]))
+    y[a:b] -= (hi - lo) * np.arange(b - a) / (b - a)
+    seg = y[a:b]
+    amp = 0.5 * float(seg.max() - seg.min())
+    if not amp > 0:
+        raise CycleError("process output is constant over a cycle")
+    return y, replace(cycle, amplitude=amp, centre=float(0.5 * (seg.max() + seg.min())))
 
 
 def coherent_average(x: ArrayLike) -> NDArray[np.float64]:

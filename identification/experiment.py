@@ -594,6 +594,9 @@ class MrftExperiment:
             cmax = self._comp_max
             if abs(relay.compensation[0]) > cmax:
                 relay.compensation[0] = cmax if relay.compensation[0] > 0 else -cmax
+                # this tick's output too: a cycle's levels are one constant each (the
+                # features and the identification's simulation expect two levels)
+                u = float(relay.compensation[0] + relay.config.h * relay.sign[0])
             self._y.append(yr)
             self._u.append(u)
             self._sign.append(int(relay.sign[0]))

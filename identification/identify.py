@@ -9,7 +9,11 @@
    :func:`~dynest.identification.cycles.detect_steady_cycle` with the manifest's settings,
    then the following complete cycles while they stay within the period and amplitude
    tolerances of the first (at most ``max_cycles``, at least ``min_cycles``); a measured
-   period outside the box's range of MRFT periods is refused at once (step 4).
+   period outside the box's range of MRFT periods is refused at once (step 4). Each
+   steady cycle's linear drift is taken out (``remove_drift``: a periodic cycle ends where it
+   started, a slow disturbance such as a gust adds a ramp that would read as shape); its
+   amplitude and features are those of the corrected cycle, and the class model's simulated
+   cycles (steps 4-6) are corrected alike.
 2. **Noise.** The output noise (2 sigma over the amplitude, from the robust spread of the
    second differences) must stay within ``noise_factor`` times the training data's largest
    (the manifest's ``noise_max``): far above it the shapes cannot be classified.
@@ -93,6 +97,7 @@ from dynest.identification.cycles import (
     SteadyCycle,
     coherent_average,
     detect_steady_cycle,
+    remove_drift,
     up_switches,
 )
 from dynest.identification.parameters import SoiptdModel
@@ -144,6 +149,11 @@ class IdentifyConfig:
     fine_spread: float = 0.015  # then around the interpolated scale
     gain_settle: float = 0.01  # stop when the gain moved less (the peak band ~ 1/K)
     gain: str = "amplitude"  # "amplitude" (a_meas / a_sim) | "fit" (least squares on the cycle)
+    # take each steady cycle's linear drift out before its features and amplitude (a slow
+    # disturbance, e.g. a gust, adds a ramp); the ramp is from the output around the cycle's
+    # two -h -> +h switches, each averaged over +/- drift_samples (cycles.remove_drift)
+    remove_drift: bool = True
+    drift_samples: int = 2
 
     def __post_init__(self) -> None:
         if not 2 <= self.min_cycles <= self.max_cycles:
@@ -165,6 +175,8 @@ class IdentifyConfig:
             raise ValueError("box_margin must be >= 1")
         if self.gain not in ("amplitude", "fit"):
             raise ValueError(f"gain must be 'amplitude' or 'fit', got {self.gain!r}")
+        if self.drift_samples < 0:
+            raise ValueError("drift_samples must be >= 0")
         if not 0 < self.fine_spread <= self.scan_spread < 0.5 or self.sim_cycles < 1:
             raise ValueError("need 0 < fine_spread <= scan_spread < 0.5 and sim_cycles >= 1")
 
@@ -298,10 +310,13 @@ class _Sim:
 
 
 def _simulate(clf: Classifier, c: int, scales: NDArray, relay: MrftConfig, dt_s: float,
-              bias: float, cycles: int, period_s: float) -> _Sim:
+              bias: float, cycles: int, period_s: float,
+              drift_samples: int | None = None) -> _Sim:
     """The unit-gain class model at each time scale under ``relay`` (one batch): after the
     manifest's ``skip_cycles + 1`` start-up cycles, ``cycles`` complete cycles, each within
-    the manifest's period / amplitude tolerances of the first of them."""
+    the manifest's period / amplitude tolerances of the first of them. ``drift_samples``
+    (not None): each cycle through :func:`~dynest.identification.cycles.remove_drift` as the
+    measured ones are (the model's own settling drift is treated alike)."""
     rep = clf.class_model(c)
     batch = SoiptdBatch.of(1.0, rep.T_prop_s * scales, rep.T_drag_s * scales,
                            rep.tau_s * scales)
@@ -327,8 +342,11 @@ def _simulate(clf: Classifier, c: int, scales: NDArray, relay: MrftConfig, dt_s:
                               centre=float(0.5 * (seg.max() + seg.min())),
                               cycles_to_steady=skip + j + 1, seconds_to_steady=hi * dt_s,
                               periods_s=np.empty(0), amplitudes=np.empty(0))
+            yi = tr.y[i]
+            if drift_samples is not None:
+                yi, cyc = remove_drift(yi, cyc, drift_samples)
             per[i, j], amp[i, j] = cyc.period_s, cyc.amplitude
-            rows[i, j] = clf.features(tr.y[i], tr.u[i], dt_s, cyc, relay.h)[0]
+            rows[i, j] = clf.features(yi, tr.u[i], dt_s, cyc, relay.h)[0]
         # a sampled relay with peak confirmation never settles to an exactly periodic
         # cycle (the amplitude jitters by a few % from cycle to cycle): only a gross spread
         # (twice the manifest's steadiness tolerances around the median) is refused
@@ -420,7 +438,12 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     sg = (sign_from_relay_output(u, relay.h) if sign is None else np.asarray(sign))
     try:
         cycles = steady_cycle_run(y, sg, dt_s, clf, config.max_cycles)
-        x = np.stack([clf.features(y, u, dt_s, cy, relay.h) for cy in cycles])
+        if config.remove_drift:
+            pairs = [remove_drift(y, cy, config.drift_samples) for cy in cycles]
+            cycles = [cy for _, cy in pairs]
+            x = np.stack([clf.features(yd, u, dt_s, cy, relay.h) for yd, cy in pairs])
+        else:
+            x = np.stack([clf.features(y, u, dt_s, cy, relay.h) for cy in cycles])
     except CycleError as exc:
         raise IdentificationError(str(exc)) from exc
     if len(cycles) < config.min_cycles:
@@ -592,7 +615,8 @@ def _fit_class(clf: Classifier, c: int, m: _Measured, relay: MrftConfig, dt_s: f
         lo_s, hi_s = np.clip(s * np.array([1 - spread, 1 + spread]), s_lo, s_hi)
         scales = np.unique(np.array([lo_s, np.clip(s, s_lo, s_hi), hi_s]))
         sim = _simulate(clf, c, scales, _unit_relay(relay, gain), dt_s, m.input_bias, ns,
-                        max(period, float(np.median(scales)) * base))
+                        max(period, float(np.median(scales)) * base),
+                        config.drift_samples if config.remove_drift else None)
         runs.append(c)
         s_new, model_amp, model_period = _interpolate(scales, sim, period)
         s_new = float(np.clip(s_new, s_lo, s_hi))

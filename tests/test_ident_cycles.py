@@ -11,6 +11,7 @@ from dynest.identification.cycles import (
     CycleError,
     detect_steady_cycle,
     network_input,
+    remove_drift,
     up_switches,
 )
 from dynest.identification.processes import SoiptdBatch
@@ -89,3 +90,24 @@ def test_tolerances_change_the_verdict(run):
     loose = detect_steady_cycle(run.y[0], run.sign[0], DT, CycleConfig(steady_cycles=1))
     strict = detect_steady_cycle(run.y[0], run.sign[0], DT, CycleConfig(steady_cycles=5))
     assert strict.cycles_to_steady >= loose.cycles_to_steady + 4
+
+
+def test_remove_drift_takes_a_ramp_out_of_the_cycle(run):
+    """A slow disturbance adds a ramp over the cycle; the corrected cycle's amplitude, centre
+    and features are the clean ones, a clean cycle is left (nearly) as it was."""
+    y, s, u = run.y[0], run.sign[0], run.u[0]
+    c = detect_steady_cycle(y, s, DT)
+    drifted = y + 0.5 * c.amplitude * np.arange(y.size) / (c.stop - c.start)
+    raw = 0.5 * np.ptp(drifted[c.start:c.stop])
+    assert raw > 1.1 * c.amplitude  # the ramp reads as amplitude (and shape)
+    yd, cd = remove_drift(drifted, c)
+    assert yd.shape == y.shape and (cd.start, cd.stop) == (c.start, c.stop)
+    assert cd.amplitude == pytest.approx(c.amplitude, rel=0.02)
+    cfg = CycleConfig(per_cycle=True, length=200)
+    clean = network_input(y, u, DT, c, H, cfg)
+    fixed = network_input(yd, u, DT, cd, H, cfg)
+    assert np.sqrt(np.mean((fixed[0] - clean[0]) ** 2)) < 0.02
+    assert np.sqrt(np.mean((network_input(drifted, u, DT, c, H, cfg)[0] - clean[0]) ** 2)) > 0.1
+    y0, c0 = remove_drift(y, c)
+    assert c0.amplitude == pytest.approx(c.amplitude, rel=0.02)
+    assert np.array_equal(y0[:c.start], y[:c.start]) and np.array_equal(y0[c.stop:], y[c.stop:])

@@ -133,16 +133,28 @@ def test_position_envelopes_abort():
         assert isinstance(out, Release) and word in out.reason
 
 
-def test_setpoints_stay_inside_the_relay_envelope_under_large_bias():
+@pytest.mark.parametrize("bias", [-0.04, 0.04])
+def test_setpoints_stay_inside_the_relay_envelope_under_large_bias(bias):
     # an input disturbance of 0.8 h: the bias compensation winds up against its limit
     # (0.07 - h here), and the injected command never leaves +/- max_relay_amplitude
     env = SafetyEnvelope(max_relay_amplitude=0.07)
     exp = MrftExperiment(_config(h=0.05, envelope=env))
-    u = _run_linear(exp, bias=-0.04, t_max_s=6.0)
+    u = _run_linear(exp, bias=bias, t_max_s=6.0)
     assert u.size > 1000
     assert np.max(np.abs(u)) <= 0.07 + 1e-12
-    assert np.max(u) == pytest.approx(0.07)  # the compensation moved the levels up to it
+    # the compensation moved the levels out to the limit
+    assert np.max(np.abs(u)) == pytest.approx(0.07)
+    assert np.sign(np.mean(u)) == -np.sign(bias)
     assert np.ptp(u[-500:]) == pytest.approx(0.1)  # both relay levels, still 2 h apart
+    # the recorded relay output: within every cycle one level per relay state, the clamped
+    # compensation applied from the cycle's first sample on (not one tick later)
+    rec = exp.record()
+    up = np.nonzero((rec.sign[1:] > 0) & (rec.sign[:-1] < 0))[0] + 1
+    assert up.size >= 3
+    for a, b in zip(up[:-1], up[1:], strict=True):
+        seg, sg = rec.u[a:b], rec.sign[a:b]
+        assert np.ptp(seg[sg > 0]) < 1e-12 and np.ptp(seg[sg < 0]) < 1e-12
+        assert np.max(np.abs(seg)) <= 0.07 + 1e-12
 
 
 # ---------------------------------------------------------------------------- aborts

@@ -83,6 +83,38 @@ def test_run_with_disagreeing_cycles_is_identified_near_optimally(clf):
     assert j <= 1.10
 
 
+# ------------------------------------------------------------------ drift (a gust)
+def test_a_slow_drift_is_taken_out_of_the_cycles(clf):
+    """A slow output drift (a gust moving the vehicle: two amplitudes over twenty cycles)
+    reads as cycle shape: without the drift removal the fit check refuses the run (or the
+    shape misfit grows), with it the run is identified as the clean one is."""
+    t1, t2, tau = 0.03, 0.25, 0.0035
+    y, u, sign, relay = _run(t1, t2, tau, gain=146.0, h=0.1, bias_h=0.2, noise=0.02, seed=2)
+    clean = identify_loop(y, u, DT, relay, sign=sign, classifier=clf)
+    amp = clean.provenance.amplitude
+    period = clean.provenance.period_s
+    t = np.arange(y.size) * DT
+    drifted = y + 2.0 * amp * np.sin(2 * np.pi * t / (20 * period))
+    off = IdentifyConfig(remove_drift=False)
+    try:
+        raw = identify_loop(drifted, u, DT, relay, sign=sign, classifier=clf, config=off)
+    except IdentificationError as exc:
+        assert "shape" in str(exc)
+    else:
+        assert raw.provenance.shape_rms > clean.provenance.shape_rms + 0.03
+    out = identify_loop(drifted, u, DT, relay, sign=sign, classifier=clf)
+    assert out.provenance.class_index == clean.provenance.class_index
+    assert out.provenance.shape_rms < clean.provenance.shape_rms + 0.01
+    assert _j(out.model, t1, t2, tau, 146.0) <= 1.10
+    assert out.model.K / out.model.T_drag_s == pytest.approx(
+        clean.model.K / clean.model.T_drag_s, rel=0.05)
+
+
+def test_drift_settings_are_checked():
+    with pytest.raises(ValueError, match="drift_samples"):
+        IdentifyConfig(drift_samples=-1)
+
+
 # ------------------------------------------------------------------ fallback candidates
 def test_next_candidate_is_fitted_when_the_first_fails_the_checks(clf, monkeypatch):
     """The most probable class failing the period / shape checks: the next candidate is

@@ -10,9 +10,12 @@ ArduPilot's in-flight FFT finds its notch frequency.
 
 Method (:func:`identify_airframe_mode`):
 
-1. The samples' own timestamps give the rate (median step; jitter above
-   ``max_rate_jitter`` is refused). Each gyro x/y and accelerometer channel is detrended
-   and its Welch PSD taken (``segment_s`` segments, Hann, half overlap).
+1. The samples' own timestamps give the rate (the slope of time against sample index).
+   Jittered times are fine as long as they stay within ``max_grid_error_s`` of that uniform
+   grid (a stream's stamps quantised to the autopilot's loop, e.g. 400 Hz from a 1 kHz
+   loop); a dropped sample or a changing rate is refused. Each gyro x/y and accelerometer
+   channel is detrended and its Welch PSD taken over the sample index (``segment_s``
+   segments, Hann, half overlap).
 2. The channels' PSDs, each divided by its median over the search band (so the loud
    accelerometer z does not outvote the gyro), are averaged; the mode is the highest peak
    of that average in ``band_hz``. The peak must stand ``min_prominence`` times above the
@@ -47,13 +50,17 @@ class AirframeModeConfig:
     min_duration_s: float = 4.0  # at least this much data
     min_prominence: float = 4.0  # peak / band median of the averaged, normalised PSD
     width_factor: float = 3.0  # level integrated over f +/- this many half-power widths
-    max_rate_jitter: float = 0.2  # |dt / median dt - 1| allowed on 95 % of the steps
+    # sample times may stray this far from a uniform grid (a stream's timestamps quantised
+    # to the autopilot's loop): the spectrum is taken over the sample index; 1.5 ms keeps a
+    # 40 Hz line's phase within 0.4 rad, the ~7 Hz mode's within 0.07
+    max_grid_error_s: float = 0.0015
 
     def __post_init__(self) -> None:
         lo, hi = self.band_hz
         if not 0 < lo < hi:
             raise ValueError(f"band_hz must be 0 < lo < hi, got {self.band_hz!r}")
-        for name in ("segment_s", "min_duration_s", "min_prominence", "width_factor"):
+        for name in ("segment_s", "min_duration_s", "min_prominence", "width_factor",
+                     "max_grid_error_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
 
@@ -70,14 +77,15 @@ class AirframeModeFit:
 
 
 def imu_record(t_us: ArrayLike, accel_frd_m_s2: ArrayLike, gyro_frd_rad_s: ArrayLike,
-               min_duration_s: float, max_rate_jitter: float
+               min_duration_s: float, max_grid_error_s: float
                ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float,
                           float]:
     """IMU samples ``(N,)`` / ``(N, 3)`` / ``(N, 3)`` checked for a spectrum: shapes, finite
-    values, strictly increasing times, at most ``max_rate_jitter`` relative step jitter on 95 %
-    of the steps, at least ``min_duration_s``; IdentificationError naming the problem.
-    Returns ``(t_us, accel, gyro, rate_hz, duration_s)`` as float arrays (rate from the
-    median step of the samples' own timestamps)."""
+    values, strictly increasing times, at least ``min_duration_s``, and sample times within
+    ``max_grid_error_s`` of a uniform grid (the least-squares line through time against sample
+    index: jitter is allowed, a dropped sample or a changing rate is not);
+    IdentificationError naming the problem. Returns ``(t_us, accel, gyro, rate_hz,
+    duration_s)`` as float arrays, the rate from that line's slope."""
     t = np.asarray(t_us, dtype=float)
     acc = np.asarray(accel_frd_m_s2, dtype=float)
     gyr = np.asarray(gyro_frd_rad_s, dtype=float)
@@ -88,17 +96,20 @@ def imu_record(t_us: ArrayLike, accel_frd_m_s2: ArrayLike, gyro_frd_rad_s: Array
         raise IdentificationError("IMU samples contain non-finite values")
     if t.size < 16:
         raise IdentificationError(f"too short: {t.size} IMU samples")
-    dt = np.diff(t) * 1e-6
-    if np.any(dt <= 0):
+    if np.any(np.diff(t) <= 0):
         raise IdentificationError("IMU timestamps are not strictly increasing")
-    dt_med = float(np.median(dt))
-    if np.quantile(np.abs(dt / dt_med - 1.0), 0.95) > max_rate_jitter:
-        raise IdentificationError("IMU sample times too irregular for a spectrum")
     duration = float(t[-1] - t[0]) * 1e-6
     if duration < min_duration_s:
         raise IdentificationError(
             f"too short: {duration:.2f} s of IMU data, need {min_duration_s:g} s")
-    return t, acc, gyr, 1.0 / dt_med, duration
+    k = np.arange(t.size, dtype=float)
+    step_us, t0 = np.polyfit(k, t, 1)
+    stray = float(np.max(np.abs(t - (t0 + step_us * k)))) * 1e-6
+    if stray > max_grid_error_s:
+        raise IdentificationError(
+            f"IMU sample times stray up to {1e3 * stray:.2f} ms from a uniform grid (dropped "
+            f"samples or a changing rate; at most {1e3 * max_grid_error_s:g} ms for a spectrum)")
+    return t, acc, gyr, 1e6 / step_us, duration
 
 
 def identify_airframe_mode(
@@ -112,7 +123,7 @@ def identify_airframe_mode(
     from scipy.signal import welch
 
     t, acc, gyr, rate, duration = imu_record(t_us, accel_frd_m_s2, gyro_frd_rad_s,
-                                             config.min_duration_s, config.max_rate_jitter)
+                                             config.min_duration_s, config.max_grid_error_s)
     lo, hi = config.band_hz
     if hi > 0.45 * rate:
         raise IdentificationError(f"IMU rate {rate:.0f} Hz too low for the band up to {hi:g} Hz")

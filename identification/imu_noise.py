@@ -6,8 +6,10 @@ axis (the z accelerometer carries the thrust ripple). :func:`measure_imu_noise` 
 from a few seconds of hover, product side only, next to the airframe mode
 (:mod:`dynest.identification.airframe_mode`), from the same kind of spectrum:
 
-1. The rate from the samples' own timestamps; each of the six channels detrended and its
-   Welch PSD taken (``segment_s`` segments, Hann, half overlap).
+1. The rate from the samples' own timestamps (jitter within ``max_grid_error_s`` of a
+   uniform grid allowed, :func:`~dynest.identification.airframe_mode.imu_record`); each
+   of the six channels detrended and its Welch PSD taken over the sample index
+   (``segment_s`` segments, Hann, half overlap).
 2. Noise variance per channel: the PSD integrated from ``motion_cutoff_hz`` (below it is
    the vehicle's own motion while hovering: the autopilot holding against gusts) to
    Nyquist. When an airframe mode is given (the filters model it separately,
@@ -37,11 +39,11 @@ class ImuNoiseConfig:
     motion_cutoff_hz: float = 3.0  # below: the vehicle's motion at hover, not noise
     segment_s: float = 1.0  # Welch segment
     min_duration_s: float = 2.0
-    max_rate_jitter: float = 0.2  # |dt / median dt - 1| allowed on 95 % of the steps
+    max_grid_error_s: float = 0.0015  # sample times' stray from a uniform grid (see airframe_mode)
     mode_exclusion: float = 8.0  # the airframe mode's band left out: +- this many FWHM
 
     def __post_init__(self) -> None:
-        for name in ("motion_cutoff_hz", "segment_s", "min_duration_s", "max_rate_jitter",
+        for name in ("motion_cutoff_hz", "segment_s", "min_duration_s", "max_grid_error_s",
                      "mode_exclusion"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -61,7 +63,7 @@ def measure_imu_noise(
     from scipy.signal import welch
 
     t, acc, gyr, rate, _ = imu_record(t_us, accel_frd_m_s2, gyro_frd_rad_s,
-                                      config.min_duration_s, config.max_rate_jitter)
+                                      config.min_duration_s, config.max_grid_error_s)
     fc = config.motion_cutoff_hz
     if fc >= 0.25 * rate:
         raise IdentificationError(

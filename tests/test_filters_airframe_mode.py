@@ -75,6 +75,28 @@ def test_refuses_without_a_mode_and_on_bad_input():
         identify_airframe_mode(t[::-1], acc, gyr)
 
 
+def test_jittered_stamps_are_accepted_and_dropped_samples_refused():
+    """A stream's stamps quantised to the autopilot's loop (here +-0.45 ms of jitter) give the
+    same mode; a run of dropped samples (a 6 ms hole) is refused, not mis-timed."""
+    from dynest.identification.imu_noise import measure_imu_noise
+
+    t, acc, gyr = _imu()
+    ref = identify_airframe_mode(t, acc, gyr).mode
+    jitter = np.random.default_rng(9).uniform(-450, 450, t.size)
+    tj = t + jitter
+    got = identify_airframe_mode(tj, acc, gyr).mode
+    assert got.freq_hz == pytest.approx(ref.freq_hz, rel=1e-3)
+    np.testing.assert_allclose(got.accel_rms_m_s2, ref.accel_rms_m_s2, rtol=1e-3)
+    np.testing.assert_allclose(measure_imu_noise(tj, acc, gyr, got).accel_std_m_s2,
+                               measure_imu_noise(t, acc, gyr, ref).accel_std_m_s2, rtol=1e-3)
+    keep = np.ones(t.size, dtype=bool)
+    keep[5000:5006] = False
+    with pytest.raises(IdentificationError, match="uniform grid"):
+        identify_airframe_mode(t[keep], acc[keep], gyr[keep])
+    with pytest.raises(IdentificationError, match="uniform grid"):
+        measure_imu_noise(t[keep], acc[keep], gyr[keep])
+
+
 def test_resonator_tracks_the_mode_and_passes_slow_motion():
     rng = np.random.default_rng(3)
     n = 8000

@@ -25,9 +25,10 @@ within the manifest's range). Lateral x / y: the relay sees the FC's closed atti
 cascade with the FOIPTD ``K e^{-tau s} / ((T s + 1) s)``; it is identified as a SOIPTD whose
 slow pole is ``T`` and whose fast pole (and delay) stand for the closed inner loop: identified
 ``T`` (= the slow pole) and ``K`` are compared with the true FOIPTD ``T`` and ``K``; the fast
-pole and delay are reported apart. ``lateral_identify`` swaps in another identifier with one
-argument: :func:`identify_lateral_record` runs x / y through the dedicated lateral classifier
-(``identification/lateral.py``, same relay settings in its manifest); CLI ``--lateral``.
+pole and delay are reported apart. ``lateral_identify`` picks the identifier of x / y: by
+default :func:`identify_lateral_record`, the dedicated lateral classifier
+(``identification/lateral.py``; the experiment then uses the relay settings of its
+manifest); ``None`` (CLI ``--soiptd-lateral``) fits the cascade with the SOIPTD classifier.
 
 Truth: :func:`~dynest.tools.sim.world.sim_lumped_parameters` (= ``dynest sim lumped``).
 Figures per loop: true and identified parameters, relative errors (x / y: ``K`` and ``T``
@@ -303,12 +304,13 @@ def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tu
 def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS, seed: int = 0,
                                  loops: tuple[str, ...] | list[str] = LOOPS,
                                  h: dict[str, float] | None = None,
-                                 lateral_identify: Callable | None = None,
+                                 lateral_identify: Callable | None = identify_lateral_record,
                                  calm: bool = False,
                                  progress: bool = True) -> dict[str, Any]:
     """Closed-loop MRFT on each preset and loop (see the module docstring); one JSON-able
-    dict. ``lateral_identify(record) -> identified`` replaces the SOIPTD identification of
-    x / y (e.g. a dedicated lateral classifier); ``h`` overrides relay amplitudes per loop;
+    dict. ``lateral_identify(record) -> identified`` identifies x / y (default: the dedicated
+    lateral classifier; ``None``: the SOIPTD classifier on the cascade); ``h`` overrides relay
+    amplitudes per loop;
     ``calm`` switches the wind off (diagnosis only: every other disturbance stays on)."""
     import sys
 

@@ -138,6 +138,18 @@ def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator
             yield (int(i), y, tr.u[r] * h[i], tr.sign[r].copy(), relay, dt)
 
 
+def j_identified_vs_true(ident, true, beta: float) -> np.ndarray:
+    """``J(ident[k], true[k])`` elementwise (SOIPTD batches), each process with its own
+    optimal PD: the identified ones' once per class shape (``keyset.shape_optimal_pd``)."""
+    from dynest.identification.cost import joint_cost
+    from dynest.identification.keyset import shape_optimal_pd, sorted_optimal_pd
+    from dynest.identification.tuning import TuningConfig
+
+    tun = TuningConfig(beta_distinguishing=beta)
+    return joint_cost(ident, shape_optimal_pd(ident, tun), true, sorted_optimal_pd(true, tun),
+                      tun)
+
+
 def j_summary(j_identified: np.ndarray, n: int, j_max: float) -> dict[str, Any]:
     """The J figures of a bench: ``j_identified`` over the identified runs of ``n`` (a
     refusal counts as a failure); mean / max over the finite J, an infinite J (the identified
@@ -172,10 +184,8 @@ def _say(msg: str) -> None:
 def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, workers: int = 1,
                          progress: bool = True) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); one JSON-able dict."""
-    from dynest.identification.cost import joint_cost
-    from dynest.identification.keyset import SoiptdBox, shape_optimal_pd, sorted_optimal_pd
+    from dynest.identification.keyset import SoiptdBox
     from dynest.identification.processes import SoiptdBatch
-    from dynest.identification.tuning import TuningConfig
 
     if n < 1 or workers < 1 or not 0.0 <= noise < 1.0:
         from dynest.companion.errors import InputError
@@ -224,10 +234,7 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
         say(f"identification bench: J(identified, true) for {len(ok)} loops ...")
         ident = SoiptdBatch.of(*(np.array([records[i]["model"][k] for i in ok])
                                  for k in range(4)))
-        tun = TuningConfig(beta_distinguishing=clf.beta)
-        tsub = true.take(ok)
-        j[ok] = joint_cost(ident, shape_optimal_pd(ident, tun), tsub,
-                           sorted_optimal_pd(tsub, tun), tun)
+        j[ok] = j_identified_vs_true(ident, true.take(ok), clf.beta)
     j_ok = j[ok]
 
     def rel(col: int, truth: np.ndarray) -> np.ndarray:

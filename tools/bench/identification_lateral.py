@@ -49,6 +49,7 @@ from dynest.tools.bench.identification import (
     PERIODS,
     _f,
     _j_error_lines,
+    j_identified_vs_true,
     _simulate,
     _stats,
     j_summary,
@@ -63,11 +64,9 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
     """Run the lateral benchmark (module docstring); one JSON-able dict."""
     from dynest.companion.errors import InputError
     from dynest.identification.classifier import IdentificationError
-    from dynest.identification.cost import joint_cost
-    from dynest.identification.keyset import LateralBox, shape_optimal_pd, sorted_optimal_pd
+    from dynest.identification.keyset import LateralBox
     from dynest.identification.lateral import identify_lateral_loop, lateral_classifier
     from dynest.identification.processes import SoiptdBatch
-    from dynest.identification.tuning import TuningConfig
 
     if n < 1 or not 0.0 <= noise < 1.0:
         raise InputError(f"bench lateral: n >= 1 and 0 <= noise < 1 required, got n={n}, "
@@ -119,10 +118,7 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
         say(f"lateral bench: J(identified, true) for {len(ok)} loops ...")
         m = np.array([records[i]["model"] for i in ok])
         ident = SoiptdBatch.of(np.abs(m[:, 0]), m[:, 1], m[:, 2], m[:, 3])
-        tun = TuningConfig(beta_distinguishing=clf.beta)
-        tsub = true.take(ok)
-        j[ok] = joint_cost(ident, shape_optimal_pd(ident, tun), tsub,
-                           sorted_optimal_pd(tsub, tun), tun)
+        j[ok] = j_identified_vs_true(ident, true.take(ok), clf.beta)
     j_ok = j[ok]
 
     def rel(col: int, truth: np.ndarray) -> np.ndarray:
@@ -245,12 +241,9 @@ def inner_loop_step(preset: str, axis: str, step_rad: float = math.radians(5.0),
 
 def _vehicle_run(preset: str, axis: str, clf, h: float, periods: float) -> dict[str, Any]:
     from dynest.identification.classifier import IdentificationError
-    from dynest.identification.cost import joint_cost
-    from dynest.identification.keyset import sorted_optimal_pd
     from dynest.identification.lateral import GAIN_SIGN, identify_lateral_loop
     from dynest.identification.processes import SoiptdBatch, mrft_point
     from dynest.identification.relay import Mrft
-    from dynest.identification.tuning import TuningConfig
     from dynest.tools.sim.fc.harness import IdealLoop
     from dynest.tools.sim.fc.modes import FlightMode
     from dynest.tools.sim.quat import quat_from_euler
@@ -299,9 +292,7 @@ def _vehicle_run(preset: str, axis: str, clf, h: float, periods: float) -> dict[
     m, p = out.model, out.provenance
     ident = SoiptdBatch.of(out.cascade.K, out.cascade.T_prop_s, out.cascade.T_drag_s,
                            out.cascade.tau_s)
-    tun = TuningConfig(beta_distinguishing=clf.beta)
-    j = float(joint_cost(ident, sorted_optimal_pd(ident, tun), ref,
-                         sorted_optimal_pd(ref, tun), tun)[0])
+    j = float(j_identified_vs_true(ident, ref, clf.beta)[0])
     return rec | {
         "identified": {"K": m.K, "T_s": m.T_s, "T_i_s": out.inner_lag_s, "tau_s": m.tau_s},
         "class": p.class_index, "j_vs_reference": j,

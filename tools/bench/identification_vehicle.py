@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from dynest.tools.bench.identification import _finite_or_none
+from dynest.tools.bench.identification import _finite_or_none, j_identified_vs_true
 
 __all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record",
            "identify_lateral_record", "bench_vehicle_identification", "format_report"]
@@ -265,18 +265,13 @@ def _identified_row(ident, loop: str, loop_sign: int) -> dict[str, float]:
 def _j_pairs(pairs: list[tuple[tuple, tuple]], beta: float) -> list[float]:
     """``J(identified, true)`` for (identified, true) SOIPTD parameter tuples, each with its
     own optimal PD (as ``dynest bench identification``)."""
-    from dynest.identification.cost import joint_cost
-    from dynest.identification.keyset import sorted_optimal_pd
     from dynest.identification.processes import SoiptdBatch
-    from dynest.identification.tuning import TuningConfig
 
     if not pairs:
         return []
-    tun = TuningConfig(beta_distinguishing=beta)
     ident = SoiptdBatch.of(*(np.array([p[0][k] for p in pairs]) for k in range(4)))
     true = SoiptdBatch.of(*(np.array([p[1][k] for p in pairs]) for k in range(4)))
-    j = joint_cost(ident, sorted_optimal_pd(ident, tun), true, sorted_optimal_pd(true, tun), tun)
-    return [float(v) for v in j]
+    return [float(v) for v in j_identified_vs_true(ident, true, beta)]
 
 
 def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tuple | None]:

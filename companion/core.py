@@ -1,0 +1,684 @@
+"""The service's logic without I/O: messages in, messages out, on an injected clock.
+
+:class:`ServiceCore` is what ``dynest run`` wraps in asyncio and what replay and the tests
+drive directly. :meth:`ServiceCore.handle` takes each received MAVLink message and
+:meth:`ServiceCore.poll` runs the periodic work (about 10 Hz); both return the messages to
+send as ``(destination, message)`` pairs, destination ``"fc"`` (the autopilot link) or
+``"accel"`` (the optional second endpoint for the acceleration).
+
+Life cycle::
+
+    waiting for the FC ──HEARTBEAT──> connected: read PWM parameters, request streams,
+      (autopilot type -> profile)        set the EKF origin (ArduPilot), TIMESYNC
+    connected ── IMU rate measured over rate_window_s, parameters file loaded ──> estimating:
+      every IMU sample -> DynamicEstimator; publish at publish.rate_hz of FC time
+    estimating ── no fix for stale_timeout_s ──> odometry paused (covariance grows);
+      the next fix resumes it with reset_counter + 1
+    any ── FC clock jumps back ──> reboot: filters rebuilt, streams requested again
+    any ── no FC message for heartbeat_timeout_s ──> lost; its return = connected again
+
+``now`` is seconds of a monotonic clock (``time.monotonic`` in the daemon, the simulated
+time in lockstep tests); it only times protocol retries and link loss. Every estimate is on
+the flight controller's clock, from the messages' own stamps. Input never raises out of
+:meth:`handle`: a message that cannot be used is counted (``counters``) and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from dynest.companion.clock import FcClock, TimeSync
+from dynest.companion.decode import POSITION_MESSAGES, EdgeDecoder
+from dynest.companion.errors import ConfigError
+from dynest.companion.fc_protocol import ParamReader, StreamRequest, StreamRequester
+from dynest.companion.profiles import (
+    AutopilotProfile,
+    OutputMap,
+    decode_param_value,
+    profile_for,
+)
+from dynest.companion.publish import OdometryBuilder, OdometryState
+from dynest.companion.samples import CommandSample
+from dynest.companion.settings import ServiceSettings
+from dynest.filters.config import FilterConfig
+from dynest.filters.estimator import DynamicEstimator, Estimate
+from dynest.filters.mixer import unmix
+from dynest.identification.parameters import VehicleModel, load_parameters
+
+__all__ = ["ServiceCore", "FcIdentity", "Outgoing"]
+
+log = logging.getLogger("dynest.service")
+
+Outgoing = list[tuple[str, Any]]
+
+_GCS_TYPES = frozenset({M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_TYPE_GIMBAL,
+                        M.MAV_TYPE_ADSB, M.MAV_TYPE_CAMERA})
+_ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
+    "HEARTBEAT", "HIGHRES_IMU", "SCALED_IMU", "RAW_IMU", "ATTITUDE_QUATERNION", "ATTITUDE",
+    "SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE",
+    "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
+    "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN")}
+_IMU_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0)
+
+
+@dataclass(frozen=True, slots=True)
+class FcIdentity:
+    system_id: int
+    component_id: int
+    autopilot: int
+    vehicle_type: int
+    profile: AutopilotProfile
+
+
+class _RateMeter:
+    """Mean rate of a stamped stream over the last ``window_us`` of its own time."""
+
+    __slots__ = ("_t", "window_us")
+
+    def __init__(self, window_s: float) -> None:
+        self._t: deque[int] = deque()
+        self.window_us = int(window_s * 1e6)
+
+    def add(self, t_us: int) -> None:
+        q = self._t
+        q.append(t_us)
+        lim = t_us - self.window_us
+        while q[0] < lim:
+            q.popleft()
+
+    def rate_hz(self) -> float | None:
+        q = self._t
+        if len(q) < 3 or q[-1] - q[0] < 0.9 * self.window_us:
+            return None
+        return (len(q) - 1) * 1e6 / (q[-1] - q[0])
+
+    def reset(self) -> None:
+        self._t.clear()
+
+
+class ServiceCore:
+    """See the module docstring."""
+
+    def __init__(
+        self,
+        settings: ServiceSettings,
+        filters: FilterConfig,
+        *,
+        model: VehicleModel | None = None,
+        load_model: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.s = settings
+        self.filters = filters
+        self.clock = clock
+        self.counters: Counter[str] = Counter()
+        self.fc: FcIdentity | None = None
+        self.connected = False
+        self.fc_clock = FcClock()
+        self.timesync = TimeSync()
+        self.model = model
+        self.model_error: str | None = None
+        self._model_path = Path(settings.parameters_file)
+        self._model_checked = -math.inf
+        if model is None and load_model:
+            self._try_load_model(startup=True)
+        self.decoder: EdgeDecoder | None = None
+        self.outputs_ready = False
+        self.params: ParamReader | None = None
+        self.param_values: dict[str, float] = {}
+        self.streams: StreamRequester | None = None
+        self.estimator: DynamicEstimator | None = None
+        self.estimator_rate_hz: float | None = None
+        self.imu_rate = _RateMeter(settings.streams.rate_window_s)
+        self.rate_error: str | None = None
+        self.builder: OdometryBuilder | None = None
+        self.odom = OdometryState()
+        self._reset_base = 0
+        self._returns = 0
+        self._last_msg_s = -math.inf
+        self._last_hb_out = -math.inf
+        self._last_ts_out = -math.inf
+        self._last_status = clock()
+        self._origin_tries = 0
+        self._origin_sent = -math.inf
+        self.origin_confirmed = False
+        self._next_pub_us = 0
+        self._next_acc_us = 0
+        self._pub_us = int(round(1e6 / settings.publish.rate_hz))
+        acc_hz = settings.publish.accel_rate_hz or settings.publish.rate_hz
+        self._acc_us = int(round(1e6 / acc_hz))
+        self._last_fix_us: int | None = None
+        self._est_has_fix = False
+        self.position_stale = False
+        self._pos_msg = POSITION_MESSAGES.get(settings.position.source)
+        self.published = Counter()
+        self.ready = False  # the FC's streams flow (systemd READY=1)
+        self.last_estimate: Estimate | None = None
+        self.fc_status_texts: deque[str] = deque(maxlen=20)
+        self._handlers = self._build_handlers()
+        self.rx_counts: Counter[str] = Counter()
+        self._rx_counts_at_status: Counter[str] = Counter()
+        self._fc_t_at_status: int | None = None
+        self.rates_hz: dict[str, float] = {}
+        self.on_publish: Callable[[Estimate], None] | None = None
+
+    # -- model -------------------------------------------------------------------------
+    def _try_load_model(self, startup: bool = False) -> None:
+        p = self._model_path
+        self._model_checked = self.clock()
+        if not p.exists():
+            msg = (f"no parameters file at {p}: estimation waits until one exists "
+                   "(identify the vehicle, or `dynest params sim` for the simulator)")
+            if self.model_error != msg:
+                log.warning(msg)
+            self.model_error = msg
+            return
+        try:
+            self.model = load_parameters(p)
+        except (ConfigError, OSError, ValueError) as exc:
+            if startup:
+                raise ConfigError(f"parameters file {p}: {exc}") from exc
+            msg = f"parameters file {p} unusable: {exc}"
+            if self.model_error != msg:
+                log.error(msg)
+            self.model_error = msg
+            return
+        self.model_error = None
+        log.info("vehicle model loaded from %s", p)
+
+    # -- entry points ------------------------------------------------------------------
+    def _build_handlers(self) -> dict[int, Callable[[Any, float], Outgoing | None]]:
+        return {
+            _ID["HIGHRES_IMU"]: self._imu, _ID["SCALED_IMU"]: self._imu,
+            _ID["RAW_IMU"]: self._imu,
+            _ID["ATTITUDE_QUATERNION"]: self._attitude, _ID["ATTITUDE"]: self._attitude,
+            _ID["SERVO_OUTPUT_RAW"]: self._actuators,
+            _ID["ACTUATOR_OUTPUT_STATUS"]: self._actuators,
+            _ID["TIMESYNC"]: self._timesync, _ID["COMMAND_ACK"]: self._command_ack,
+            _ID["PARAM_VALUE"]: self._param_value, _ID["STATUSTEXT"]: self._statustext,
+            _ID["SYSTEM_TIME"]: self._system_time, _ID["LOCAL_POSITION_NED"]: self._local_pos,
+            _ID["GPS_GLOBAL_ORIGIN"]: self._gps_origin,
+        }
+
+    def handle(self, msg: Any, now: float | None = None) -> Outgoing:
+        """One received message; returns what to send. Never raises on the message."""
+        if now is None:
+            now = self.clock()
+        try:
+            return self._handle(msg, now) or []
+        except Exception as exc:  # noqa: BLE001 - input from the link must not kill us
+            self.counters["handler_error"] += 1
+            key = f"handler_error_{type(exc).__name__}"
+            if self.counters[key] == 0:
+                log.warning("error handling %s: %r (logged once per kind)",
+                            getattr(msg, "get_type", lambda: "?")(), exc, exc_info=True)
+            self.counters[key] += 1
+            return []
+
+    def _handle(self, msg: Any, now: float) -> Outgoing | None:
+        src_sys = msg.get_srcSystem()
+        src_comp = msg.get_srcComponent()
+        ls = self.s.link
+        if src_sys == ls.system_id and src_comp == ls.component_id:
+            self.counters["own_echo"] += 1
+            return None
+        mid = msg.get_msgId()
+        fc = self.fc
+        if fc is None:
+            if mid == _ID["HEARTBEAT"]:
+                return self._discover(msg, now)
+            self.counters["before_fc"] += 1
+            return None
+        self.rx_counts[msg.get_type()] += 1
+        if src_sys == fc.system_id and src_comp == fc.component_id:
+            self._last_msg_s = now
+            if not self.connected:
+                return self._reconnected(now)
+            if mid == _ID["HEARTBEAT"]:
+                return None
+            h = self._handlers.get(mid)
+            return h(msg, now) if h is not None else None
+        if self._pos_msg is not None and msg.get_type() == self._pos_msg:
+            return self._position(msg, src_sys, src_comp)
+        if src_sys != fc.system_id:
+            self.counters["foreign_system"] += 1
+        else:
+            self.counters["other_component"] += 1
+        return None
+
+    def poll(self, now: float | None = None) -> Outgoing:
+        """Periodic work (call at ~10 Hz): heartbeat, link loss, requests, status."""
+        if now is None:
+            now = self.clock()
+        out: Outgoing = []
+        ls = self.s.link
+        if now - self._last_hb_out >= 1.0 / ls.heartbeat_hz:
+            self._last_hb_out = now
+            state = M.MAV_STATE_ACTIVE if self.estimator is not None else M.MAV_STATE_STANDBY
+            out.append(("fc", M.MAVLink_heartbeat_message(
+                M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)))
+        if self.fc is None:
+            return out
+        if self.connected and now - self._last_msg_s > self.s.flight_controller.heartbeat_timeout_s:
+            self._lost(now)
+        if not self.connected:
+            return out
+        if self.params is not None:
+            out.extend(("fc", m) for m in self.params.poll(now))
+            if self.params.done and not self.outputs_ready:
+                self._apply_params()
+        if self.streams is not None:
+            out.extend(("fc", m) for m in self.streams.poll(now))
+        if now - self._last_ts_out >= 1.0:
+            self._last_ts_out = now
+            out.append(("fc", M.MAVLink_timesync_message(0, self.timesync.request(now))))
+        out.extend(self._origin(now))
+        if self.model is None and now - self._model_checked >= 5.0:
+            self._try_load_model()
+        return out
+
+    # -- flight controller session -----------------------------------------------------
+    def _discover(self, m: Any, now: float) -> Outgoing | None:
+        fcs = self.s.flight_controller
+        if m.autopilot == M.MAV_AUTOPILOT_INVALID or m.type in _GCS_TYPES:
+            return None
+        if fcs.system_id is not None and m.get_srcSystem() != fcs.system_id:
+            self.counters["foreign_system"] += 1
+            return None
+        if m.get_srcComponent() != fcs.component_id:
+            return None
+        try:
+            profile = profile_for(self.s.profile, m.autopilot)
+        except ValueError as exc:  # pragma: no cover - settings validate the name
+            log.error("%s", exc)
+            return None
+        self.fc = FcIdentity(m.get_srcSystem(), m.get_srcComponent(), m.autopilot, m.type,
+                             profile)
+        log.info("flight controller found: system %d component %d, autopilot type %d, "
+                 "vehicle type %d: profile %s", self.fc.system_id, self.fc.component_id,
+                 m.autopilot, m.type, profile.name)
+        self.builder = OdometryBuilder(profile)
+        self.decoder = EdgeDecoder(
+            profile, OutputMap.uniform(self.s.pwm_min_us, self.s.pwm_max_us),
+            self.s.position, self.fc_clock, self.timesync)
+        return self._reconnected(now)
+
+    def _reconnected(self, now: float) -> Outgoing:
+        fc = self.fc
+        assert fc is not None
+        was = self.counters["connections"]
+        self.counters["connections"] += 1
+        self.connected = True
+        self._last_msg_s = now
+        if was:
+            log.warning("flight controller back (system %d): requesting its streams again",
+                        fc.system_id)
+        return self._start_session(now)
+
+    def _start_session(self, now: float) -> Outgoing:
+        """Parameters, stream rates and origin, from the start (connect, return, reboot)."""
+        fc = self.fc
+        assert fc is not None
+        prof = fc.profile
+        st = self.s.streams
+        self.outputs_ready = not prof.pwm_parameters
+        if prof.pwm_parameters:
+            self.params = ParamReader(fc.system_id, fc.component_id, prof.pwm_parameters,
+                                      retry_s=st.request_retry_s)
+        self.streams = StreamRequester(fc.system_id, fc.component_id,
+                                       retry_s=st.request_retry_s, retries=st.request_retries,
+                                       log=log.info)
+        if st.request:
+            self.streams.request(self._stream_requests())
+        self._origin_tries = 0
+        self._origin_sent = -math.inf
+        self.origin_confirmed = False
+        return self.poll(now)
+
+    def _stream_requests(self) -> list[StreamRequest]:
+        fc = self.fc
+        assert fc is not None
+        prof = fc.profile
+        st = self.s.streams
+        reqs = []
+        ladder = [r for r in _IMU_LADDER if r < st.imu_hz and r >= st.min_imu_hz]
+        imu = [_ID[n] for n in prof.imu_messages]
+        fall = [(imu[0], r) for r in ladder] + [(mid, st.imu_hz) for mid in imu[1:]]
+        reqs.append(StreamRequest(imu[0], st.imu_hz, fall))
+        att = [_ID[n] for n in prof.attitude_messages]
+        reqs.append(StreamRequest(att[0], st.attitude_hz, [(a, st.attitude_hz) for a in att[1:]]))
+        act = [_ID[n] for n in prof.actuator_messages]
+        act_hz = st.actuator_hz or st.imu_hz
+        reqs.append(StreamRequest(act[0], act_hz, [(a, act_hz) for a in act[1:]]
+                                  + [(act[0], r) for r in ladder]))
+        if self.s.position.source == "local_position_ned":
+            reqs.append(StreamRequest(_ID["LOCAL_POSITION_NED"], st.local_position_hz or 50.0))
+        if self.s.position.clock == "unix":
+            reqs.append(StreamRequest(_ID["SYSTEM_TIME"], 1.0))
+        return reqs
+
+    def _apply_params(self) -> None:
+        fc, dec, pr = self.fc, self.decoder, self.params
+        assert fc is not None and dec is not None and pr is not None
+        vals = {n: decode_param_value(fc.profile, v, t) for n, (v, t) in pr.values.items()}
+        self.param_values.update(vals)
+        om = fc.profile.output_map(vals, self.s.pwm_min_us, self.s.pwm_max_us)
+        dec.set_outputs(om)
+        self.outputs_ready = True
+        lvl = logging.INFO if om.source == "parameters" else logging.WARNING
+        log.log(lvl, "motor outputs: channels %s, PWM %s..%s us (%s%s)", om.channels,
+                om.pwm_min[0], om.pwm_max[0], om.source,
+                "" if om.source == "parameters" else
+                f"; not read from the autopilot: {', '.join(pr.missing) or 'none'} missing")
+
+    def _lost(self, now: float) -> None:
+        self.connected = False
+        self.ready = False
+        self.counters["fc_lost"] += 1
+        log.warning("flight controller lost: no message for %.1f s; odometry stopped, "
+                    "waiting for it", now - self._last_msg_s)
+
+    def _reboot(self) -> None:
+        self.counters["fc_reboot"] += 1
+        log.warning("flight controller rebooted (its clock went back): filters reset, "
+                    "streams requested again")
+        self._drop_estimator()
+        self.imu_rate.reset()
+        self._last_fix_us = None
+        self._next_pub_us = self._next_acc_us = 0  # the schedule is on the FC clock
+        if self.decoder is not None:
+            self.decoder.reset()
+
+    def _drop_estimator(self) -> None:
+        if self.estimator is not None:
+            self._reset_base += 1 + self.estimator.reset_counter
+        self.estimator = None
+        self.estimator_rate_hz = None
+
+    def _origin(self, now: float) -> Outgoing:
+        fc = self.fc
+        o = self.s.publish.origin
+        if fc is None:
+            return []
+        send = fc.profile.needs_origin if o.send is None else o.send
+        if (not send or self.origin_confirmed or self._origin_tries >= 10
+                or now - self._origin_sent < 2.0):
+            return []
+        self._origin_tries += 1
+        self._origin_sent = now
+        fc_t = self.fc_clock.t_us or 0
+        return [("fc", M.MAVLink_set_gps_global_origin_message(
+            fc.system_id, int(round(o.latitude_deg * 1e7)), int(round(o.longitude_deg * 1e7)),
+            int(round(o.altitude_m * 1000.0)), fc_t))]
+
+    # -- handlers ----------------------------------------------------------------------
+    def _imu(self, m: Any, now: float) -> Outgoing | None:
+        dec = self.decoder
+        mid = m.get_msgId()
+        if mid == _ID["HIGHRES_IMU"]:
+            s = dec.highres_imu(m)
+        elif mid == _ID["SCALED_IMU"]:
+            s = dec.scaled_imu(m)
+        else:
+            s = dec.raw_imu(m)
+        if s is None:
+            return None
+        if self.fc_clock.observe(s.t_us, now):
+            self._reboot()
+            return self._start_session(now)
+        self.imu_rate.add(s.t_us)
+        if not self.ready:
+            self.ready = True
+            log.info("flight controller streams flowing")
+        est = self.estimator
+        if est is None:
+            if not self._ensure_estimator():
+                return None
+            est = self.estimator
+        else:
+            self._check_rate()
+        e = est.push_imu(s)
+        if e is None:
+            return None
+        self.last_estimate = e
+        if e.t_us >= self._next_pub_us or e.t_us >= self._next_acc_us:
+            return self._publish(e, est)
+        return None
+
+    def _check_rate(self) -> None:
+        r = self.imu_rate.rate_hz()
+        cfg = self.estimator_rate_hz
+        if r is None or cfg is None:
+            return
+        if abs(r - cfg) > 0.25 * cfg:
+            log.warning("IMU rate changed: %.0f Hz -> %.0f Hz: filters rebuilt", cfg, r)
+            self._drop_estimator()
+            self._ensure_estimator()
+
+    def _ensure_estimator(self) -> bool:
+        if self.model is None or not self.outputs_ready:
+            return False
+        r = self.imu_rate.rate_hz()
+        if r is None:
+            return False
+        mn = self.s.streams.min_imu_hz
+        if r < mn:
+            msg = (f"IMU at {r:.0f} Hz, below service.streams.min_imu_hz {mn:g}: not "
+                   "estimating (raise the autopilot's IMU stream rate)")
+            if self.rate_error is None:
+                log.error(msg)
+            self.rate_error = msg
+            return False
+        if self.rate_error is not None:
+            log.info("IMU at %.0f Hz: estimating", r)
+        self.rate_error = None
+        try:
+            cfg = replace(self.filters, imu_rate_hz=round(r, 1))
+            self.estimator = DynamicEstimator(self.model, cfg)
+        except (ValueError, ConfigError) as exc:
+            msg = f"filters cannot run at {r:.0f} Hz: {exc}"
+            if self.rate_error != msg:
+                log.error(msg)
+            self.rate_error = msg
+            return False
+        self.estimator_rate_hz = r
+        self._est_has_fix = False
+        log.info("filters started at the achieved IMU rate %.1f Hz", r)
+        return True
+
+    def _attitude(self, m: Any, now: float) -> None:
+        dec = self.decoder
+        if m.get_msgId() == _ID["ATTITUDE_QUATERNION"]:
+            s = dec.attitude_quaternion(m)
+        else:
+            s = dec.attitude(m)
+        if s is not None and self.estimator is not None:
+            self.estimator.push_attitude(s)
+
+    def _actuators(self, m: Any, now: float) -> None:
+        dec = self.decoder
+        if not self.outputs_ready:
+            return
+        s = (dec.servo_output_raw(m) if m.get_msgId() == _ID["SERVO_OUTPUT_RAW"]
+             else dec.actuator_output_status(m))
+        if s is None or self.estimator is None:
+            return
+        t, r, p, y = unmix(s.outputs)
+        self.estimator.push_command(CommandSample(s.t_us, t, r, p, y))
+
+    def _position(self, m: Any, src_sys: int, src_comp: int) -> None:
+        ps = self.s.position
+        if (ps.system_id is not None and src_sys != ps.system_id) or (
+                ps.component_id is not None and src_comp != ps.component_id):
+            self.counters["position_other_sender"] += 1
+            return
+        dec = self.decoder
+        fc_now = self.fc_clock.t_us
+        mid = m.get_msgId()
+        if mid == _ID["ATT_POS_MOCAP"]:
+            s = dec.att_pos_mocap(m, fc_now)
+        elif mid == _ID["VISION_POSITION_ESTIMATE"]:
+            s = dec.vision_position_estimate(m, fc_now)
+        else:
+            s = dec.odometry(m, fc_now)
+        self._fix(s)
+
+    def _local_pos(self, m: Any, now: float) -> None:
+        if self.s.position.source == "local_position_ned":
+            self._fix(self.decoder.local_position_ned(m, self.fc_clock.t_us))
+
+    def _fix(self, s) -> None:
+        if s is None:
+            return
+        self.counters["position_fixes"] += 1
+        if self.position_stale:
+            self.position_stale = False
+            self._returns += 1
+            log.warning("position source back: odometry resumes (reset_counter %d)",
+                        self._reset_counter())
+        self._last_fix_us = s.t_us
+        if self.estimator is not None:
+            self.estimator.push_position(s)
+            self._est_has_fix = True
+
+    def _timesync(self, m: Any, now: float) -> Outgoing | None:
+        fc_now = self.fc_clock.now_us(now)
+        tc1 = self.timesync.on_timesync(int(m.tc1), int(m.ts1), now, fc_now)
+        if tc1 is None:
+            return None
+        return [("fc", M.MAVLink_timesync_message(tc1, int(m.ts1)))]
+
+    def _command_ack(self, m: Any, now: float) -> None:
+        if self.streams is not None:
+            self.streams.on_ack(m.command, m.result, now)
+
+    def _param_value(self, m: Any, now: float) -> None:
+        name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+        name = name.rstrip("\x00")
+        if self.params is not None:
+            self.params.on_param_value(name, float(m.param_value), int(m.param_type))
+
+    def _statustext(self, m: Any, now: float) -> None:
+        text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+        text = text.rstrip("\x00")
+        self.fc_status_texts.append(text)
+        log.info("autopilot says: %s", text)
+
+    def _system_time(self, m: Any, now: float) -> None:
+        self.decoder.system_time(m)
+
+    def _gps_origin(self, m: Any, now: float) -> None:
+        if not self.origin_confirmed:
+            self.origin_confirmed = True
+            log.info("EKF origin set on the autopilot (GPS_GLOBAL_ORIGIN received)")
+
+    # -- publishing --------------------------------------------------------------------
+    def _reset_counter(self) -> int:
+        est = self.estimator
+        return self._reset_base + self._returns + (est.reset_counter if est else 0)
+
+    def _publish(self, e: Estimate, est: DynamicEstimator) -> Outgoing:
+        out: Outgoing = []
+        builder = self.builder
+        pub = self.s.publish
+        t = e.t_us
+        if t >= self._next_pub_us:
+            self._next_pub_us = max(self._next_pub_us + self._pub_us, t + self._pub_us // 2)
+            if self._last_fix_us is None or not self._est_has_fix:
+                self.counters["publish_no_fix"] += 1
+            elif t - self._last_fix_us > self.s.position.stale_timeout_s * 1e6:
+                if not self.position_stale:
+                    self.position_stale = True
+                    log.warning("position source stale: no fix for %.2f s; odometry paused",
+                                (t - self._last_fix_us) * 1e-6)
+                self.counters["publish_stale"] += 1
+            elif pub.message != "none" and self.s.position.source != "none":
+                st = self.odom
+                age = (t - self._last_fix_us) / (self.s.position.stale_timeout_s * 1e6)
+                st.quality = max(1, min(100, int(round(100.0 * (1.25 - age)))))
+                st.reset_counter = self._reset_counter()
+                kind = pub.message if pub.message != "auto" else self.fc.profile.odometry_message
+                if kind == "vision":
+                    for msg in builder.vision(e, est, st):
+                        out.append(("fc", msg))
+                    self.published["VISION_POSITION_ESTIMATE"] += 1
+                else:
+                    out.append(("fc", builder.odometry(e, est, st)))
+                    self.published["ODOMETRY"] += 1
+                if self.on_publish is not None:
+                    self.on_publish(e)
+        if pub.accel and t >= self._next_acc_us:
+            self._next_acc_us = max(self._next_acc_us + self._acc_us, t + self._acc_us // 2)
+            dest = "accel" if pub.accel_endpoint else "fc"
+            out.append((dest, builder.local_position_ned_cov(e, est)))
+            self.published["LOCAL_POSITION_NED_COV"] += 1
+        return out
+
+    @property
+    def reset_counter(self) -> int:
+        return self._reset_counter()
+
+    # -- status ------------------------------------------------------------------------
+    def update_rates(self) -> dict[str, float]:
+        """Received message rates (Hz of FC time) since the last call."""
+        t = self.fc_clock.t_us
+        t0 = self._fc_t_at_status
+        if t is not None and t0 is not None and t > t0:
+            dt = (t - t0) * 1e-6
+            self.rates_hz = {k: (v - self._rx_counts_at_status.get(k, 0)) / dt
+                             for k, v in self.rx_counts.items()}
+        self._fc_t_at_status = t
+        self._rx_counts_at_status = Counter(self.rx_counts)
+        return self.rates_hz
+
+    def health(self) -> str:
+        if self.fc is None:
+            return "waiting for a flight controller heartbeat"
+        if not self.connected:
+            return "flight controller lost"
+        if self.model is None:
+            return "no vehicle model (parameters file)"
+        if self.rate_error:
+            return "IMU rate too low"
+        if self.estimator is None:
+            return "starting filters"
+        if self.position_stale:
+            return "position source stale"
+        return "ok"
+
+    def status_line(self) -> str:
+        r = self.update_rates()
+        fc = self.fc
+        parts = [self.health()]
+        if fc is not None:
+            parts.append(f"fc sys {fc.system_id} ({fc.profile.name})")
+        if r:
+            keys = ("HIGHRES_IMU", "SCALED_IMU", "ATTITUDE_QUATERNION", "ATTITUDE",
+                    "SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", self._pos_msg or "")
+            parts.append("rx " + " ".join(f"{k} {r[k]:.0f}Hz" for k in keys if k in r))
+        est = self.estimator
+        if est is not None:
+            rej = {k: v for k, v in est.rejections.items() if v}
+            parts.append(f"filters {self.estimator_rate_hz:.0f}Hz reset_counter "
+                         f"{self._reset_counter()}")
+            if rej:
+                parts.append("rejected " + ",".join(f"{k}={v}" for k, v in sorted(rej.items())))
+        if self.published:
+            parts.append("published " + ",".join(f"{k}={v}" for k, v in
+                                                 sorted(self.published.items())))
+        dropped = {k: v for k, v in self.counters.items()
+                   if k in ("foreign_system", "handler_error", "position_other_sender") and v}
+        if self.decoder is not None:
+            dropped.update({k: v for k, v in self.decoder.rejected.items() if v})
+        if dropped:
+            parts.append("dropped " + ",".join(f"{k}={v}" for k, v in sorted(dropped.items())))
+        return " | ".join(parts)

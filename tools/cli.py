@@ -9,6 +9,7 @@ Subcommands (only ones that work exist):
 ``dynest bench filters`` microseconds per filter tick, against filterpy's EKF on the same model
 ``dynest bench identification`` DNN-MRFT identification of random box processes: J, errors, cycles
 ``dynest bench vehicle-identification`` closed-loop MRFT on the simulated vehicles, loop by loop
+``dynest run``           the companion service: estimate and publish odometry to the autopilot
 ``dynest config``        validate a configuration file and print it with defaults filled in
 ``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
 
@@ -89,6 +90,8 @@ def _cmd_sim_lumped(args: argparse.Namespace) -> int:
     from dynest.tools.sim.world import sim_lumped_parameters
 
     base = _load_sim_config(argparse.Namespace(config=args.config))
+    if args.write:
+        return _write_sim_parameters(args, base)
     names = [args.preset] if args.preset else sorted(PRESETS)
     report: dict[str, Any] = {}
     for name in names:
@@ -110,6 +113,44 @@ def _cmd_sim_lumped(args: argparse.Namespace) -> int:
     else:
         print(yaml.safe_dump(report, sort_keys=False, width=100), end="")
     return 0
+
+
+def _write_sim_parameters(args: argparse.Namespace, base) -> int:
+    """``dynest sim lumped --write PATH``: the simulated vehicle's true lumped parameters
+    as a ``dynest-parameters/1`` file (what identification will write in flight)."""
+    import dataclasses
+
+    from dynest.identification.parameters import VehicleModel, save_parameters
+    from dynest.tools.sim.world import sim_lumped_parameters
+
+    cfg = base
+    if args.preset:
+        cfg = dataclasses.replace(base, vehicle=dataclasses.replace(base.vehicle,
+                                                                     preset=args.preset))
+    out = Path(args.write)
+    if out.exists() and not args.force:
+        raise DynestError(f"--write: {out} exists (pass --force to replace it; the old file "
+                          "is kept as .bak)")
+    lumped, _ = sim_lumped_parameters(cfg)
+    model = VehicleModel.from_simulator_truth(lumped.to_mapping())
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            out.replace(out.with_name(out.name + ".bak"))
+        save_parameters(model, out)
+    except OSError as exc:
+        raise DynestError(f"--write: cannot write {out}: {exc.strerror or exc}") from exc
+    print(f"dynest sim lumped: {cfg.vehicle.preset} true lumped parameters written to {out}",
+          file=sys.stderr)
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from dynest.companion.service import run_service
+
+    return run_service(_config_path(args.config), parameters=args.params,
+                       endpoint=args.endpoint, log_level=args.log_level,
+                       stats_out=args.stats_out)
 
 
 def _percent(errors: dict[str, float]) -> dict[str, float]:
@@ -141,6 +182,18 @@ def _cmd_bench_accuracy(args: argparse.Namespace) -> int:
     )
     if args.json:
         print(json.dumps(result, sort_keys=True, default=float))
+    else:
+        print(format_report(result))
+    return 0
+
+
+def _cmd_bench_service(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.service import bench_service, format_report
+
+    rates = tuple(args.imu_rate) if args.imu_rate else (1000.0, 400.0)
+    result = bench_service(duration_s=args.duration, imu_rates=rates, seed=args.seed)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
     else:
         print(format_report(result))
     return 0
@@ -212,10 +265,14 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
     from dynest.companion.config import to_mapping
 
+    from dynest.companion.settings import load_service_config
+
     cfg = _load_sim_config(args)
     path = _config_path(args.config)
+    service, filters = load_service_config(path)
     print(f"# {path if path else 'built-in defaults'}: valid", file=sys.stderr)
-    print(yaml.safe_dump({"sim": to_mapping(cfg)}, sort_keys=False), end="")
+    full = {"service": to_mapping(service), "filters": to_mapping(filters), "sim": to_mapping(cfg)}
+    print(yaml.safe_dump(full, sort_keys=False), end="")
     return 0
 
 
@@ -271,6 +328,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_lumped.add_argument("--check", action="store_true",
                           help="also check them against step responses of the nonlinear model")
     p_lumped.add_argument("--json", action="store_true", help="print one JSON object")
+    p_lumped.add_argument("--write", metavar="PATH",
+                          help="write the (configured or --preset) vehicle's true lumped "
+                               "parameters as a dynest parameters file for `dynest run`")
+    p_lumped.add_argument("--force", action="store_true",
+                          help="with --write: replace an existing file (kept as .bak)")
     p_lumped.set_defaults(func=_cmd_sim_lumped)
 
     p_bench = sub.add_parser("bench", help="benchmarks (print figures; --json for machines)")
@@ -300,6 +362,15 @@ def build_parser() -> argparse.ArgumentParser:
     p_bflt.add_argument("--ticks", type=int, default=20000, help="timed ticks (default 20000)")
     p_bflt.add_argument("--json", action="store_true", help="print one JSON object")
     p_bflt.set_defaults(func=_cmd_bench_filters)
+    p_bsvc = bench_sub.add_parser(
+        "service", help="dynest run against the simulated vehicle over UDP: latency, CPU")
+    p_bsvc.add_argument("--duration", type=float, default=60.0,
+                        help="simulated (= wall) seconds per IMU rate (default 60)")
+    p_bsvc.add_argument("--imu-rate", dest="imu_rate", type=float, action="append",
+                        help="IMU rate in Hz (repeatable; default 1000 and 400)")
+    p_bsvc.add_argument("--seed", type=int, default=1, help="world seed (default 1)")
+    p_bsvc.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bsvc.set_defaults(func=_cmd_bench_service)
     p_bid = bench_sub.add_parser(
         "identification", help="DNN-MRFT identification of random box processes (J, errors)")
     p_bid.add_argument("--n", type=int, default=500, help="random processes (default 500)")
@@ -332,6 +403,20 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wind off (diagnosis; every other disturbance stays on)")
     p_bvid.add_argument("--json", action="store_true", help="print one JSON object")
     p_bvid.set_defaults(func=_cmd_bench_vehicle_identification)
+
+    p_run = sub.add_parser("run", help="the companion service: connect to the flight "
+                                       "controller, estimate, publish odometry")
+    common(p_run)
+    p_run.add_argument("--params", metavar="PATH",
+                       help="vehicle parameters file (default service.parameters_file)")
+    p_run.add_argument("--endpoint", metavar="LINK",
+                       help="flight-controller link, e.g. udpin:0.0.0.0:14550, "
+                            "tcp:127.0.0.1:5760, /dev/ttyACM0:921600 (default service.link)")
+    p_run.add_argument("--log-level", dest="log_level", default="INFO",
+                       choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default INFO")
+    p_run.add_argument("--stats-out", dest="stats_out", metavar="PATH",
+                       help="write the service's counters as JSON here on exit")
+    p_run.set_defaults(func=_cmd_run)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)

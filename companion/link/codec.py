@@ -1,0 +1,234 @@
+"""pymavlink as a codec only: pack as one component, parse datagrams or byte streams.
+
+One ``MAVLink`` object (ardupilotmega dialect, MAVLink2, ``robust_parsing``) per link does
+both directions, so a signed peer's timestamps advance our own signing timestamp. Parsing
+never raises; per parsed item exactly one outcome is counted (delivered, ``bad_crc``,
+``malformed``, ``unknown_msgid``, ``duplicates``, ``unsigned_rejected``, ``bad_signature``).
+
+Two improvements over plain ``parse_buffer``: after a CRC or framing error the parser
+resynchronises at the byte after the failed start marker (pymavlink would drop the whole
+claimed length, losing packets behind a stray 0xFD in a byte stream), and signatures are
+checked before the replay timestamp is stored (pymavlink stores the timestamp of a forged
+packet first, which lets one forged packet block the real stream).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from dynest.companion.errors import InputError
+from dynest.companion.link.base import LinkStats, SigningConfig, load_signing_key
+
+__all__ = ["Codec", "MAVLINK_SIGNING_EPOCH", "signing_timestamp", "DUPLICATE_WINDOW"]
+
+MAVLINK_SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z, signing time unit 10 us
+DUPLICATE_WINDOW = 8  # packets remembered per (system, component)
+
+_V1 = mavlink2.PROTOCOL_MARKER_V1
+_V2 = mavlink2.PROTOCOL_MARKER_V2
+_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+_BAD = mavlink2.MAVLink_bad_data
+_UNKNOWN = mavlink2.MAVLink_unknown
+_EXPECTED0 = mavlink2.HEADER_LEN_V1 + 2
+_STAMP = struct.Struct("<IH")
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """MAVLink2 signing timestamp (10 us units since 2015-01-01) of a Unix time."""
+    return max(0, int((unix_s - MAVLINK_SIGNING_EPOCH) * 100_000))
+
+
+class _Mav(mavlink2.MAVLink):
+    """``MAVLink`` with a signature check that verifies the HMAC before the timestamp."""
+
+    _sig_failed = False
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        sig = self.signing
+        ok = hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6] == msgbuf[-6:]
+        if ok:
+            tlow, thigh = _STAMP.unpack(msgbuf[-12:-6])
+            stamp = tlow + (thigh << 32)
+            key = (msgbuf[-13], srcSystem, srcComponent)
+            last = sig.stream_timestamps.get(key)
+            if last is not None:
+                ok = stamp > last
+            else:
+                ok = stamp + 6_000_000 >= sig.timestamp  # a new stream: at most 60 s old
+            if ok:
+                sig.stream_timestamps[key] = stamp
+                if stamp > sig.timestamp:
+                    sig.timestamp = stamp
+        self._sig_failed = not ok
+        return ok
+
+
+class Codec:
+    """Encoder + decoder of one link; see the module docstring."""
+
+    __slots__ = ("mav", "stats", "_recent", "_clock", "_signing")
+
+    def __init__(
+        self,
+        stats: LinkStats,
+        system_id: int,
+        component_id: int,
+        signing: SigningConfig | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.stats = stats
+        self.mav = mav = _Mav(None, srcSystem=system_id, srcComponent=component_id)
+        mav.robust_parsing = True
+        self._recent: dict[int, deque[int]] = {}
+        self._clock = clock
+        self._signing = signing
+        if signing is not None:
+            s = mav.signing
+            s.secret_key = load_signing_key(signing.key_file)
+            s.link_id = signing.link_id
+            s.sign_outgoing = True
+            s.timestamp = signing_timestamp(clock())
+            allow = signing.allow_unsigned
+
+            def _allow_unsigned(m: Any, _msgid: int) -> bool:
+                if m._sig_failed:  # badly signed: refused even with allow_unsigned
+                    m._sig_failed = False
+                    return False
+                return allow
+
+            s.allow_unsigned_callback = _allow_unsigned
+
+    @property
+    def signing(self) -> SigningConfig | None:
+        return self._signing
+
+    # -- encoding --------------------------------------------------------------------
+
+    def pack(self, msg: Any) -> bytes:
+        """Serialise ``msg`` as our component, advancing the sequence number."""
+        mav = self.mav
+        sig = mav.signing
+        if sig.sign_outgoing:
+            now = signing_timestamp(self._clock())
+            if now > sig.timestamp:
+                sig.timestamp = now
+        try:
+            buf = msg.pack(mav)
+        except (struct.error, TypeError, ValueError, AttributeError) as exc:
+            name = getattr(msg, "msgname", type(msg).__name__)
+            raise InputError(f"cannot pack {name}: {exc}") from exc
+        mav.seq = (mav.seq + 1) & 0xFF
+        return buf
+
+    # -- decoding --------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget a partial packet (new datagram, new connection)."""
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = _EXPECTED0
+        mav.have_prefix_error = False
+
+    def end_of_stream(self) -> None:
+        """A stream ended (EOF, disconnect): count a partial packet, reset."""
+        if self.mav.buf_len() > 0:
+            self.stats.truncated += 1
+        self.reset()
+
+    def feed_datagram(self, data: bytes, deliver: Callable[[Any], None]) -> int:
+        """Parse one datagram from a clean state; returns the number of messages delivered."""
+        self.reset()
+        n = self.feed(data, deliver, stream=False)
+        if self.mav.buf_len() > 0:
+            self.stats.truncated += 1
+            self.reset()
+        return n
+
+    def feed(self, data: bytes, deliver: Callable[[Any], None], *, stream: bool = True) -> int:
+        """Parse stream bytes (a partial packet is kept for the next call).
+
+        In a byte stream an unknown-msgid packet cannot be told from a stray start marker
+        (no CRC extra to check), so its bytes after the marker are scanned again: no real
+        packet is lost behind noise, at the price of extra ``malformed`` counts for a
+        genuine unknown message.
+        """
+        st = self.stats
+        st.bytes_rx += len(data)
+        mav = self.mav
+        n = 0
+        try:
+            m = mav.parse_char(data)
+            while m is not None:
+                cls = type(m)
+                if cls is _BAD:
+                    self._bad(m)
+                elif cls is _UNKNOWN:
+                    st.unknown_msgid += 1
+                    if stream:
+                        self._rewind(m.data)
+                else:
+                    hdr = m._header
+                    key = (hdr.srcSystem << 8) | hdr.srcComponent
+                    tag = (hdr.seq << 16) | m._crc
+                    recent = self._recent.get(key)
+                    if recent is None:
+                        recent = self._recent[key] = deque(maxlen=DUPLICATE_WINDOW)
+                    if tag in recent:
+                        st.duplicates += 1
+                    else:
+                        recent.append(tag)
+                        if m._msgbuf[0] == _V1:
+                            st.mavlink1_rx += 1
+                        n += 1
+                        deliver(m)
+                m = mav.parse_char(b"")
+        except Exception:  # noqa: BLE001 - garbage must never escape the parser
+            st.malformed += 1
+            self.reset()
+        return n
+
+    def _bad(self, m: Any) -> None:
+        st = self.stats
+        reason = m.reason
+        data = m.data
+        if reason == "Bad prefix":
+            st.malformed += 1
+            return
+        if reason == "Invalid signature":
+            # framing and CRC were good: a duplicate of a signed packet fails the replay
+            # check, so look it up first; then signed (bad key / stale) vs unsigned.
+            if data[0] == _V2 and len(data) >= 12:
+                signed = bool(data[2] & _SIGNED)
+                crc_at = len(data) - 2 - (_SIG_LEN if signed else 0)
+                crc = data[crc_at] | (data[crc_at + 1] << 8)
+                recent = self._recent.get((data[5] << 8) | data[6])
+                if recent is not None and ((data[4] << 16) | crc) in recent:
+                    st.duplicates += 1
+                elif signed:
+                    st.bad_signature += 1
+                else:
+                    st.unsigned_rejected += 1
+            else:
+                st.unsigned_rejected += 1  # MAVLink1 cannot be signed
+            return
+        if reason.startswith("invalid MAVLink CRC"):
+            st.bad_crc += 1
+        else:
+            st.malformed += 1
+        self._rewind(data)
+
+    def _rewind(self, data: bytes | bytearray) -> None:
+        """Resynchronise one byte after the failed start marker."""
+        mav = self.mav
+        mav.buf = bytearray(data[1:]) + mav.buf[mav.buf_index:]
+        mav.buf_index = 0
+        mav.expected_length = _EXPECTED0

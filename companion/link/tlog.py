@@ -1,0 +1,202 @@
+"""Replay of a tlog (``tlog:PATH`` or ``PATH.tlog``): records of 8-byte big-endian
+microseconds since the epoch + one raw MAVLink packet, as MAVProxy and the recorder write.
+
+``paced=True`` follows the record stamps (divided by ``speed``; a stamp that goes backwards
+re-anchors the schedule), ``paced=False`` runs as fast as the consumer allows, yielding to
+the event loop every ``batch`` records. Corrupt or truncated records are counted and skipped
+by resynchronising on the next record that decodes with a good CRC; nothing raises. ``done``
+is set at end of file. Each delivered message carries ``msg._timestamp`` (Unix seconds of
+its record), as pymavlink's own tlog reader sets it. ``send`` is a counted no-op.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import struct
+from pathlib import Path
+from typing import Any
+
+from dynest.companion.errors import ConfigError
+from dynest.companion.link.base import Link, log
+from dynest.companion.link.codec import _V1, _V2, _SIGNED, _SIG_LEN
+
+__all__ = ["TlogLink", "packet_length"]
+
+_STAMP = struct.Struct(">Q")
+_CHUNK = 1 << 16
+_MIN_PACKET = 8  # MAVLink1 with an empty payload
+
+
+def packet_length(buf: bytes | bytearray | memoryview, i: int) -> int:
+    """Length of the packet starting at ``buf[i]`` from its header, 0 if not a start marker,
+    -1 if the header is incomplete."""
+    n = len(buf) - i
+    if n < 1:
+        return -1
+    magic = buf[i]
+    if magic == _V2:
+        if n < 3:
+            return -1
+        return 12 + buf[i + 1] + (_SIG_LEN if buf[i + 2] & _SIGNED else 0)
+    if magic == _V1:
+        if n < 2:
+            return -1
+        return 8 + buf[i + 1]
+    return 0
+
+
+class TlogLink(Link):
+    """Reads a recorded tlog into ``on_message``; see the module docstring."""
+
+    def __init__(
+        self,
+        name: str,
+        path: str | Path,
+        *,
+        paced: bool = False,
+        speed: float = 1.0,
+        batch: int = 256,
+        **kw: Any,
+    ) -> None:
+        super().__init__(name, **kw)
+        if not speed > 0:
+            raise ConfigError(f"link {name}: speed must be > 0, got {speed!r}")
+        if batch < 1:
+            raise ConfigError(f"link {name}: batch must be >= 1, got {batch!r}")
+        self.path = Path(path)
+        self.paced = bool(paced)
+        self.speed = float(speed)
+        self.batch = int(batch)
+        self._task: asyncio.Task[None] | None = None
+        self._file: Any = None
+        self._stamp: int = 0
+        self.records_read = 0
+
+    async def _open(self) -> None:
+        try:
+            self._file = await asyncio.to_thread(open, self.path, "rb")
+        except OSError as exc:
+            raise ConfigError(f"link {self.name}: cannot open {self.path}: {exc.strerror}") from exc
+        self._task = asyncio.create_task(self._run(), name=f"dynest-link-{self.name}")
+
+    def _write(self, data: bytes) -> bool:
+        return False
+
+    async def _close(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._close_file()
+
+    def _close_file(self) -> None:
+        f, self._file = self._file, None
+        if f is not None:
+            f.close()
+
+    async def _run(self) -> None:
+        try:
+            await self._replay()
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # noqa: BLE001 - a replay failure ends the link, logged
+            self.stats.read_errors += 1
+            log.exception("link %s: replay failed", self.name)
+        finally:
+            self._close_file()
+            self.done.set()
+
+    def _deliver_stamped(self, msg: Any) -> None:
+        msg._timestamp = self._stamp * 1e-6
+        self._deliver(msg)
+
+    def _record_ok(self, buf: bytearray, i: int) -> int:
+        """Length of a good record at ``buf[i]`` (decodes, good CRC), else 0; -1 if incomplete."""
+        n = packet_length(buf, i + 8)
+        if n <= 0:
+            return n
+        if len(buf) < i + 8 + n:
+            return -1
+        probe = self.codec.mav
+        probe.buf = bytearray(buf[i + 8:i + 8 + n])
+        probe.buf_index = 0
+        probe.expected_length = 8
+        try:
+            m = probe.parse_char(b"")
+        except Exception:  # noqa: BLE001
+            m = None
+        self.codec.reset()
+        if m is None or type(m).__name__ == "MAVLink_bad_data":
+            return 0
+        return 8 + n
+
+    async def _replay(self) -> None:
+        loop = asyncio.get_running_loop()
+        f = self._file
+        st = self.stats
+        codec = self.codec
+        deliver = self._deliver_stamped
+        buf = bytearray()
+        pos = 0
+        eof = False
+        t0_stamp: int | None = None
+        t0_wall = 0.0
+        last_stamp = 0
+        since_yield = 0
+        resyncing = False
+        while True:
+            if not eof and len(buf) - pos < 8 + 280:
+                chunk = await loop.run_in_executor(None, f.read, _CHUNK)
+                del buf[:pos]
+                pos = 0
+                if chunk:
+                    buf += chunk
+                else:
+                    eof = True
+            avail = len(buf) - pos
+            if avail == 0:
+                break
+            n = packet_length(buf, pos + 8) if avail >= 9 else -1
+            if n == -1 or (n > 0 and avail < 8 + n):
+                if eof:
+                    st.truncated += 1
+                    break
+                continue
+            if n == 0 or (resyncing and self._record_ok(buf, pos) <= 0):
+                # corrupt: find the next offset holding a record that decodes
+                if not resyncing:
+                    st.malformed += 1
+                    resyncing = True
+                pos += 1
+                continue
+            resyncing = False
+            stamp = _STAMP.unpack_from(buf, pos)[0]
+            packet = bytes(buf[pos + 8:pos + 8 + n])
+            if self.paced:
+                if t0_stamp is None or stamp < last_stamp:
+                    t0_stamp, t0_wall = stamp, loop.time()
+                due = t0_wall + (stamp - t0_stamp) * 1e-6 / self.speed
+                delay = due - loop.time()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                    since_yield = 0
+            last_stamp = stamp
+            self._stamp = stamp
+            st.datagrams_rx += 1
+            self.records_read += 1
+            before = st.packets_rx + st.unknown_msgid + st.duplicates
+            codec.feed_datagram(packet, deliver)
+            if st.packets_rx + st.unknown_msgid + st.duplicates == before:
+                # a bad packet: its length byte may be wrong too, so resynchronise unless
+                # a good record follows at the framed boundary
+                if self._record_ok(buf, pos + 8 + n) == 0:
+                    resyncing = True
+                    pos += 1
+                    continue
+            pos += 8 + n
+            since_yield += 1
+            if since_yield >= self.batch:
+                since_yield = 0
+                await asyncio.sleep(0)

@@ -145,15 +145,49 @@ class Codec:
         self.reset()
 
     def feed_datagram(self, data: bytes, deliver: Callable[[Any], None]) -> int:
-        """Parse one datagram from a clean state; returns the number of messages delivered."""
+        """Parse one datagram from a clean state; returns the number of messages delivered.
+
+        Fast path: a datagram holding exactly one well-framed packet (what ArduPilot, PX4
+        and mavlink-router send) goes straight to ``MAVLink.decode``, skipping pymavlink's
+        byte-stream framing (about half of its per-packet cost); anything else takes the
+        general path.
+        """
+        n = len(data)
+        if n >= 8:
+            b0 = data[0]
+            if b0 == _V2 and n >= 12 and not data[2] & ~_SIGNED:
+                plen = 12 + data[1] + (_SIG_LEN if data[2] & _SIGNED else 0)
+            elif b0 == _V1:
+                plen = 8 + data[1]
+            else:
+                plen = 0
+            if plen == n:
+                self.stats.bytes_rx += n
+                try:
+                    m = self.mav.decode(bytearray(data))
+                except mavlink2.MAVError as exc:
+                    m = _BAD(data, exc.message)
+                except Exception:  # noqa: BLE001
+                    m = _BAD(data, "undecodable")
+                if type(m) is _BAD and m.reason != "Invalid signature":
+                    self._bad(m, rewind=False)
+                    self.reset()
+                    return self._datagram(data[1:], deliver)  # packets behind the marker?
+                delivered = self._handle(m, deliver, False)
+                self.reset()
+                return delivered
+        self.stats.bytes_rx += n
+        return self._datagram(data, deliver)
+
+    def _datagram(self, data: bytes, deliver: Callable[[Any], None]) -> int:
         self.reset()
-        n = self.feed(data, deliver, stream=False)
+        n = self._parse(data, deliver, False) if data else 0
         if self.mav.buf_len() > 0:
             self.stats.truncated += 1
             self.reset()
         return n
 
-    def feed(self, data: bytes, deliver: Callable[[Any], None], *, stream: bool = True) -> int:
+    def feed(self, data: bytes, deliver: Callable[[Any], None]) -> int:
         """Parse stream bytes (a partial packet is kept for the next call).
 
         In a byte stream an unknown-msgid packet cannot be told from a stray start marker
@@ -161,42 +195,50 @@ class Codec:
         packet is lost behind noise, at the price of extra ``malformed`` counts for a
         genuine unknown message.
         """
-        st = self.stats
-        st.bytes_rx += len(data)
+        self.stats.bytes_rx += len(data)
+        return self._parse(data, deliver, True)
+
+    def _parse(self, data: bytes, deliver: Callable[[Any], None], stream: bool) -> int:
         mav = self.mav
         n = 0
         try:
             m = mav.parse_char(data)
             while m is not None:
-                cls = type(m)
-                if cls is _BAD:
-                    self._bad(m)
-                elif cls is _UNKNOWN:
-                    st.unknown_msgid += 1
-                    if stream:
-                        self._rewind(m.data)
-                else:
-                    hdr = m._header
-                    key = (hdr.srcSystem << 8) | hdr.srcComponent
-                    tag = (hdr.seq << 16) | m._crc
-                    recent = self._recent.get(key)
-                    if recent is None:
-                        recent = self._recent[key] = deque(maxlen=DUPLICATE_WINDOW)
-                    if tag in recent:
-                        st.duplicates += 1
-                    else:
-                        recent.append(tag)
-                        if m._msgbuf[0] == _V1:
-                            st.mavlink1_rx += 1
-                        n += 1
-                        deliver(m)
+                n += self._handle(m, deliver, stream)
                 m = mav.parse_char(b"")
         except Exception:  # noqa: BLE001 - garbage must never escape the parser
-            st.malformed += 1
+            self.stats.malformed += 1
             self.reset()
         return n
 
-    def _bad(self, m: Any) -> None:
+    def _handle(self, m: Any, deliver: Callable[[Any], None], stream: bool) -> int:
+        """Count or deliver one parsed item; 1 when delivered."""
+        cls = type(m)
+        if cls is _BAD:
+            self._bad(m)
+            return 0
+        st = self.stats
+        if cls is _UNKNOWN:
+            st.unknown_msgid += 1
+            if stream:
+                self._rewind(m.data)
+            return 0
+        hdr = m._header
+        key = (hdr.srcSystem << 8) | hdr.srcComponent
+        tag = (hdr.seq << 16) | m._crc
+        recent = self._recent.get(key)
+        if recent is None:
+            recent = self._recent[key] = deque(maxlen=DUPLICATE_WINDOW)
+        if tag in recent:
+            st.duplicates += 1
+            return 0
+        recent.append(tag)
+        if m._msgbuf[0] == _V1:
+            st.mavlink1_rx += 1
+        deliver(m)
+        return 1
+
+    def _bad(self, m: Any, rewind: bool = True) -> None:
         st = self.stats
         reason = m.reason
         data = m.data
@@ -224,7 +266,8 @@ class Codec:
             st.bad_crc += 1
         else:
             st.malformed += 1
-        self._rewind(data)
+        if rewind:
+            self._rewind(data)
 
     def _rewind(self, data: bytes | bytearray) -> None:
         """Resynchronise one byte after the failed start marker."""

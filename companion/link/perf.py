@@ -97,6 +97,7 @@ async def _measure(packets: list[bytes], batch: int, record: bool) -> dict[str, 
                 raise RuntimeError(f"lost {len(chunk) - got} datagrams on loopback")
             total_ns += dt
             per_packet.append(dt / 1000 / len(chunk))
+        stats = link.stats.as_dict()
         # the codec alone on the same bytes (no socket)
         codec = link.codec
         deliver = link._deliver
@@ -121,7 +122,7 @@ async def _measure(packets: list[bytes], batch: int, record: bool) -> dict[str, 
         "mix_packets_per_s": rate,
         "core_share_at_mix_rate": round(median * rate / 1e6, 4),
         "with_recorder": record,
-        "stats": link.stats.as_dict(),
+        "stats": stats,  # of the UDP part
     }
 
 

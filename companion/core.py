@@ -147,7 +147,6 @@ class ServiceCore:
         self._last_msg_s = -math.inf
         self._last_hb_out = -math.inf
         self._last_ts_out = -math.inf
-        self._last_status = clock()
         self._origin_tries = 0
         self._origin_sent = -math.inf
         self.origin_confirmed = False

@@ -37,6 +37,7 @@ __all__ = ["Service", "run_service", "configure_logging"]
 log = logging.getLogger("dynest.service")
 
 _POLL_S = 0.1
+_IMU_IDS = frozenset((105, 26, 27))  # HIGHRES_IMU, SCALED_IMU, RAW_IMU
 
 
 def configure_logging(level: str = "INFO") -> None:
@@ -62,9 +63,12 @@ class Service:
         notifier: Any = None,
         clock: Callable[[], float] = time.monotonic,
         stats_out: str | Path | None = None,
+        poll_interval_s: float | None = _POLL_S,
     ) -> None:
         self.settings = settings
         self.stats_out = None if stats_out is None else Path(stats_out)
+        # None: the owner calls poll_once() (lockstep tests on simulated time)
+        self.poll_interval_s = poll_interval_s
         self.clock = clock
         self.core = core if core is not None else ServiceCore(settings, filters, clock=clock)
         self.link = link if link is not None else self._open_link(settings.link.endpoint)
@@ -75,6 +79,7 @@ class Service:
         self.notifier = notifier
         self.tick_us: deque[float] = deque(maxlen=5000)  # core.handle time of IMU messages
         self._ready_sent = False
+        self._next_status = 0.0
         self._stop = asyncio.Event()
         self.sent = 0
         self.send_dropped = 0
@@ -92,9 +97,11 @@ class Service:
 
     # -- data path ---------------------------------------------------------------------
     def _on_message(self, msg: Any) -> None:
+        core = self.core
+        running = core.estimator is not None
         t0 = time.perf_counter()
-        out = self.core.handle(msg, self.clock())
-        if msg.get_type() in ("HIGHRES_IMU", "SCALED_IMU", "RAW_IMU"):
+        out = core.handle(msg, self.clock())
+        if running and msg.get_msgId() in _IMU_IDS:  # not the tick that builds the filters
             self.tick_us.append((time.perf_counter() - t0) * 1e6)
         if out:
             self._send(out)
@@ -143,29 +150,40 @@ class Service:
             if self.recorder is not None:
                 self.recorder.close()
 
-    async def _periodic(self) -> None:
+    def poll_once(self) -> None:
+        """The periodic work: core.poll, systemd READY / WATCHDOG, the status line."""
         core = self.core
-        next_status = self.clock() + self.settings.status_interval_s
-        done = self.link.done
-        while not self._stop.is_set() and not done.is_set():
-            out = core.poll(self.clock())
-            if out:
-                self._send(out)
-            n = self.notifier
+        out = core.poll(self.clock())
+        if out:
+            self._send(out)
+        n = self.notifier
+        if n is not None:
+            if core.ready and not self._ready_sent:
+                self._ready_sent = True
+                n.ready()
+            n.watchdog()
+        now = self.clock()
+        if now >= self._next_status:
+            self._next_status = now + self.settings.status_interval_s
+            line = self.status_line()
+            log.info("status: %s", line)
             if n is not None:
-                if core.ready and not self._ready_sent:
-                    self._ready_sent = True
-                    n.ready()
-                n.watchdog()
-            now = self.clock()
-            if now >= next_status:
-                next_status = now + self.settings.status_interval_s
-                line = self.status_line()
-                log.info("status: %s", line)
-                if n is not None:
-                    n.status(line[:200])
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), _POLL_S)
+                n.status(line[:200])
+
+    async def _periodic(self) -> None:
+        self._next_status = self.clock() + self.settings.status_interval_s
+        done = self.link.done
+        stop = asyncio.ensure_future(self._stop.wait())
+        ended = asyncio.ensure_future(done.wait())
+        try:
+            while not self._stop.is_set() and not done.is_set():
+                if self.poll_interval_s is not None:
+                    self.poll_once()
+                await asyncio.wait({stop, ended}, timeout=self.poll_interval_s,
+                                   return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for f in (stop, ended):
+                f.cancel()
 
     def summary(self) -> dict[str, Any]:
         """Counters for monitoring and benchmarks (``dynest run --stats-out``)."""

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 from collections import deque
 
-__all__ = ["FcClock", "TimeSync", "unwrap_u32"]
+__all__ = ["FcClock", "TimeSync", "unwrap_u32", "OK", "REBOOT", "HELD"]
 
+OK, REBOOT, HELD = 0, 1, 2
 _U32 = 1 << 32
 _HALF = 1 << 31
 
@@ -30,30 +31,58 @@ def unwrap_u32(raw: int, reference: int) -> int:
 
 
 class FcClock:
-    """Newest flight-controller boot time (µs) and the companion-clock instant it arrived."""
+    """Newest flight-controller boot time (µs) and the companion-clock instant it arrived.
 
-    __slots__ = ("t_us", "arrived_s", "reboot_jump_us", "reboots")
+    A stamp more than ``jump_s`` away from the newest one is a *discontinuity*: it is held
+    back (:data:`HELD`) until ``confirm`` consecutive stamps continue from it, so one stray
+    or corrupt packet never resets anything. Confirmed backwards, it is a reboot
+    (:data:`REBOOT`); forwards, a gap (the link was down while the FC ran on: :data:`OK`).
+    """
 
-    def __init__(self, reboot_jump_s: float = 1.0) -> None:
+    __slots__ = ("t_us", "arrived_s", "jump_us", "confirm", "reboots", "held", "_cand",
+                 "_cand_n")
+
+    def __init__(self, jump_s: float = 1.0, confirm: int = 5) -> None:
         self.t_us: int | None = None
         self.arrived_s = 0.0
-        self.reboot_jump_us = int(reboot_jump_s * 1e6)
+        self.jump_us = int(jump_s * 1e6)
+        self.confirm = confirm
         self.reboots = 0
+        self.held = 0
+        self._cand: int | None = None
+        self._cand_n = 0
 
-    def observe(self, t_us: int, now_s: float) -> bool:
-        """Note an FC stamp; True if it shows a reboot (time jumped back by more than
-        ``reboot_jump_s``: the clock restarts there)."""
+    def observe(self, t_us: int, now_s: float) -> int:
+        """Note an FC stamp: :data:`OK`, :data:`REBOOT` (adopted; the caller resets), or
+        :data:`HELD` (a discontinuity not yet confirmed: do not use the sample)."""
         cur = self.t_us
-        if cur is None or t_us > cur:
-            self.t_us = t_us
-            self.arrived_s = now_s
-            return False
-        if cur - t_us > self.reboot_jump_us:
-            self.t_us = t_us
-            self.arrived_s = now_s
-            self.reboots += 1
-            return True
-        return False
+        if cur is None:
+            self.t_us, self.arrived_s = t_us, now_s
+            return OK
+        d = t_us - cur
+        if -self.jump_us <= d <= self.jump_us:
+            if self._cand is not None:
+                self.held += self._cand_n
+                self._cand = None
+            if d > 0:
+                self.t_us, self.arrived_s = t_us, now_s
+            return OK
+        cand = self._cand
+        if cand is not None and 0 < t_us - cand <= self.jump_us:
+            self._cand = t_us
+            self._cand_n += 1
+            if self._cand_n >= self.confirm:
+                self._cand = None
+                self.t_us, self.arrived_s = t_us, now_s
+                if d < 0:
+                    self.reboots += 1
+                    return REBOOT
+                return OK
+            return HELD
+        if cand is not None:
+            self.held += self._cand_n
+        self._cand, self._cand_n = t_us, 1
+        return HELD
 
     def unwrap(self, raw_u32: int) -> int:
         """A 32-bit µs stamp on the FC clock, unwrapped against the newest time."""
@@ -75,6 +104,7 @@ class FcClock:
 
     def reset(self) -> None:
         self.t_us = None
+        self._cand = None
 
 
 class TimeSync:

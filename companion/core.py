@@ -36,7 +36,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from dynest.companion.clock import FcClock, TimeSync
+from dynest.companion.clock import HELD, FcClock, TimeSync
 from dynest.companion.decode import POSITION_MESSAGES, EdgeDecoder
 from dynest.companion.errors import ConfigError
 from dynest.companion.fc_protocol import ParamReader, StreamRequest, StreamRequester
@@ -431,7 +431,11 @@ class ServiceCore:
             s = dec.raw_imu(m)
         if s is None:
             return None
-        if self.fc_clock.observe(s.t_us, now):
+        seen = self.fc_clock.observe(s.t_us, now)
+        if seen:
+            if seen == HELD:
+                self.counters["imu_time_discontinuity_held"] += 1
+                return None
             self._reboot()
             return self._start_session(now)
         self.imu_rate.add(s.t_us)

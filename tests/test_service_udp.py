@@ -45,3 +45,66 @@ def test_odometry_reaches_the_vehicle_and_the_tlog_records_both_ways(tmp_path):
     assert seen.get("HIGHRES_IMU", 0) >= 4900  # received
     assert seen.get("ODOMETRY", 0) == n_odo  # sent
     assert np.allclose([last.x, last.y, last.z], truth.pos_ned_m, atol=0.02)
+
+
+def test_random_and_mutated_bytes_do_not_crash_it():
+    """10^5 datagrams of garbage and of valid packets with flipped bytes, into the service's
+    port while it flies: it keeps estimating and publishing, and counts what it dropped."""
+    import random
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    rng = random.Random(7)
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    templates = [
+        M.MAVLink_highres_imu_message(1, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 20, 0x3F, 0),
+        M.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3),
+        M.MAVLink_servo_output_raw_message(1, 0, *([1500] * 8)),
+        M.MAVLink_att_pos_mocap_message(1, [1, 0, 0, 0], 0, 0, -1, [float("nan")] + [0] * 20),
+        M.MAVLink_timesync_message(0, 5),
+        M.MAVLink_command_ack_message(511, 0, 0, 0, 0, 0),
+    ]
+    packets = [t.pack(mav) for t in templates]
+
+    def junk(i: int) -> bytes:
+        if i % 3 == 0:
+            return rng.randbytes(rng.randrange(1, 300))
+        p = bytearray(rng.choice(packets))
+        for _ in range(rng.randrange(1, 4)):
+            p[rng.randrange(len(p))] = rng.randrange(256)
+        if i % 3 == 2:
+            p = p[: rng.randrange(1, len(p))]
+        return bytes(p)
+
+    async def main():
+        async with UdpRig() as rig:
+            await rig.run(2.0)
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setblocking(False)
+            sent = 0
+            try:
+                for i in range(100_000):
+                    try:
+                        s.sendto(junk(i), ("127.0.0.1", rig.port))
+                        sent += 1
+                    except BlockingIOError:
+                        await asyncio.sleep(0)
+                    if i % 200 == 0:
+                        await rig.run(0.01)
+            finally:
+                s.close()
+            n0 = rig.ep.stats.as_dict()["rx_by_name"].get("ODOMETRY", 0)
+            await rig.run(1.0)
+            n1 = rig.ep.stats.as_dict()["rx_by_name"].get("ODOMETRY", 0)
+            return sent, rig.service.summary(), n1 - n0
+
+    sent, summary, after = asyncio.run(main())
+    assert sent > 90_000
+    assert after >= 45  # still publishing at 50 Hz after the storm
+    link = summary["link"]
+    dropped = sum(v for k, v in link.items() if k in (
+        "bad_crc", "malformed", "truncated", "unknown_msgid", "duplicates"))
+    assert dropped > 30_000
+    assert summary["counters"].get("handler_error", 0) == 0
+    assert summary["health"] == "ok"

@@ -108,3 +108,48 @@ def test_random_and_mutated_bytes_do_not_crash_it():
     assert dropped > 30_000
     assert summary["counters"].get("handler_error", 0) == 0
     assert summary["health"] == "ok"
+
+
+def _fly_figure_eight(source: str) -> tuple[float, float]:
+    """RMS tracking error (m, mean over axes) of the figure-eight on 10 Hz motion capture,
+    and of the FC's own position estimate, with the FC's position source ``source``
+    (``mocap``: the raw 10 Hz fixes; ``external``: the service's ODOMETRY)."""
+    import dataclasses
+
+    from dynest.tools.sim.fc.trajectories import make_trajectory
+
+    from _service_harness import sim_config
+
+    r = dataclasses.replace
+    sim = sim_config(seed=5)
+    sim = r(sim, mocap=r(sim.mocap, rate_hz=10.0), fc=r(sim.fc, position_source=source),
+            trajectory=r(sim.trajectory, name="figure_eight", auto_start=False))
+
+    async def main():
+        async with UdpRig(sim) as rig:
+            await rig.run(3.0)  # the filters converge in hover
+            w = rig.ep.world
+            traj = make_trajectory("figure_eight", tuple(sim.trajectory.start_pos_ned_m), 0.0,
+                                   config=sim.trajectory)
+            assert w.fc.start_trajectory(traj, w.t_us)
+            err, est = [], []
+            end = w.t_us + int(traj.duration_s * 1e6)
+            while w.t_us < end:
+                await rig.run(0.01)
+                tg = w.fc.targets
+                if tg.pos_ned_m is not None:
+                    err.append(np.subtract(w.truth.pos_ned_m, tg.pos_ned_m))
+                    est.append(np.subtract(w.truth.pos_ned_m, w.position_estimate[0]))
+            return np.array(err), np.array(est), rig.ep.world.external_position_active
+
+    err, est, ext = asyncio.run(main())
+    assert ext == (source == "external")
+    return float(np.sqrt((err**2).mean())), float(np.sqrt((est**2).mean()))
+
+
+def test_figure_eight_on_10hz_mocap_tracks_as_well_on_the_services_odometry():
+    track_raw, _ = _fly_figure_eight("mocap")
+    track_dynest, est_dynest = _fly_figure_eight("external")
+    # the same vehicle, seed and trajectory: only the FC's position source differs
+    assert track_dynest <= 1.02 * track_raw, (track_dynest, track_raw)
+    assert est_dynest < 0.01

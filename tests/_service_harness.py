@@ -43,7 +43,7 @@ class CoreLoop:
 
     def __init__(self, sim: SimConfig | None = None, service: ServiceSettings | dict | None = None,
                  filters: FilterConfig | None = None, *, model: VehicleModel | None = None,
-                 with_model: bool = True) -> None:
+                 with_model: bool = True, keep: bool = True) -> None:
         self.sim_cfg = sim or sim_config()
         self.world = World(self.sim_cfg)
         self.vlink = VehicleLink(self.world, self.sim_cfg.mavlink,
@@ -62,6 +62,8 @@ class CoreLoop:
                              srcComponent=service.link.component_id)
         self.parser = M.MAVLink(None)
         self.parser.robust_parsing = True
+        self.keep = keep
+        self.sent_count = 0
         self.to_vehicle: list[Any] = []  # every message the service sent to the FC
         self.accel_out: list[Any] = []
         self._next_poll = 0.0
@@ -88,7 +90,9 @@ class CoreLoop:
             if dest != "fc":
                 self.accel_out.append(msg)
                 continue
-            self.to_vehicle.append(msg)
+            self.sent_count += 1
+            if self.keep:
+                self.to_vehicle.append(msg)
             replies, _ = self.vlink.receive(msg.pack(self.enc))
             self.deliver(replies)
 

@@ -125,6 +125,13 @@ class World:
         self._capacity_mah = self.params.battery_capacity_ah * 1000.0
 
         self.lumped, self.lumped_note = sim_lumped_parameters(cfg)
+        # scripted faults (scenario events; see dynest.tools.sim.scenario)
+        self.pwm_min_us = 1000  # SERVO_OUTPUT_RAW mapping (the personality's PWM range)
+        self.pwm_max_us = 2000
+        self.mocap_blocked = False  # motion-capture dropout: samples not delivered
+        self._k_thrust0 = self.vehicle.k_thrust_per_rotor
+        self._k_moment0 = self.vehicle.k_moment_per_rotor
+        self._hint = hint_from_params(self.params, hp.voltage_ratio)
         self._boot()
 
     # -- set-up ------------------------------------------------------------------------
@@ -184,7 +191,11 @@ class World:
             self._mocap_for_fc = None
             self._imu_new = False
             self.motor_command = u
-            self._pwm = self._to_pwm(u) if fc.armed else (1000, 1000, 1000, 1000)
+            if fc.armed:
+                self._pwm = self._to_pwm(u)
+            else:
+                lo = self.pwm_min_us
+                self._pwm = (lo, lo, lo, lo)
         else:
             u = self.motor_command
         d = self._delay
@@ -212,6 +223,8 @@ class World:
             self.imu = self.imu_model.sample(truth)
             self._imu_new = True
         m = self.mocap_model.update(truth)
+        if m is not None and self.mocap_blocked:
+            m = None
         self.mocap = m
         if m is not None:
             self._mocap_for_fc = m
@@ -254,13 +267,85 @@ class World:
             wind_ned_m_s=truth.wind_ned_m_s,
         )
 
-    @staticmethod
-    def _to_pwm(u) -> tuple[int, int, int, int]:
+    def _to_pwm(self, u) -> tuple[int, int, int, int]:
+        lo = float(self.pwm_min_us)
+        span = float(self.pwm_max_us) - lo
         out = []
         for c in u:
             c = 0.0 if not c > 0.0 else (1.0 if c > 1.0 else c)
-            out.append(int(1000.0 + 1000.0 * c + 0.5))
+            out.append(int(lo + span * c + 0.5))
         return out[0], out[1], out[2], out[3]
+
+    # -- scripted faults ---------------------------------------------------------------
+
+    def set_pwm_range(self, pwm_min_us: int, pwm_max_us: int) -> None:
+        """PWM of command 0 and 1 in SERVO_OUTPUT_RAW (ArduPilot MOT_PWM_MIN/MAX, PX4
+        PWM_MAIN_MINn/MAXn); disarmed outputs show ``pwm_min_us``."""
+        lo, hi = int(pwm_min_us), int(pwm_max_us)
+        if not 0 <= lo < hi <= 65535:
+            raise ValueError(f"need 0 <= pwm_min < pwm_max, got {lo}, {hi}")
+        self.pwm_min_us, self.pwm_max_us = lo, hi
+        self._pwm = self._to_pwm(self.motor_command) if self.fc.armed else (lo, lo, lo, lo)
+
+    def set_imu_rate(self, rate_hz: float) -> None:
+        """The IMU sample rate (and with it the FC loop rate), from the next sample on."""
+        r = float(rate_hz)
+        if not (math.isfinite(r) and 10.0 <= r <= 1e6 / self.tick_us + 1e-9):
+            raise ValueError(
+                f"imu rate must be in [10, {1e6 / self.tick_us:g}] Hz (the physics rate), "
+                f"got {rate_hz!r}"
+            )
+        self.imu_model.set_rate(r)
+        self._imu_interval_us = int(round(1e6 / r))
+        self._next_imu_us = self.t_us + self._imu_interval_us
+
+    @property
+    def imu_rate_hz(self) -> float:
+        return 1e6 / self._imu_interval_us
+
+    def set_gust(self, ned_m_s) -> None:
+        """A scripted wind (NED m/s) on top of the configured wind; (0, 0, 0) ends it."""
+        self.vehicle._wind.set_extra(tuple(ned_m_s))
+
+    def set_motor_thrust_fraction(self, motor: int, fraction: float) -> None:
+        """Motor ``motor`` (1..4) produces ``fraction`` of its thrust (and torque)."""
+        i = int(motor) - 1
+        f = float(fraction)
+        if not 0 <= i < 4:
+            raise ValueError(f"motor must be 1..4, got {motor!r}")
+        if not (math.isfinite(f) and 0.0 <= f <= 1.0):
+            raise ValueError(f"thrust_fraction must be in [0, 1], got {fraction!r}")
+        kt = list(self.vehicle.k_thrust_per_rotor)
+        km = list(self.vehicle.k_moment_per_rotor)
+        # keep k > 0 so the rotor model stays defined; 1e-6 of thrust is "no thrust"
+        kt[i] = self._k_thrust0[i] * max(f, 1e-6)
+        km[i] = self._k_moment0[i] * max(f, 1e-6)
+        self.vehicle.k_thrust_per_rotor = tuple(kt)
+        self.vehicle.k_moment_per_rotor = tuple(km)
+
+    def reboot_fc(self, *, stay_flying: bool = False) -> None:
+        """A flight-controller reboot: a new FC (disarmed, initial mode, stale hover thrust,
+        no setpoints), the attitude estimator re-initialised. The physics goes on: a
+        vehicle in the air falls. ``stay_flying`` (what no real autopilot does, for tests
+        of in-air recovery) comes back armed in LOITER at once."""
+        fc = FlightController(self.cfg.fc, self._hint)
+        self.fc = fc
+        truth = self.truth
+        self.estimator.reset(truth.q_ned_from_body, self.imu_model.gyro_bias_frd_rad_s)
+        self.attitude = self.estimator.update(self.imu, None)
+        pose = MocapSample(self.t_us, self.t_us, truth.pos_ned_m, truth.q_ned_from_body)
+        fc.update(self.t_us, self.imu, self.attitude, pose)
+        if stay_flying:
+            fc.set_mode(FlightMode.LOITER)
+            if not fc.arm():
+                fc.arm(force=True)
+        else:
+            fc.disarm(force=True)
+        fc.pop_status_texts()
+        self._imu_new = True
+        self.motor_command = fc.motor_commands
+        lo = self.pwm_min_us
+        self._pwm = self._to_pwm(self.motor_command) if fc.armed else (lo, lo, lo, lo)
 
     # -- what the link reads -----------------------------------------------------------
 
@@ -308,8 +393,10 @@ class World:
     def set_mode(self, mode: int):
         return self.fc.set_mode(mode)
 
-    def set_attitude_target(self, q, body_rates, thrust):
-        return self.fc.set_attitude_target(self.t_us, q, body_rates, thrust)
+    def set_attitude_target(self, q, body_rates, thrust, climb_rate_m_s=None):
+        return self.fc.set_attitude_target(
+            self.t_us, q, body_rates, thrust, climb_rate_m_s=climb_rate_m_s
+        )
 
     def set_position_target(self, pos, vel, acc, yaw, yaw_rate):
         return self.fc.set_position_target(self.t_us, pos, vel, acc, yaw, yaw_rate)

@@ -138,6 +138,9 @@ class FlightController:
         self._spin_min = cfg.spin_min
         self._spin_max = cfg.spin_max
         self._sp_timeout_us = int(round(cfg.setpoint_timeout_s * 1e6))
+        self._sp_timeout_action = "mode"  # "mode": switch to _sp_timeout_mode; "hold": stay
+        self._sp_timeout_mode = FlightMode.LOITER
+        self._sp_timeout_text = "GUIDED: setpoint timeout, switching to LOITER"
         self._ext_timeout_us = int(round(cfg.external_timeout_s * 1e6))
         self._ext_delay_us = int(round(cfg.estimator.external_delay_s * 1e6))
         self._mocap_std = cfg.estimator.mocap_pos_std_m
@@ -209,6 +212,7 @@ class FlightController:
         self._q_cmd: Quat | None = None
         self._rate_cmd = (0.0, 0.0, 0.0)
         self._thr_cmd: float | None = None
+        self._climb = False  # attitude/rate sub-mode: _tvz is a commanded climb rate
         self._qi = (self._qw, self._qx, self._qy, self._qz)
         self._ovr = [_NAN, _NAN, _NAN, _NAN]
         self._ovr_active = False
@@ -454,8 +458,13 @@ class FlightController:
         q_ned_from_body: Sequence[float] | None = None,
         body_rates_frd_rad_s: Sequence[float | None] | None = None,
         thrust: float | None = None,
+        *,
+        climb_rate_m_s: float | None = None,
     ) -> Ack:
-        """SET_ATTITUDE_TARGET (see the module docstring)."""
+        """SET_ATTITUDE_TARGET (see the module docstring).
+
+        ``climb_rate_m_s`` (with ``thrust`` None): the FC's altitude loop tracks this climb
+        rate (up positive), ArduCopter's meaning of thrust without GUID_OPTIONS bit 3."""
         if self._mode != FlightMode.GUIDED:
             return Ack(False, "setpoints are accepted only in GUIDED")
         try:
@@ -474,6 +483,9 @@ class FlightController:
             thr = None if thrust is None else float(thrust)
             if thr is not None and not (_finite(thr) and 0.0 <= thr <= 1.0):
                 raise ValueError(f"thrust must be in [0, 1], got {thrust!r}")
+            climb = None if climb_rate_m_s is None else float(climb_rate_m_s)
+            if climb is not None and not _finite(climb):
+                raise ValueError(f"climb rate is not finite: {climb_rate_m_s!r}")
         except (ValueError, TypeError) as exc:
             return Ack(False, f"rejected: {exc}")
         prev = self._guided_sub
@@ -491,8 +503,68 @@ class FlightController:
             self._guided_sub = "rate"
         self._rate_cmd = rates
         self._thr_cmd = thr
+        if climb is not None and thr is None:
+            if not self._climb:
+                self._tpz = self._est.pz
+            self._climb = True
+            self._tvz = -climb
+            self._taz = 0.0
+        elif self._climb:
+            self._climb = False
+            self._tpz = self._est.pz
+            self._tvz = 0.0
         self._accept(t_us)
         return Ack(True, "")
+
+    def configure_setpoint_timeout(
+        self, timeout_s: float, action: str = "mode", mode: FlightMode | int | str = "LOITER",
+        text: str | None = None,
+    ) -> None:
+        """What happens when a GUIDED setpoint stream stops for ``timeout_s``.
+
+        ``action`` "mode": switch to ``mode`` (the loopback's LOITER, PX4's offboard-loss
+        failsafe); "hold": stay in GUIDED and hold (ArduCopter after GUID_TIMEOUT: level
+        attitude and zero climb rate for attitude / rate targets, zero velocity for
+        velocity / acceleration targets)."""
+        t = float(timeout_s)
+        if not (_finite(t) and t > 0.0):
+            raise ValueError(f"setpoint timeout must be > 0 s, got {timeout_s!r}")
+        if action not in ("mode", "hold"):
+            raise ValueError(f"setpoint timeout action must be 'mode' or 'hold', got {action!r}")
+        self._sp_timeout_us = int(round(t * 1e6))
+        self._sp_timeout_action = action
+        self._sp_timeout_mode = FlightMode.parse(mode)
+        self._sp_timeout_text = text or (
+            f"GUIDED: setpoint timeout, switching to {self._sp_timeout_mode.name}"
+            if action == "mode" else "GUIDED: setpoint timeout, holding"
+        )
+
+    @property
+    def setpoint_timeout_s(self) -> float:
+        return self._sp_timeout_us * 1e-6
+
+    def _guided_hold(self) -> None:
+        """ArduCopter's GUIDED timeout: level (heading kept), altitude held, no motion."""
+        e = self._est
+        sub = self._guided_sub
+        if sub in ("attitude", "rate"):
+            yaw = self._yaw_est()
+            self._q_cmd = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+            self._guided_sub = "attitude"
+            self._rate_cmd = (0.0, 0.0, 0.0)
+            if self._thr_cmd is not None or self._climb:
+                self._tpz = e.pz
+            self._thr_cmd = None
+            self._climb = False
+            self._tvz = self._taz = 0.0
+        elif self._int_pos or self._int_vel:
+            self._tpx, self._tpy, self._tpz = e.px, e.py, e.pz
+            self._tvx = self._tvy = self._tvz = 0.0
+            self._tax = self._tay = self._taz = 0.0
+            self._int_pos = self._int_vel = False
+            self._yaw_rate_ff = 0.0
+            self._yaw_integrate = False
+        self._stream_active = False
 
     def set_actuator_controls(self, t_us: int, controls: Sequence[float]) -> Ack:
         """SET_ACTUATOR_CONTROL_TARGET group 0: roll, pitch, yaw (-1..1), thrust (0..1)."""
@@ -608,8 +680,11 @@ class FlightController:
         # ---- failsafes
         if self._mode == FlightMode.GUIDED:
             if self._stream_active and t_us - self._last_sp_us > self._sp_timeout_us:
-                self._enter_mode(FlightMode.LOITER)
-                self._text("GUIDED: setpoint timeout, switching to LOITER")
+                if self._sp_timeout_action == "hold":
+                    self._guided_hold()
+                else:
+                    self._enter_mode(self._sp_timeout_mode)
+                self._text(self._sp_timeout_text)
             elif self._ovr_active and t_us - self._ovr_last_us > self._sp_timeout_us:
                 self._ovr = [_NAN, _NAN, _NAN, _NAN]
                 self._ovr_active = False
@@ -651,6 +726,11 @@ class FlightController:
             if self._thr_cmd is not None:
                 collective = self._thr_cmd
             else:
+                if self._climb:  # commanded climb rate: move the altitude target (leashed)
+                    pz = self._tpz + self._tvz * dt
+                    dz = pz - est.pz
+                    lz = self._leash_z
+                    self._tpz = est.pz + (lz if dz > lz else (-lz if dz < -lz else dz))
                 az = self._z_control(dt, est)
                 collective = self._collective(_G - az, r22)
         elif mode == FlightMode.STABILIZE or not est.valid:

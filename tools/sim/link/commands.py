@@ -92,8 +92,20 @@ class InputHandler:
         autopilot_component_id: int,
         mocap_component_id: int,
         mocap_stream: Any,
+        personality: Any = None,
+        params: Any = None,
+        events: Any = None,
+        owner: Any = None,
     ) -> None:
         self.world = world
+        self.pers = personality
+        self.params = params
+        self.events = events
+        self.owner = owner  # the VehicleLink (streams, reboot, parameter effects)
+        self.arrival_t_us: int | None = None  # arrival time of the datagram being handled
+        self._feedback_last: dict[str, int] = {}
+        self._sp_arrivals: list[int] = []  # last two setpoint arrivals (PX4 offboard signal)
+        self._pending_setpoint: Any = None  # PX4: latest setpoint, applied on OFFBOARD entry
         self.tel = telemetry
         self.sched = scheduler
         self.stats = stats
@@ -116,6 +128,10 @@ class InputHandler:
             M.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE: self._vision_speed_msg,
             M.MAVLINK_MSG_ID_TIMESYNC: self._timesync,
             M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._param_request_list,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._param_request_read,
+            M.MAVLINK_MSG_ID_PARAM_SET: self._param_set,
+            M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._request_data_stream,
         }
 
     # -- entry -------------------------------------------------------------------------
@@ -181,7 +197,10 @@ class InputHandler:
         elif cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(p)
         elif cmd == M.MAV_CMD_DO_SET_MODE:
-            result = self._do_set_mode(p[0], p[1])
+            if self.pers is not None and _FINITE(p[1]):
+                result = self._do_set_mode(p[0], float(self.pers.do_set_mode_custom(p)))
+            else:
+                result = self._do_set_mode(p[0], p[1])
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(p)
         elif cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -190,6 +209,12 @@ class InputHandler:
             result, extra = self._request_message(p)
         elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             result, extra = M.MAV_RESULT_ACCEPTED, [self.tel.autopilot_version()]
+        elif (
+            cmd == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+            and self.owner is not None
+            and self.pers.reboot_command
+        ):
+            result = self._reboot_command(p)
         else:
             result = M.MAV_RESULT_UNSUPPORTED
         if result == M.MAV_RESULT_UNSUPPORTED:
@@ -200,7 +225,8 @@ class InputHandler:
         ack = self.tel.command_ack(
             cmd, result, m.get_srcSystem(), m.get_srcComponent(), encoder=enc
         )
-        return [ack, *extra]
+        self._record_command(cmd, result)
+        return [ack, *extra, *self._take_feedback()]
 
     def _arm_disarm(self, p: tuple[float, ...]) -> int:
         if not (_FINITE(p[0]) and _FINITE(p[1])):
@@ -219,8 +245,51 @@ class InputHandler:
             return M.MAV_RESULT_DENIED
         if not int(base_mode) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return M.MAV_RESULT_UNSUPPORTED
+        if self.owner is not None:
+            return self.change_mode(int(custom_mode), by="command")
         ack = self.world.set_mode(int(custom_mode))
         return M.MAV_RESULT_ACCEPTED if ack else M.MAV_RESULT_FAILED
+
+    def change_mode(self, custom_mode: int, *, by: str) -> int:
+        """A mode change in the personality's numbering; returns a MAV_RESULT."""
+        pers = self.pers
+        entry = pers.decode_mode(custom_mode)
+        if entry is None:
+            self._queue_feedback(f"Unknown mode {custom_mode}")
+            return M.MAV_RESULT_FAILED
+        return self.change_to(entry, by=by)
+
+    def change_to(self, entry: Any, *, by: str) -> int:
+        pers = self.pers
+        from dynest.tools.sim.fc.modes import FlightMode
+
+        to_guided = entry.fc_mode == FlightMode.GUIDED
+        if to_guided and pers.offboard_entry_rate_hz and not self._offboard_signal():
+            self._queue_feedback(
+                f"Switching to {entry.name} rejected: no setpoint stream "
+                f"(>= {pers.offboard_entry_rate_hz:g} Hz) yet"
+            )
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        prev_variant = self.tel.mode_variant
+        self.tel.mode_variant = entry.variant
+        self.owner.mode_cause = by
+        ack = self.world.set_mode(int(entry.fc_mode))
+        if not ack:
+            self.tel.mode_variant = prev_variant
+            self.owner.mode_cause = None
+            self._queue_feedback(f"Mode change to {entry.name} failed: {ack.reason}")
+            return M.MAV_RESULT_FAILED
+        if to_guided and pers.offboard_entry_rate_hz and self._pending_setpoint is not None:
+            self._pending_setpoint()  # PX4 flies the latest setpoint on entry
+        return M.MAV_RESULT_ACCEPTED
+
+    def _offboard_signal(self) -> bool:
+        arr = self._sp_arrivals
+        if len(arr) < 2:
+            return False
+        lim = int(1e6 / self.pers.offboard_entry_rate_hz)
+        now = self.world.t_us
+        return now - arr[-1] <= lim and arr[-1] - arr[-2] <= lim
 
     def _set_interval(self, p: tuple[float, ...]) -> int:
         if not (_FINITE(p[0]) and _FINITE(p[1])):
@@ -228,6 +297,8 @@ class InputHandler:
         mid = int(p[0])
         if mid == MSG.ATT_POS_MOCAP:
             ok = self.mocap_stream.set_interval(p[1])
+        elif self.owner is not None:
+            return self.owner.set_stream_interval(mid, p[1])
         else:
             ok = self.sched.set_interval(mid, p[1])
         return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED
@@ -262,10 +333,12 @@ class InputHandler:
         result = self._do_set_mode(float(m.base_mode), float(m.custom_mode))
         if result != M.MAV_RESULT_ACCEPTED:
             self.stats.commands_rejected += 1
+        self._record_command(M.MAVLINK_MSG_ID_SET_MODE, result, name="SET_MODE")
         return [
             self.tel.command_ack(
                 M.MAVLINK_MSG_ID_SET_MODE, result, m.get_srcSystem(), m.get_srcComponent()
-            )
+            ),
+            *self._take_feedback(),
         ]
 
     # -- setpoints ---------------------------------------------------------------------
@@ -303,9 +376,13 @@ class InputHandler:
             thrust = 0.0 if thrust < 0.0 else (1.0 if thrust > 1.0 else thrust)
         if q is None and rates is None and thrust is None:
             return self._invalid()
-        self.world.set_attitude_target(q, rates, thrust)
-        self.stats.setpoints_applied += 1
-        return []
+        climb = None
+        if thrust is not None and self.pers is not None:
+            thrust, climb = self.pers.thrust(self.params, thrust)
+        w = self.world
+        return self._setpoint(
+            "SET_ATTITUDE_TARGET", lambda: w.set_attitude_target(q, rates, thrust, climb), tm,
+        )
 
     def _set_position_target(self, m: Any) -> list[bytes]:
         if m.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
@@ -337,11 +414,18 @@ class InputHandler:
             return self._invalid()
         if pos is None and vel is None and acc is None and yaw is None and yaw_rate is None:
             return self._invalid()
-        self.world.set_position_target(pos, vel, acc, yaw, yaw_rate)
-        self.stats.setpoints_applied += 1
-        return []
+        w = self.world
+        return self._setpoint(
+            "SET_POSITION_TARGET_LOCAL_NED",
+            lambda: w.set_position_target(pos, vel, acc, yaw, yaw_rate), tm,
+        )
 
     def _set_actuator_control_target(self, m: Any) -> list[bytes]:
+        if self.pers is not None and not self.pers.actuator_control:
+            return self._refuse_setpoint(
+                "SET_ACTUATOR_CONTROL_TARGET",
+                f"SET_ACTUATOR_CONTROL_TARGET not supported ({self.pers.name})",
+            )
         if m.group_mlx != 0:
             self.stats.ignored_rx += 1
             return []
@@ -351,18 +435,26 @@ class InputHandler:
                 return self._invalid()
         if all(c != c for c in controls):
             return self._invalid()  # all NaN: nothing to apply
-        self.world.set_actuator_controls(controls)
-        self.stats.setpoints_applied += 1
-        return []
+        w = self.world
+        return self._setpoint(
+            "SET_ACTUATOR_CONTROL_TARGET", lambda: w.set_actuator_controls(controls), None
+        )
 
     # -- external position -------------------------------------------------------------
 
     def _odometry(self, m: Any) -> list[bytes]:
-        if m.frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
+        if self.pers is not None:
+            reason = self.pers.odometry_check(m, self.params)
+            if reason is not None:
+                if "frame_id" in reason:
+                    self.stats.unsupported_frame_rx += 1
+                return self._ext_dropped(m, reason)
+        elif m.frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
             self.stats.unsupported_frame_rx += 1
             return []
         pos = (float(m.x), float(m.y), float(m.z))
         if not _all_finite(pos):
+            self._ext_dropped(m, "position not finite")
             return self._invalid()
         q = _unit_quat(m.q)
         vel = (float(m.vx), float(m.vy), float(m.vz))
@@ -372,14 +464,20 @@ class InputHandler:
             vel = rotate_body_to_ned(q, vel) if q is not None else None
         elif m.child_frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
             self.stats.unsupported_frame_rx += 1
-            return []
+            return self._ext_dropped(m, f"child_frame_id {m.child_frame_id} unsupported")
         self.world.set_external_position(pos, vel, q)
         self.stats.external_positions_applied += 1
+        self._ext_fused(m)
         return []
 
     def _vision_position(self, m: Any) -> list[bytes]:
+        if self.pers is not None:
+            reason = self.pers.vision_check(m, self.params)
+            if reason is not None:
+                return self._ext_dropped(m, reason)
         pos = (float(m.x), float(m.y), float(m.z))
         if not _all_finite(pos):
+            self._ext_dropped(m, "position not finite")
             return self._invalid()
         eul = (float(m.roll), float(m.pitch), float(m.yaw))
         q = quat_from_euler(*eul) if _all_finite(eul) else None
@@ -389,6 +487,7 @@ class InputHandler:
             vel = vs[1]
         self.world.set_external_position(pos, vel, q)
         self.stats.external_positions_applied += 1
+        self._ext_fused(m)
         return []
 
     def _vision_speed_msg(self, m: Any) -> list[bytes]:
@@ -418,3 +517,204 @@ class InputHandler:
 
     def _heartbeat(self, m: Any) -> list[bytes]:
         return []
+
+    # -- personality, feedback, vehicle-side record ------------------------------------
+
+    def _arrival(self) -> int:
+        a = self.arrival_t_us
+        return self.world.t_us if a is None else a
+
+    def _record(self, kind: str, **detail: Any) -> None:
+        ev = self.events
+        if ev is not None:
+            ev.record(kind, **detail)
+
+    def _record_command(self, cmd: int, result: int, name: str | None = None) -> None:
+        if self.events is None:
+            return
+        if name is None:
+            e = M.enums["MAV_CMD"].get(cmd)
+            name = e.name if e is not None else str(cmd)
+        r = M.enums["MAV_RESULT"].get(result)
+        self._record("command", command=int(cmd), name=name,
+                     result=r.name if r is not None else int(result))
+
+    def _queue_feedback(self, text: str) -> None:
+        """A rate-limited STATUSTEXT (one per distinct text per 2 s) saying why."""
+        if not hasattr(self, "_feedback_out"):
+            self._feedback_out: list[bytes] = []
+        t = self.world.t_us
+        last = self._feedback_last.get(text)
+        if last is not None and t - last < 2_000_000:
+            return
+        self._feedback_last[text] = t
+        if len(self._feedback_last) > 256:
+            self._feedback_last.clear()
+        self._feedback_out.extend(self.tel.statustexts(4, text))
+
+    def _take_feedback(self) -> list[bytes]:
+        out = getattr(self, "_feedback_out", None)
+        if not out:
+            return []
+        self._feedback_out = []
+        return out
+
+    def _refuse_setpoint(self, name: str, reason: str) -> list[bytes]:
+        self.stats.setpoints_refused += 1
+        self._record("setpoint_refused", message=name, reason=reason,
+                     arrival_t_us=self._arrival())
+        self._queue_feedback(reason)
+        return self._take_feedback()
+
+    def _setpoint(self, name: str, apply: Any, type_mask: int | None) -> list[bytes]:
+        pers = self.pers
+        if pers is None:  # no personality (bare InputHandler): forward as before
+            apply()
+            self.stats.setpoints_applied += 1
+            return []
+        from dynest.tools.sim.fc.modes import FlightMode
+
+        if pers.offboard_entry_rate_hz:
+            arr = self._sp_arrivals
+            arr.append(self.world.t_us)
+            if len(arr) > 2:
+                del arr[0]
+        if int(self.world.mode) != int(FlightMode.GUIDED):
+            if pers.offboard_entry_rate_hz:
+                self._pending_setpoint = apply
+                reason = f"not in {pers.guided_name} (kept as the offboard signal)"
+            else:
+                reason = f"setpoints are accepted only in {pers.guided_name}"
+            return self._refuse_setpoint(name, reason)
+        if self.tel.mode_variant == "nogps" and name != "SET_ATTITUDE_TARGET":
+            return self._refuse_setpoint(name, f"{name} not accepted in GUIDED_NOGPS")
+        ack = apply()
+        if ack is not None and not ack:
+            return self._refuse_setpoint(name, ack.reason or "refused by the FC")
+        self.stats.setpoints_applied += 1
+        detail = {"message": name, "mode": pers.mode_name(self.world.mode, self.tel.mode_variant)}
+        if type_mask is not None:
+            detail["type_mask"] = int(type_mask)
+        self._record("setpoint_taken", **detail)
+        return []
+
+    def _ext_detail(self, m: Any) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "message": m.get_type(),
+            "time_usec": int(getattr(m, "time_usec", getattr(m, "usec", 0))),
+            "arrival_t_us": self._arrival(),
+        }
+        for key in ("frame_id", "child_frame_id", "estimator_type", "quality"):
+            if hasattr(m, key):
+                d[key] = int(getattr(m, key))
+        try:
+            d["mavlink1"] = m._msgbuf[0] == 0xFE
+        except (AttributeError, IndexError, TypeError):
+            pass
+        return d
+
+    def _ext_fused(self, m: Any) -> None:
+        if self.events is not None:
+            self._record("external_position_fused", **self._ext_detail(m))
+
+    def _ext_dropped(self, m: Any, reason: str) -> list[bytes]:
+        self.stats.external_positions_dropped += 1
+        if self.events is not None:
+            self._record("external_position_dropped", reason=reason, **self._ext_detail(m))
+        self._queue_feedback(f"{m.get_type()} dropped: {reason}")
+        return self._take_feedback()
+
+    # -- parameter protocol ------------------------------------------------------------
+
+    def _param_msg(self, name: str) -> bytes:
+        ps = self.params
+        return self.tel.param_value(
+            name, ps.wire_value(name), ps.type_of(name), len(ps), ps.index_of(name)
+        )
+
+    def _param_request_list(self, m: Any) -> list[bytes]:
+        if self.params is None:
+            self.stats.ignored_rx += 1
+            return []
+        self.stats.param_requests_rx += 1
+        return [self._param_msg(n) for n in self.params.names]
+
+    @staticmethod
+    def _param_id(raw: Any) -> str:
+        if isinstance(raw, bytes):
+            raw = raw.decode("ascii", errors="replace")
+        return str(raw).split("\x00", 1)[0].strip()
+
+    def _param_request_read(self, m: Any) -> list[bytes]:
+        ps = self.params
+        if ps is None:
+            self.stats.ignored_rx += 1
+            return []
+        self.stats.param_requests_rx += 1
+        idx = int(m.param_index)
+        name = ps.name_at(idx) if idx >= 0 else self._param_id(m.param_id)
+        if name is None or name not in ps:
+            self._queue_feedback(f"Param not found: {self._param_id(m.param_id) or idx}")
+            return self._take_feedback()
+        return [self._param_msg(name)]
+
+    def _param_set(self, m: Any) -> list[bytes]:
+        ps = self.params
+        if ps is None:
+            self.stats.ignored_rx += 1
+            return []
+        name = self._param_id(m.param_id)
+        if name not in ps:
+            self._queue_feedback(f"Param not found: {name}")
+            return self._take_feedback()
+        value = ps.decode_set(name, float(m.param_value))
+        try:
+            old, new = ps.set(name, value)
+        except ValueError as exc:
+            self._queue_feedback(f"Param {name} refused: {exc}")
+            return [self._param_msg(name), *self._take_feedback()]
+        self.stats.params_set += 1
+        self._record("param_set", name=name, old=old, new=new)
+        if self.owner is not None:
+            self.owner.on_param_set(name)
+            if self.pers.reboot_required(name) and old != new:
+                self._queue_feedback(f"{name} takes effect after a reboot")
+        return [self._param_msg(name), *self._take_feedback()]
+
+    def set_param(self, name: str, value: float) -> None:
+        """Set a parameter as PARAM_SET would (tests, scenarios); KeyError if unknown."""
+        old, new = self.params.set(name, value)
+        self._record("param_set", name=name, old=old, new=new)
+        if self.owner is not None:
+            self.owner.on_param_set(name)
+
+    def _request_data_stream(self, m: Any) -> list[bytes]:
+        pers = self.pers
+        if pers is None or not pers.data_stream_params:
+            self.stats.ignored_rx += 1
+            self._queue_feedback("REQUEST_DATA_STREAM not supported: use SET_MESSAGE_INTERVAL")
+            return self._take_feedback()
+        rate = float(m.req_message_rate) if m.start_stop else 0.0
+        sid = int(m.req_stream_id)
+        names = (
+            list(pers.data_stream_params.values()) if sid == M.MAV_DATA_STREAM_ALL
+            else [pers.data_stream_params.get(sid)]
+        )
+        for name in names:
+            if name is not None and name in self.params:
+                self.set_param(name, rate)
+        return []
+
+    def _reboot_command(self, p: tuple[float, ...]) -> int:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: param1 1 = reboot the autopilot."""
+        if not _FINITE(p[0]):
+            return M.MAV_RESULT_DENIED
+        if int(p[0]) == 0:
+            return M.MAV_RESULT_ACCEPTED  # "do nothing for autopilot"
+        if int(p[0]) != 1:
+            return M.MAV_RESULT_UNSUPPORTED
+        if self.world.armed:
+            self._queue_feedback("Reboot refused: vehicle is armed")
+            return M.MAV_RESULT_FAILED
+        self.owner.schedule_reboot(by="command")
+        return M.MAV_RESULT_ACCEPTED

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 __all__ = ["StreamRatesConfig", "MavlinkConfig", "TruthConfig", "parse_host_port"]
 
@@ -96,6 +97,8 @@ class MavlinkConfig:
     streams: StreamRatesConfig = field(default_factory=StreamRatesConfig)
     unix_time_at_boot_us: int | None = None
     max_tx_buffer_bytes: int = 1 << 20  # drop output (counted) beyond this much queued
+    # which autopilot the vehicle behaves like on MAVLink (link/personality.py)
+    personality: Literal["loopback", "ardupilot", "px4"] = "loopback"
 
     def __post_init__(self) -> None:
         if self.peer:
@@ -109,6 +112,10 @@ class MavlinkConfig:
             raise ValueError("mocap_component_id must differ from autopilot_component_id")
         if self.unix_time_at_boot_us is not None and self.unix_time_at_boot_us < 0:
             raise ValueError(f"unix_time_at_boot_us must be >= 0, got {self.unix_time_at_boot_us}")
+        if self.personality not in ("loopback", "ardupilot", "px4"):
+            raise ValueError(
+                f"personality must be 'loopback', 'ardupilot' or 'px4', got {self.personality!r}"
+            )
         if self.max_tx_buffer_bytes < 1024:
             raise ValueError(f"max_tx_buffer_bytes must be >= 1024, got {self.max_tx_buffer_bytes}")
 

@@ -26,8 +26,14 @@ class LinkStats:
     commands_rx: int = 0
     commands_unsupported: int = 0
     commands_rejected: int = 0  # answered DENIED / FAILED / TEMPORARILY_REJECTED
-    setpoints_applied: int = 0
+    setpoints_applied: int = 0  # taken by the FC
+    setpoints_refused: int = 0  # wrong mode, not supported by the personality, FC refusal
     external_positions_applied: int = 0
+    external_positions_dropped: int = 0  # refused by the personality (frames, VISO_TYPE, ...)
+    param_requests_rx: int = 0
+    params_set: int = 0
+    rx_suppressed: int = 0  # input lost to a scripted link cut / FC reboot
+    tx_suppressed: int = 0  # output lost to a scripted link cut / heartbeat loss / reboot
     timesync_requests_rx: int = 0
     timesync_responses_rx: int = 0
     timesync_rtt_us_last: float | None = None  # in simulated time

@@ -80,6 +80,11 @@ class StreamScheduler:
             self._next[msg_id] = None  # re-anchor at the next tick
         return True
 
+    def set_default(self, msg_id: int, interval_us: int) -> None:
+        """Change what param2 = 0 restores (ArduPilot: the SRx_ group rate)."""
+        if msg_id in self._default:
+            self._default[msg_id] = self._clamp(int(interval_us))
+
     def request_once(self, msg_id: int) -> None:
         if msg_id not in self._oneshot:
             self._oneshot.append(msg_id)

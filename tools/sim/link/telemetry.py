@@ -56,6 +56,7 @@ class MSG:
     STATUSTEXT = M.MAVLINK_MSG_ID_STATUSTEXT
     COMMAND_ACK = M.MAVLINK_MSG_ID_COMMAND_ACK
     MESSAGE_INTERVAL = M.MAVLINK_MSG_ID_MESSAGE_INTERVAL
+    PARAM_VALUE = M.MAVLINK_MSG_ID_PARAM_VALUE
 
 
 # ArduCopter modes whose HEARTBEAT carries MAV_MODE_FLAG_GUIDED_ENABLED.
@@ -108,8 +109,13 @@ class Telemetry:
         *,
         unix_time_at_boot_us: int,
         errors_comm: Callable[[], int] = lambda: 0,
+        personality: Any = None,
     ) -> None:
         self.world = world
+        self.personality = personality
+        self.mode_variant = ""  # e.g. "nogps" (ArduCopter GUIDED_NOGPS), set by the link
+        # world time at which the FC (last) booted: the autopilot's clocks count from it
+        self.boot_us = 0
         self.ap = autopilot
         self.mocap = mocap
         self.unix_time_at_boot_us = int(unix_time_at_boot_us)
@@ -145,15 +151,26 @@ class Telemetry:
             | M.MAV_MODE_FLAG_STABILIZE_ENABLED
             | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         )
-        if mode in _GUIDED_FLAG_MODES:
-            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
+        pers = self.personality
+        if pers is None:
+            if mode in _GUIDED_FLAG_MODES:
+                base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
+            custom = mode
+            autopilot = M.MAV_AUTOPILOT_ARDUPILOTMEGA
+        else:
+            entry = pers.mode_entry(mode, self.mode_variant)
+            if entry is not None:
+                base |= entry.base_flags
+                custom = entry.custom_mode
+            else:
+                custom = mode
+            autopilot = pers.autopilot
         if armed:
             base |= M.MAV_MODE_FLAG_SAFETY_ARMED
         status = M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY
         return self._pack(
             self.ap.mav.heartbeat_encode(
-                M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode & 0xFFFFFFFF,
-                status, 3,
+                M.MAV_TYPE_QUADROTOR, autopilot, base, custom & 0xFFFFFFFF, status, 3,
             )
         )
 
@@ -165,8 +182,8 @@ class Telemetry:
         g = imu.gyro_frd_rad_s
         return self._pack(
             self._enc_imu(
-                imu.t_us, a[0], a[1], a[2], g[0], g[1], g[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                imu.temperature_c, _HIGHRES_FIELDS, 0,
+                imu.t_us - self.boot_us, a[0], a[1], a[2], g[0], g[1], g[2],
+                0.0, 0.0, 0.0, 0.0, 0.0, 0.0, imu.temperature_c, _HIGHRES_FIELDS, 0,
             )
         )
 
@@ -178,7 +195,8 @@ class Telemetry:
         w = att.omega_frd_rad_s
         return self._pack(
             self._enc_attq(
-                (att.t_us // 1000) & 0xFFFFFFFF, q[0], q[1], q[2], q[3], w[0], w[1], w[2]
+                ((att.t_us - self.boot_us) // 1000) & 0xFFFFFFFF, q[0], q[1], q[2], q[3],
+                w[0], w[1], w[2],
             )
         )
 
@@ -189,14 +207,18 @@ class Telemetry:
         r, p, y = quat_to_euler(att.q_ned_from_body)
         w = att.omega_frd_rad_s
         return self._pack(
-            self.ap.mav.attitude_encode((att.t_us // 1000) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2])
+            self.ap.mav.attitude_encode(
+                ((att.t_us - self.boot_us) // 1000) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2]
+            )
         )
 
     def servo_output_raw(self) -> bytes:
         w = self.world
         p = w.motor_pwm_us
         return self._pack(
-            self._enc_servo(w.t_us & 0xFFFFFFFF, 0, p[0], p[1], p[2], p[3], 0, 0, 0, 0)
+            self._enc_servo(
+                (w.t_us - self.boot_us) & 0xFFFFFFFF, 0, p[0], p[1], p[2], p[3], 0, 0, 0, 0
+            )
         )
 
     def local_position_ned(self) -> bytes | None:
@@ -205,13 +227,15 @@ class Telemetry:
         if est is None:
             return None
         (x, y, z), (vx, vy, vz) = est
-        t_ms = (w.t_us // 1000) & 0xFFFFFFFF
+        t_ms = ((w.t_us - self.boot_us) // 1000) & 0xFFFFFFFF
         return self._pack(self.ap.mav.local_position_ned_encode(t_ms, x, y, z, vx, vy, vz))
 
     def system_time(self) -> bytes:
         t = self.world.t_us
         return self._pack(
-            self.ap.mav.system_time_encode(self.unix_time_at_boot_us + t, (t // 1000) & 0xFFFFFFFF)
+            self.ap.mav.system_time_encode(
+                self.unix_time_at_boot_us + t, ((t - self.boot_us) // 1000) & 0xFFFFFFFF
+            )
         )
 
     def sys_status(self) -> bytes:
@@ -245,15 +269,30 @@ class Telemetry:
         )
 
     def timesync_request(self) -> bytes:
-        return self._pack(self.ap.mav.timesync_encode(0, self.world.t_us * 1000))
+        return self._pack(self.ap.mav.timesync_encode(0, self.fc_time_ns()))
 
     def timesync_reply(self, ts1: int) -> bytes:
-        return self._pack(self.ap.mav.timesync_encode(self.world.t_us * 1000, ts1))
+        return self._pack(self.ap.mav.timesync_encode(self.fc_time_ns(), ts1))
+
+    def fc_time_ns(self) -> int:
+        """The autopilot's clock (boot time, restarts at a reboot) in ns."""
+        return (self.world.t_us - self.boot_us) * 1000
+
+    def param_value(self, name: str, value: float, ptype: int, count: int, index: int) -> bytes:
+        return self._pack(
+            self.ap.mav.param_value_encode(name.encode("ascii"), value, ptype, count, index)
+        )
 
     def autopilot_version(self) -> bytes:
+        pers = self.personality
+        caps = _CAPABILITIES
+        version = _FLIGHT_SW_VERSION
+        if pers is not None:
+            version = pers.flight_sw_version
+            caps |= pers.capabilities
         return self._pack(
             self.ap.mav.autopilot_version_encode(
-                _CAPABILITIES, _FLIGHT_SW_VERSION, 0, 0, 0, list(b"dynestsm"), [0] * 8, [0] * 8,
+                caps, version, 0, 0, 0, list(b"dynestsm"), [0] * 8, [0] * 8,
                 0, 0, 0,
             )
         )

@@ -163,6 +163,28 @@ class Imu:
         self._block: list[list[float]] = []
         self._k = _BLOCK
 
+    def set_rate(self, rate_hz: float) -> None:
+        """Change the sample rate in flight (scenario ``imu_rate``): the white-noise std
+        and the bias-walk step follow the new rate; the vibration model keeps the
+        discretisation of the configured rate."""
+        r = float(rate_hz)
+        if not (math.isfinite(r) and 10.0 <= r <= 100_000.0):
+            raise ValueError(f"imu rate must be in [10, 100000] Hz, got {rate_hz!r}")
+        c = self.config
+        self._dt_nom = 1.0 / r
+        n_buf = int(math.ceil(c.latency_s * r)) + 4
+        self._buf = deque(self._buf, maxlen=max(n_buf, len(self._buf)))
+        sqdt = math.sqrt(self._dt_nom)
+        sa = c.accel_noise_density * math.sqrt(r)
+        sg = c.gyro_noise_density * math.sqrt(r)
+        self._scale = np.array(
+            [sa] * 3
+            + [sg] * 3
+            + [c.accel_bias_random_walk * sqdt] * 3
+            + [c.gyro_bias_random_walk * sqdt] * 3
+        )
+        self._k = _BLOCK  # redraw with the new scale
+
     @property
     def accel_bias_frd_m_s2(self) -> tuple[float, float, float]:
         """Current true accelerometer bias (for ground-truth logging)."""

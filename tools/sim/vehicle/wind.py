@@ -34,6 +34,7 @@ class Wind:
         self._gain = (0.0, 0.0, 0.0)
         self._gust = [0.0, 0.0, 0.0]
         self.ned_m_s: tuple[float, float, float] = self._mean
+        self._extra = (0.0, 0.0, 0.0)  # scripted gust on top (scenario ``gust``)
         self.reset()
 
     def _normal(self) -> float:
@@ -50,9 +51,18 @@ class Wind:
             self._gust = [0.0, 0.0, 0.0]
         else:
             self._gust = [s * self._normal() for s in self._std]
+        self._compose()
+
+    def _compose(self) -> None:
         g = self._gust
         m = self._mean
-        self.ned_m_s = (m[0] + g[0], m[1] + g[1], m[2] + g[2])
+        e = self._extra
+        self.ned_m_s = (m[0] + g[0] + e[0], m[1] + g[1] + e[1], m[2] + g[2] + e[2])
+
+    def set_extra(self, ned_m_s: tuple[float, float, float]) -> None:
+        """A scripted gust (NED m/s) added to the mean and the random gusts until changed."""
+        self._extra = (float(ned_m_s[0]), float(ned_m_s[1]), float(ned_m_s[2]))
+        self._compose()
 
     def update(self, dt_s: float) -> None:
         if not self._enabled:
@@ -69,4 +79,5 @@ class Wind:
         g[1] = phi * g[1] + k[1] * self._normal()
         g[2] = phi * g[2] + k[2] * self._normal()
         m = self._mean
-        self.ned_m_s = (m[0] + g[0], m[1] + g[1], m[2] + g[2])
+        e = self._extra
+        self.ned_m_s = (m[0] + g[0] + e[0], m[1] + g[1] + e[1], m[2] + g[2] + e[2])

@@ -40,8 +40,10 @@ def make_config(*, calm: bool = False, **overrides: Any) -> SimConfig:
 
 
 class Harness:
-    def __init__(self, cfg: SimConfig | None = None, *, out_dir=None, keep: bool = True) -> None:
+    def __init__(self, cfg: SimConfig | None = None, *, out_dir=None, keep: bool = True,
+                 scenario=None) -> None:
         self.cfg = cfg or make_config()
+        self.scenario = scenario
         self.client = MavClient(system_id=GCS_SYS, component_id=GCS_COMP, keep=keep)
         self.out_dir = out_dir
         self.ep: SimEndpoint | None = None
@@ -51,7 +53,7 @@ class Harness:
         cfg = dataclasses.replace(
             self.cfg, mavlink=dataclasses.replace(self.cfg.mavlink, peer=self.client.address)
         )
-        self.ep = SimEndpoint(cfg, paced=False, out_dir=self.out_dir)
+        self.ep = SimEndpoint(cfg, paced=False, out_dir=self.out_dir, scenario=self.scenario)
         await self.ep.start()
         return self
 
@@ -118,6 +120,14 @@ class Harness:
         hbs = self.client.of_type("HEARTBEAT", src_component=1)
         assert len(hbs) > n
         return hbs[-1]
+
+
+def with_personality(cfg: SimConfig, name: str) -> SimConfig:
+    return dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, personality=name))
+
+
+def param_set(h: Harness, name: str, value: float, ptype: int) -> None:
+    h.send(h.mav.param_set_encode(1, 1, name.encode(), value, ptype))
 
 
 def att_roll(msg: Any) -> float:

@@ -56,6 +56,12 @@ def _load_sim_config(args: argparse.Namespace):
         import dataclasses
 
         cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, peer=args.peer))
+    if getattr(args, "personality", None) is not None:
+        import dataclasses
+
+        cfg = dataclasses.replace(
+            cfg, mavlink=dataclasses.replace(cfg.mavlink, personality=args.personality)
+        )
     return cfg
 
 
@@ -76,7 +82,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     cfg = _load_sim_config(args)
     out_dir = Path(args.out) if args.out else None
-    return run_sim(cfg, duration_s=args.duration, out_dir=out_dir)
+    scenario = None
+    if getattr(args, "scenario", None):
+        from dynest.tools.sim.scenario import load_scenario
+
+        scenario = load_scenario(args.scenario)
+    return run_sim(cfg, duration_s=args.duration, out_dir=out_dir, scenario=scenario)
 
 
 def _cmd_sim_lumped(args: argparse.Namespace) -> int:
@@ -264,6 +275,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_sim.add_argument("--peer", help="host:port the vehicle streams to (default sim.mavlink.peer)")
     p_sim.add_argument("--out", metavar="DIR", help="directory for the ground-truth files")
+    p_sim.add_argument(
+        "--personality", choices=["loopback", "ardupilot", "px4"],
+        help="autopilot behaviour on MAVLink (default sim.mavlink.personality: loopback)",
+    )
+    p_sim.add_argument(
+        "--scenario", metavar="FILE",
+        help="scenario script (YAML) of faults and events, or a shipped example's name "
+        "(mocap_loss, fc_reboot, heartbeat_loss, link_faults, imu_rate, gust_motor_loss)",
+    )
     p_sim.set_defaults(func=_cmd_sim)
     sim_sub = p_sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     p_lumped = sim_sub.add_parser("lumped", help="print the true lumped parameters of the presets")

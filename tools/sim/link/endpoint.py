@@ -76,7 +76,11 @@ class SimEndpoint:
         paced: bool = True,
         world: Any = None,
         unix_time_at_boot_us: int | None = None,
+        scenario: Any = None,
     ) -> None:
+        import numpy as np
+
+        from dynest.tools.sim.link.faults import LinkFaults
         from dynest.tools.sim.world import World
 
         self.cfg = cfg
@@ -112,6 +116,16 @@ class SimEndpoint:
         self._tick_us = self.world.tick_us
         self._wall_tick_s = 0.0  # time spent in world.step() (bench)
         self._send_warned = False
+        # pacing anchor (wall0, sim0_us, scale) for datagram arrival times; None = lockstep
+        self._anchor: tuple[float, int, float] | None = None
+        # scripted link faults (own RNG stream, apart from the world's) and the scenario
+        self.faults = LinkFaults(np.random.default_rng([int(cfg.seed), 0x5CE7A110]))
+        self.scenario = scenario
+        self.scenario_runner = None
+        if scenario is not None:
+            from dynest.tools.sim.scenario import ScenarioRunner
+
+            self.scenario_runner = ScenarioRunner(scenario, self, start_us=self.world.t_us)
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -152,6 +166,7 @@ class SimEndpoint:
         self._update_dests()
         self._loop.add_reader(sock.fileno(), self._on_readable)
         if self.out_dir is not None:
+            self.link.events.open(self.out_dir)
             self.truth_writer = TruthWriter(
                 self.out_dir,
                 rate_hz=self.cfg.truth.rate_hz,
@@ -184,6 +199,7 @@ class SimEndpoint:
                 )
                 self.truth_writer.close()
         finally:
+            self.link.events.close()
             self._done.set()
         if failure is not None:
             raise failure
@@ -219,10 +235,40 @@ class SimEndpoint:
     def t_us(self) -> int:
         return self.world.t_us
 
+    @property
+    def events(self):
+        """The vehicle-side record: a deque of the last 100k ``VehicleEvent``."""
+        return self.link.events.events
+
+    @property
+    def event_counts(self) -> dict[str, int]:
+        return self.link.events.counts
+
+    @property
+    def params(self):
+        """The autopilot's parameters (``ParamStore``)."""
+        return self.link.params
+
+    @property
+    def personality(self):
+        return self.link.personality
+
     # -- stepping ----------------------------------------------------------------------
 
     def tick(self) -> None:
         """One physics tick: apply queued input, step the world, record, send the due output."""
+        runner = self.scenario_runner
+        if runner is not None and runner.next_us is not None and runner.next_us <= self.world.t_us:
+            runner.step(self.world.t_us)
+        faults = self.faults
+        if faults.inp.delayed:
+            t = self.world.t_us
+            for data in faults.release("in", t):
+                self._rx.append((data, self._last_sender, None, True))
+        if faults.out.delayed:
+            late = faults.release("out", self.world.t_us)
+            if late:
+                self._sendto_all(late)
         if self._rx:
             self._drain_input()
         w = self.world
@@ -284,6 +330,7 @@ class SimEndpoint:
         clock = time.perf_counter
         wall0 = clock()
         sim0 = self.world.t_us
+        self._anchor = (wall0, sim0, scale)
         tick = self.tick
         warned = False
         while not self._finished():
@@ -299,6 +346,7 @@ class SimEndpoint:
                     )
                 wall0 = clock()
                 sim0 = self.world.t_us
+                self._anchor = (wall0, sim0, scale)
                 target = sim0 + tick_us
             n = 0
             while self.world.t_us + tick_us <= target and n < max_batch:
@@ -331,24 +379,42 @@ class SimEndpoint:
             if len(rx) >= _RX_QUEUE_MAX:
                 st.input_queue_dropped += 1
                 continue
-            rx.append((data, addr))
+            anchor = self._anchor
+            if anchor is None:
+                rx.append((data, addr, None, False))
+            else:  # arrival on the simulated clock, through the pacing anchor
+                wall0, sim0, scale = anchor
+                rx.append((data, addr, sim0 + int((time.perf_counter() - wall0) * scale * 1e6),
+                           False))
 
     def _drain_input(self) -> None:
         rx = self._rx
         link = self.link
+        faults = self.faults
+        t = self.world.t_us
         while rx:
-            data, addr = rx.popleft()
-            try:
-                replies, valid = link.receive(data)
-            except Exception:  # noqa: BLE001 - defensive: never let input kill the sim
-                self.stats.handler_errors += 1
-                log.warning("unexpected error on input datagram", exc_info=True)
+            data, addr, arrival, faulted = rx.popleft()
+            if not faulted and faults.active("in"):
+                for d in faults.process("in", [data], t):
+                    self._receive_one(link, d, addr, arrival)
                 continue
-            if valid and self.cfg.mavlink.reply_to_last_sender and addr != self._last_sender:
-                self._last_sender = addr
-                self._update_dests()
-            if replies:
-                self._send(replies)
+            self._receive_one(link, data, addr, arrival)
+
+    def _receive_one(self, link: Any, data: bytes, addr: Any, arrival: int | None) -> None:
+        try:
+            replies, valid = link.receive(data, arrival)
+        except Exception:  # noqa: BLE001 - defensive: never let input kill the sim
+            self.stats.handler_errors += 1
+            log.warning("unexpected error on input datagram", exc_info=True)
+            return
+        if (
+            valid and addr is not None and self.cfg.mavlink.reply_to_last_sender
+            and addr != self._last_sender
+        ):
+            self._last_sender = addr
+            self._update_dests()
+        if replies:
+            self._send(replies)
 
     def _update_dests(self) -> None:
         dests = []
@@ -360,10 +426,20 @@ class SimEndpoint:
 
     def _send(self, pkts: list[bytes]) -> None:
         st = self.stats
+        link = self.link
+        if link.output_muted or link.rebooting:  # scripted link cut / FC booting
+            st.tx_suppressed += len(pkts)
+            return
         counts = st.tx_counts
         for p in pkts:
             key = (p[6], p[7] | (p[8] << 8) | (p[9] << 16))  # MAVLink2 header
             counts[key] = counts.get(key, 0) + 1
+        if self.faults.active("out"):
+            pkts = self.faults.process("out", pkts, self.world.t_us)
+        self._sendto_all(pkts)
+
+    def _sendto_all(self, pkts: list[bytes]) -> None:
+        st = self.stats
         sock = self._sock
         if sock is None:
             return

@@ -20,10 +20,10 @@ log = logging.getLogger(__name__)
 
 async def run_sim_async(
     cfg, *, duration_s: float | None = None, out_dir: Path | None = None,
-    stop: asyncio.Event | None = None, announce: bool = True,
+    stop: asyncio.Event | None = None, announce: bool = True, scenario=None,
 ) -> SimEndpoint:
     """Run until ``duration_s`` of simulated time, ``stop`` is set, or SIGINT/SIGTERM."""
-    ep = SimEndpoint(cfg, out_dir=out_dir, duration_s=duration_s)
+    ep = SimEndpoint(cfg, out_dir=out_dir, duration_s=duration_s, scenario=scenario)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     installed = []
@@ -46,6 +46,11 @@ async def run_sim_async(
                 f"{cfg.mavlink.mocap_component_id}) -> {peer}",
                 file=sys.stderr, flush=True,
             )
+            print(f"dynest sim: personality {cfg.mavlink.personality}", file=sys.stderr,
+                  flush=True)
+            if scenario is not None:
+                print(f"dynest sim: scenario {scenario.name or '(unnamed)'}: "
+                      f"{len(scenario.events)} events", file=sys.stderr, flush=True)
             for msg in ep.world.boot_messages:
                 print(f"dynest sim: {msg}", file=sys.stderr, flush=True)
         done = asyncio.ensure_future(ep.wait_done())
@@ -64,11 +69,14 @@ async def run_sim_async(
     return ep
 
 
-def run_sim(cfg, *, duration_s: float | None = None, out_dir: Path | None = None) -> int:
+def run_sim(cfg, *, duration_s: float | None = None, out_dir: Path | None = None,
+            scenario=None) -> int:
     """Run the simulated vehicle (blocking). ``duration_s``: simulated seconds (None = until
     SIGINT/SIGTERM). Writes the ground truth on exit when enabled. Returns the exit code."""
     t0 = time.perf_counter()
-    ep = asyncio.run(run_sim_async(cfg, duration_s=duration_s, out_dir=out_dir))
+    ep = asyncio.run(
+        run_sim_async(cfg, duration_s=duration_s, out_dir=out_dir, scenario=scenario)
+    )
     wall = time.perf_counter() - t0
     st = ep.stats
     sim_s = ep.world.t_us * 1e-6
@@ -79,4 +87,7 @@ def run_sim(cfg, *, duration_s: float | None = None, out_dir: Path | None = None
         f"({st.bad_packets_rx} bad, {st.wrong_target_rx} wrong target){where}",
         file=sys.stderr, flush=True,
     )
+    if ep.event_counts:
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(ep.event_counts.items()))
+        print(f"dynest sim: vehicle events: {counts}", file=sys.stderr, flush=True)
     return 0

@@ -248,7 +248,7 @@ class ScenarioRunner:
     def __init__(self, scenario: Scenario, endpoint: Any, *, start_us: int = 0) -> None:
         self.scenario = scenario
         self.ep = endpoint
-        self._queue: list[tuple[int, int, Any, str, dict[str, Any]]] = []
+        self._queue: list[tuple[int, int, int, Any, str, dict[str, Any]]] = []
         self._seq = 0
         for ev in scenario.events:
             self._push(start_us + int(round(ev.at_s * 1e6)), self._start, ev, "start")
@@ -258,7 +258,9 @@ class ScenarioRunner:
         import heapq
 
         self._seq += 1
-        heapq.heappush(self._queue, (t_us, self._seq, fn, phase, {"ev": ev}))
+        # at the same instant a fault's end goes before the next event's start
+        heapq.heappush(self._queue, (t_us, 0 if phase == "end" else 1, self._seq, fn, phase,
+                                     {"ev": ev}))
         self.next_us = self._queue[0][0]
 
     def step(self, t_us: int) -> None:
@@ -266,7 +268,7 @@ class ScenarioRunner:
 
         q = self._queue
         while q and q[0][0] <= t_us:
-            _, _, fn, phase, d = heapq.heappop(q)
+            _, _, _, fn, phase, d = heapq.heappop(q)
             ev = d["ev"]
             detail = fn(ev)
             self.ep.link.events.record(

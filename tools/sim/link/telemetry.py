@@ -180,9 +180,10 @@ class Telemetry:
             return None
         a = imu.accel_frd_m_s2
         g = imu.gyro_frd_rad_s
+        t = imu.t_us - self.boot_us
         return self._pack(
             self._enc_imu(
-                imu.t_us - self.boot_us, a[0], a[1], a[2], g[0], g[1], g[2],
+                t if t > 0 else 0, a[0], a[1], a[2], g[0], g[1], g[2],
                 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, imu.temperature_c, _HIGHRES_FIELDS, 0,
             )
         )

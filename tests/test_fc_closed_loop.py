@@ -293,6 +293,7 @@ def test_holding_modes_stay_level(mode):
 
 
 def test_update_cost_per_tick():
+    """Mean CPU time (this process's, not wall: robust to a loaded machine) per update()."""
     import time
 
     loop = IdealLoop("small_1kg", start_pos_ned_m=START)
@@ -303,9 +304,9 @@ def test_update_cost_per_tick():
     total = [0.0, 0]
 
     def timed(*args):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = update(*args)
-        total[0] += time.perf_counter() - t0
+        total[0] += time.process_time() - t0
         total[1] += 1
         return out
 

@@ -2,6 +2,8 @@
 
 The bound is loose (a regression to per-tick numpy or allocation-heavy code costs ~10x);
 typical figures are ~7 us for Imu.sample with vibration and ~3.5 us for the estimator.
+The cost is this process's CPU time (``time.process_time``), not wall time, so other jobs
+on a loaded machine do not count against it.
 """
 
 from __future__ import annotations
@@ -41,8 +43,8 @@ def test_imu_and_estimator_cost_per_tick():
         mocap = Mocap(MocapConfig(), np.random.default_rng(1))
         est = AttitudeEstimator()
         est.reset()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for tr in truths:
             est.update(imu.sample(tr), mocap.update(tr))
-        best = min(best, (time.perf_counter() - t0) / len(truths) * 1e6)
+        best = min(best, (time.process_time() - t0) / len(truths) * 1e6)
     assert best < 100.0, f"{best:.1f} us per tick"

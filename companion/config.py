@@ -8,18 +8,22 @@ the full key path (``sim.imu.accel_noise_density``) in every :class:`ConfigError
 Dataclasses validate their own ranges in ``__post_init__`` by raising ``ValueError``;
 the message is re-raised as a ``ConfigError`` naming the section.
 
-The configuration is modular: a program registers the sections it understands (the
-service its own, the simulator tools add ``sim``) and :func:`load_sections` validates the
-whole file against them at start-up.
+The configuration is modular: :data:`TOP_LEVEL_SECTIONS` names every top-level section the
+project knows (``sim``: the simulator tools; ``service``: the companion daemon; ``filters``:
+the estimator's ``FilterConfig``). A program validates the sections it understands with
+:func:`load_sections`; every loader refuses a top-level key outside the registry (with a
+"did you mean" suggestion), as :func:`from_mapping` refuses unknown keys inside a section.
+A file that is not UTF-8 YAML is a :class:`ConfigError` naming the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -27,13 +31,42 @@ import yaml
 
 from dynest.companion.errors import ConfigError
 
-__all__ = ["from_mapping", "load_yaml", "load_sections", "ConfigError", "to_mapping"]
+__all__ = [
+    "TOP_LEVEL_SECTIONS",
+    "ConfigError",
+    "check_sections",
+    "did_you_mean",
+    "from_mapping",
+    "load_sections",
+    "load_yaml",
+    "to_mapping",
+]
+
+# Every top-level section of config.yaml, whichever program reads it. A key outside this
+# registry is an error in every loader (a misspelt ``simm:`` must never fall back to the
+# defaults silently).
+TOP_LEVEL_SECTIONS: tuple[str, ...] = ("sim", "service", "filters")
 
 T = TypeVar("T")
 
 
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp)
+
+
+def did_you_mean(unknown: list[str], valid: Any) -> str:
+    """`` (did you mean 'sim'?)`` for the unknown names with a close valid one, else ``""``."""
+    valid = sorted(map(str, valid))
+    hints = []
+    for word in unknown:
+        close = difflib.get_close_matches(word, valid, n=1, cutoff=0.6)
+        if close:
+            hints.append((word, close[0]))
+    if not hints:
+        return ""
+    if len(unknown) == 1:
+        return f" (did you mean {hints[0][1]!r}?)"
+    return " (did you mean " + ", ".join(f"{c!r} for {w!r}" for w, c in hints) + "?)"
 
 
 def _coerce(value: Any, tp: Any, path: str) -> Any:
@@ -102,7 +135,8 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, path: str = "") -
     if unknown:
         where = path or "<root>"
         raise ConfigError(
-            f"{where}: unknown key(s) {unknown}; valid keys are {sorted(fields)}"
+            f"{where}: unknown key(s) {unknown}{did_you_mean(unknown, fields)}; "
+            f"valid keys are {sorted(fields)}"
         )
     kwargs = {}
     for name, value in data.items():
@@ -133,16 +167,22 @@ def to_mapping(obj: Any) -> Any:
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML mapping; a missing, unreadable or malformed file is a ConfigError."""
+    """Read a YAML mapping; a missing, unreadable, non-UTF-8 or malformed file is a
+    ConfigError naming the file (one line)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{p}: not a UTF-8 text file (byte 0x{exc.object[exc.start]:02x} at offset "
+            f"{exc.start}); a configuration is UTF-8 YAML"
+        ) from exc
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read configuration: {exc.strerror or exc}") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: malformed YAML: {exc}") from exc
+        raise ConfigError(f"{p}: malformed YAML: {_yaml_problem(exc)}") from exc
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -150,22 +190,54 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """PyYAML's multi-line message as one line: the problem and where it is."""
+    problem = getattr(exc, "problem", None)
+    mark = getattr(exc, "problem_mark", None)
+    if problem is None:
+        return " ".join(str(exc).split())
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"{where}{' '.join(str(problem).split())}"
+
+
+def check_sections(
+    data: Mapping[str, Any], source: str | Path | None = None,
+    registry: Collection[str] = TOP_LEVEL_SECTIONS,
+) -> None:
+    """Refuse top-level keys outside ``registry`` (``source``: the file, for the message)."""
+    unknown = sorted(set(map(str, data)) - set(registry))
+    if unknown:
+        where = f"{source}: " if source is not None else ""
+        noun = "section" if len(unknown) == 1 else "sections"
+        names = repr(unknown[0]) if len(unknown) == 1 else str(unknown)
+        raise ConfigError(
+            f"{where}unknown top-level {noun} {names}{did_you_mean(unknown, registry)}; "
+            f"valid sections are {sorted(registry)}"
+        )
+
+
 def load_sections(
-    data: Mapping[str, Any], sections: Mapping[str, type | None]
+    data: Mapping[str, Any], sections: Mapping[str, type | None],
+    source: str | Path | None = None, registry: Collection[str] = TOP_LEVEL_SECTIONS,
 ) -> dict[str, Any]:
     """Validate each top-level section of ``data`` against its dataclass.
 
-    ``sections`` maps every top-level key this program accepts to its dataclass, or to
-    ``None`` for a section that belongs to another program and is skipped here. A section
-    absent from the file gets the dataclass defaults; a top-level key not in ``sections``
-    is an error.
+    ``sections`` maps the sections this program reads to their dataclass (``None``: known
+    but skipped). A section absent from the file gets the dataclass defaults; the other
+    sections of ``registry`` (default :data:`TOP_LEVEL_SECTIONS`) are skipped; any other
+    top-level key is an error (:func:`check_sections`).
     """
-    unknown = sorted(set(map(str, data)) - set(sections))
-    if unknown:
-        raise ConfigError(f"unknown top-level section(s) {unknown}; valid are {sorted(sections)}")
+    foreign = sorted(set(sections) - set(registry))
+    if foreign:  # a programming error, not a user's
+        raise ValueError(f"sections {foreign} are not registered in {sorted(registry)}")
+    check_sections(data, source, registry)
     out: dict[str, Any] = {}
     for key, cls in sections.items():
         if cls is None:
             continue
-        out[key] = from_mapping(cls, data.get(key), key)
+        section = data.get(key)
+        if section is not None and not isinstance(section, Mapping):
+            where = f"{source}: " if source is not None else ""
+            raise ConfigError(f"{where}{key}: expected a mapping, got {type(section).__name__}")
+        out[key] = from_mapping(cls, section, key)
     return out

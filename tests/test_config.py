@@ -8,7 +8,9 @@ from typing import Literal
 import pytest
 
 from dynest.companion.config import (
+    TOP_LEVEL_SECTIONS,
     ConfigError,
+    check_sections,
     from_mapping,
     load_sections,
     load_yaml,
@@ -93,10 +95,57 @@ def test_load_yaml_errors(tmp_path):
 
 
 def test_sections():
+    registry = ("outer", "other", "absent")
     out = load_sections({"outer": {"count": 7}, "other": {"anything": 1}},
-                        {"outer": Outer, "other": None, "absent": Inner})
+                        {"outer": Outer, "other": None, "absent": Inner}, registry=registry)
     assert out["outer"].count == 7
     assert out["absent"] == Inner()
     assert "other" not in out
-    with pytest.raises(ConfigError, match=r"unknown top-level section\(s\) \['typo'\]"):
-        load_sections({"typo": {}}, {"outer": Outer})
+    # "other" is registered but not read by this program: skipped, never checked
+    assert load_sections({"other": [1]}, {"outer": Outer}, registry=registry) == {
+        "outer": Outer()}
+    with pytest.raises(ConfigError, match=r"unknown top-level section 'typo'; valid sections"):
+        load_sections({"typo": {}}, {"outer": Outer}, registry=registry)
+    with pytest.raises(ConfigError, match=r"f.yaml: unknown top-level section 'outr' "
+                                          r"\(did you mean 'outer'\?\)"):
+        load_sections({"outr": {}}, {"outer": Outer}, source="f.yaml", registry=registry)
+    with pytest.raises(ConfigError, match=r"sections \['a', 'b'\]"):
+        load_sections({"a": 1, "b": 2}, {"outer": Outer}, registry=registry)
+    with pytest.raises(ConfigError, match="outer: expected a mapping, got list"):
+        load_sections({"outer": [1]}, {"outer": Outer}, registry=registry)
+    with pytest.raises(ValueError, match="not registered"):  # a program's bug
+        load_sections({}, {"unregistered": Outer}, registry=registry)
+
+
+def test_the_registry_names_the_project_sections():
+    assert set(TOP_LEVEL_SECTIONS) == {"sim", "service", "filters"}
+    with pytest.raises(ConfigError, match=r"unknown top-level section 'simm' "
+                                          r"\(did you mean 'sim'\?\)"):
+        check_sections({"simm": {}, "service": {}})
+    check_sections({"sim": {}, "service": {}, "filters": {}})
+
+
+def test_unknown_keys_get_a_suggestion():
+    with pytest.raises(ConfigError) as err:
+        from_mapping(Outer, {"inner": {"rate_hzz": 1}})
+    assert "inner: unknown key(s) ['rate_hzz'] (did you mean 'rate_hz'?)" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        from_mapping(Outer, {"nmae": 1, "zzzz": 2})
+    assert "(did you mean 'name' for 'nmae'?)" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        from_mapping(Outer, {"zzzz": 2})
+    assert "did you mean" not in str(err.value)
+
+
+def test_binary_and_non_utf8_files_are_config_errors(tmp_path):
+    binary = tmp_path / "model.onnx"
+    binary.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ConfigError) as err:
+        load_yaml(binary)
+    msg = str(err.value)
+    assert msg.startswith(f"{binary}: not a UTF-8 text file (byte 0x80 at offset 128)")
+    nul = tmp_path / "nul.yaml"
+    nul.write_bytes(b"sim:\x00\x01\n")  # valid UTF-8, not YAML: one line naming the file
+    with pytest.raises(ConfigError) as err:
+        load_yaml(nul)
+    assert str(err.value).startswith(f"{nul}: malformed YAML") and "\n" not in str(err.value)

@@ -123,5 +123,9 @@ def test_sim_config_defaults_round_trip_and_errors(tmp_path):
         p.write_text(bad)
         with pytest.raises(ConfigError, match=where.split(".")[-1]):
             load_sim_config(p)
-    p.write_text("other: 1\n")
+    p.write_text("service: 1\nfilters: {anything: 1}\n")  # registered, not read here
     assert load_sim_config(p) == SimConfig()
+    p.write_text("simm: {seed: 9}\n")  # a misspelt section never falls back to defaults
+    with pytest.raises(ConfigError, match=r"unknown top-level section 'simm' \(did you mean "
+                                          r"'sim'\?\)"):
+        load_sim_config(p)

@@ -17,7 +17,8 @@
       truth: {enabled: true, out_dir: runs/sim}
 
 Every field has a default that works out of the box; :func:`load_sim_config` reads the
-``sim`` section of a configuration file and skips the sections that belong to the product.
+``sim`` section of a configuration file, skips the other registered sections (they belong to
+the product) and refuses unknown top-level keys.
 """
 
 from __future__ import annotations
@@ -27,8 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from dynest.companion.config import from_mapping, load_yaml
-from dynest.companion.errors import ConfigError
+from dynest.companion.config import load_sections, load_yaml
 from dynest.tools.sim.fc.config import FcConfig
 from dynest.tools.sim.fc.trajectories import TrajectoryConfig
 from dynest.tools.sim.link.config import MavlinkConfig, StreamRatesConfig, TruthConfig
@@ -149,10 +149,7 @@ class SimConfig:
 
 
 def load_sim_config(path: str | Path) -> SimConfig:
-    """The ``sim`` section of the YAML file at ``path`` (other sections are not checked
-    here: they belong to the product). A missing section gives the defaults."""
-    data = load_yaml(path)
-    section = data.get(SECTION)
-    if section is not None and not isinstance(section, dict):
-        raise ConfigError(f"{path}: '{SECTION}' must be a mapping, got {type(section).__name__}")
-    return from_mapping(SimConfig, section, SECTION)
+    """The ``sim`` section of the YAML file at ``path``; the other registered sections are
+    not checked here (they belong to the product), an unknown top-level key is an error. A
+    missing section gives the defaults."""
+    return load_sections(load_yaml(path), {SECTION: SimConfig}, source=path)[SECTION]

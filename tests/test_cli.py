@@ -56,7 +56,7 @@ def test_sim_lumped_json(capsys):
 def test_bench_sim_json(capsys):
     assert main(["bench", "sim", "--duration", "0.5", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["realtime_factor"] > 0.0
+    assert result["realtime_factor_unpaced"] > 0.0
     assert result["disturbances"]["wind"]["enabled"] is True
 
 

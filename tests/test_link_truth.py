@@ -119,16 +119,24 @@ def test_run_sim_paced_real_time(tmp_path):
     assert len(load_truth(tmp_path)["t_us"]) == 500
 
 
-def test_bench_sim_reports():
+def test_bench_sim_reports_unpaced_speed(monkeypatch):
+    """The bench never paces, whatever the configured time scale (here 1 = real time)."""
     from dynest.tools.bench.sim import bench_sim, format_report
+    from dynest.tools.sim.link.endpoint import SimEndpoint
 
-    r = bench_sim(make_config(), duration_s=0.5)
-    for key in ("realtime_factor", "sim_seconds", "wall_seconds", "messages_sent",
+    async def no_pacing(self, scale):
+        raise AssertionError(f"bench sim paced the simulation at time_scale {scale}")
+
+    monkeypatch.setattr(SimEndpoint, "_run_paced", no_pacing)
+    r = bench_sim(dataclasses.replace(make_config(), time_scale=1.0), duration_s=0.5)
+    for key in ("realtime_factor_unpaced", "sim_seconds", "wall_seconds", "messages_sent",
                 "per_message", "tick_us_median", "disturbances"):
         assert key in r
+    assert "realtime_factor" not in r
+    assert r["configured_time_scale"] == 1.0
     assert r["sim_seconds"] == pytest.approx(0.5)
     assert r["per_message"]["HIGHRES_IMU"]["count"] == 500
     assert r["sink_datagrams_received"] == r["datagrams_sent"] > 1000
-    assert r["realtime_factor"] > 0 and r["tick_us_median"] > 0
+    assert r["realtime_factor_unpaced"] > 0 and r["tick_us_median"] > 0
     assert r["disturbances"]["wind"]["enabled"] is True
-    assert "realtime factor" in format_report(r)
+    assert "x unpaced" in format_report(r)

@@ -1,9 +1,12 @@
 """Benchmark of the simulated vehicle: simulated seconds per wall second, all streams on.
 
-:func:`bench_sim` runs the MAVLink endpoint in lockstep (``time_scale = 0``, as fast as
-possible) with every stream at its configured rate, streaming over real loopback UDP to a
-sink socket opened here (which drains and counts every datagram in the same event loop, so
-the cost of streaming is real), and reports the realtime factor. Separately it times the
+:func:`bench_sim` runs the MAVLink endpoint unpaced, in lockstep (``time_scale = 0``, as
+fast as possible, whatever ``sim.time_scale`` or ``--time-scale`` say: a paced run would only
+measure the pacing) with every stream at its configured rate, streaming over real loopback
+UDP to a sink socket opened here (which drains and counts every datagram in the same event
+loop, so the cost of streaming is real), and reports the unpaced realtime factor
+(``realtime_factor_unpaced``: simulated seconds per wall second; the configured time scale is
+reported beside it as ``configured_time_scale``, not used). Separately it times the
 physics + sensors + FC tick alone (``World.step``) on a fresh world of the same seed.
 Ground-truth recording is off (it is file I/O, not part of the vehicle); disturbances are as
 configured (the defaults are all on) and reported under ``disturbances``.
@@ -90,7 +93,8 @@ def bench_sim(cfg, duration_s: float = 10.0) -> dict[str, Any]:
     wall_per_tick_us = wall / max(1, r["ticks"]) * 1e6
     tick_median = statistics.median(tick_samples)
     return {
-        "realtime_factor": round(sim_s / wall, 3) if wall > 0 else float("inf"),
+        "realtime_factor_unpaced": round(sim_s / wall, 3) if wall > 0 else None,
+        "configured_time_scale": float(cfg.time_scale),
         "sim_seconds": round(sim_s, 6),
         "wall_seconds": round(wall, 4),
         "ticks": r["ticks"],
@@ -119,8 +123,9 @@ def bench_sim(cfg, duration_s: float = 10.0) -> dict[str, Any]:
 
 def format_report(result: dict[str, Any]) -> str:
     """Human-readable summary of :func:`bench_sim`'s dict."""
+    rtf = result["realtime_factor_unpaced"]
     lines = [
-        f"realtime factor      {result['realtime_factor']:.2f}x  "
+        f"realtime factor      {'n/a' if rtf is None else f'{rtf:.2f}'}x unpaced  "
         f"({result['sim_seconds']:.2f} s simulated in {result['wall_seconds']:.2f} s wall)",
         f"tick (world.step)    median {result['tick_us_median']:.1f} us, "
         f"p90 {result['tick_us_p90']:.1f} us, p99 {result['tick_us_p99']:.1f} us",

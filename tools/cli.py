@@ -12,22 +12,117 @@ Subcommands (only ones that work exist):
 ``dynest config``        validate a configuration file and print it with defaults filled in
 ``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
 
-Every subcommand takes ``--config PATH`` (default: ``./config.yaml`` if present, else the
-built-in defaults). Errors in the configuration are reported with the offending key and exit
-code 2; nothing else is printed as a traceback for input errors.
+Every subcommand that reads the configuration takes ``--config PATH`` (default:
+``./config.yaml`` if present, else the built-in defaults). Input errors never print a
+traceback: a bad flag value is refused while parsing (argparse ``type=`` validators below,
+one line ``dynest COMMAND: error: argument --flag: ...``, exit 2), output directories are
+checked before any work starts, and errors in the configuration or in files are one line
+``dynest: error: ...`` naming the key or the path, exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from dynest.companion.errors import DynestError
 
 DEFAULT_CONFIG = Path("config.yaml")
+DEFAULT_TRAIN_OUT = Path("dynest-models")  # = dynest.tools.train.run.DEFAULT_OUT
+MAX_TIME_SCALE = 1000.0  # SimConfig's bound
+
+# -- flag validators (argparse ``type=``): one line naming the accepted values ----------------
+
+
+def _number(text: str, kind: type, accepted: str, ok: Callable[[Any], bool]):
+    try:
+        value = kind(text)
+    except ValueError:
+        value = None
+    if value is None or (kind is float and not math.isfinite(value)) or not ok(value):
+        raise argparse.ArgumentTypeError(f"expected {accepted}, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    return _number(text, float, "a number > 0", lambda v: v > 0.0)
+
+
+def fraction(text: str) -> float:
+    """A number in [0, 1)."""
+    return _number(text, float, "a number in [0, 1)", lambda v: 0.0 <= v < 1.0)
+
+
+def time_scale(text: str) -> float:
+    """0 (as fast as possible) or a speed-up factor up to ``MAX_TIME_SCALE``."""
+    return _number(text, float, f"a number in [0, {MAX_TIME_SCALE:g}] (0 = as fast as "
+                   "possible, 1 = real time)", lambda v: 0.0 <= v <= MAX_TIME_SCALE)
+
+
+def nonneg_int(text: str) -> int:
+    """An integer >= 0 (seeds)."""
+    return _number(text, int, "an integer >= 0", lambda v: v >= 0)
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1 (counts)."""
+    return _number(text, int, "an integer >= 1", lambda v: v >= 1)
+
+
+def host_port(text: str) -> str:
+    """``host:port`` with port 1..65535, or ``""`` (no peer: reply to the last sender)."""
+    if text == "":
+        return text
+    from dynest.tools.sim.link.config import parse_host_port
+
+    try:
+        _, port = parse_host_port(text, "peer")
+    except ValueError:
+        port = 0
+    if port < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected host:port with port 1..65535 (e.g. 127.0.0.1:14550), or '' for none; "
+            f"got {text!r}")
+    return text
+
+
+def preset_name(text: str) -> str:
+    """One of the simulator's vehicle presets."""
+    from dynest.tools.sim.vehicle.presets import PRESETS
+
+    if text not in PRESETS:
+        raise argparse.ArgumentTypeError(
+            f"unknown preset {text!r}; choose from {', '.join(sorted(PRESETS))}")
+    return text
+
+
+def writable_dir(path: str | Path, flag: str) -> Path:
+    """Create ``path`` (and parents) and check a file can be written there, before any work:
+    a DynestError naming the flag and the path otherwise."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as exc:
+        raise DynestError(
+            f"argument {flag}: cannot write to directory {str(p)!r}: {exc.strerror or exc}"
+        ) from exc
+    return p
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block): ``dynest sim: error: argument ...``."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _config_path(arg: str | None) -> Path | None:
@@ -75,7 +170,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from dynest.tools.sim.link.run import run_sim
 
     cfg = _load_sim_config(args)
-    out_dir = Path(args.out) if args.out else None
+    if args.out:
+        out_dir: Path | None = writable_dir(args.out, "--out")
+    else:
+        out_dir = None
+        if cfg.truth.enabled:
+            writable_dir(cfg.truth.out_dir, "--out (default sim.truth.out_dir)")
     return run_sim(cfg, duration_s=args.duration, out_dir=out_dir)
 
 
@@ -122,7 +222,7 @@ def _cmd_bench_sim(args: argparse.Namespace) -> int:
     cfg = _load_sim_config(args)
     result = bench_sim(cfg, duration_s=args.duration)
     if args.json:
-        print(json.dumps(result, sort_keys=True))
+        print(json.dumps(result, sort_keys=True, allow_nan=False))
     else:
         print(format_report(result))
     return 0
@@ -220,6 +320,13 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    if args.into_package:
+        from dynest.tools.train.run import PACKAGE_MODELS
+
+        out = writable_dir(PACKAGE_MODELS, "--into-package")
+    else:
+        out = writable_dir(args.out if args.out is not None else DEFAULT_TRAIN_OUT, "--out")
+    cache = writable_dir(args.cache, "--cache") if args.cache is not None else None
     try:
         import onnx  # noqa: F401
         import torch  # noqa: F401
@@ -230,12 +337,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         ) from exc
     from dynest.tools.train.run import run_training
 
-    run_training(args.out, quick=args.quick, cache_dir=args.cache, kind=args.kind)
+    run_training(out, quick=args.quick, cache_dir=cache, kind=args.kind)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="dynest",
         description="Model-based state estimation with in-flight identification for multirotors.",
     )
@@ -248,26 +355,31 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     def sim_choices(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--preset", help="vehicle preset (see `dynest sim lumped`)")
+        p.add_argument("--preset", type=preset_name,
+                       help="vehicle preset: small_1kg or heavy_4kg (see `dynest sim lumped`)")
         p.add_argument("--trajectory", choices=["hover", "figure_eight", "ramp_z"])
-        p.add_argument("--seed", type=int, help="random seed (overrides sim.seed)")
+        p.add_argument("--seed", type=nonneg_int, help="random seed >= 0 (overrides sim.seed)")
         p.add_argument(
-            "--time-scale", type=float, dest="time_scale",
-            help="1 = real time, N = N times faster, 0 = as fast as possible",
+            "--time-scale", type=time_scale, dest="time_scale",
+            help="1 = real time, N = N times faster (up to 1000), 0 = as fast as possible",
         )
 
     p_sim = sub.add_parser("sim", help="run the simulated vehicle as a MAVLink2 endpoint on UDP")
     common(p_sim)
     sim_choices(p_sim)
     p_sim.add_argument(
-        "--duration", type=float, help="simulated seconds to run (default: until Ctrl-C)"
+        "--duration", type=positive_float,
+        help="simulated seconds to run, > 0 (default: until Ctrl-C)",
     )
-    p_sim.add_argument("--peer", help="host:port the vehicle streams to (default sim.mavlink.peer)")
-    p_sim.add_argument("--out", metavar="DIR", help="directory for the ground-truth files")
+    p_sim.add_argument("--peer", type=host_port,
+                       help="host:port the vehicle streams to (default sim.mavlink.peer; "
+                            "'' = none: reply to the last sender)")
+    p_sim.add_argument("--out", metavar="DIR",
+                       help="directory for the ground-truth files (default sim.truth.out_dir)")
     p_sim.set_defaults(func=_cmd_sim)
     sim_sub = p_sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     p_lumped = sim_sub.add_parser("lumped", help="print the true lumped parameters of the presets")
-    p_lumped.add_argument("--preset", help="one preset (default: all)")
+    p_lumped.add_argument("--preset", type=preset_name, help="one preset (default: all)")
     p_lumped.add_argument("--check", action="store_true",
                           help="also check them against step responses of the nonlinear model")
     p_lumped.add_argument("--json", action="store_true", help="print one JSON object")
@@ -275,18 +387,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_bench = sub.add_parser("bench", help="benchmarks (print figures; --json for machines)")
     bench_sub = p_bench.add_subparsers(dest="bench_command", metavar="BENCH", required=True)
-    p_bsim = bench_sub.add_parser("sim", help="simulated seconds per wall second, all streams on")
+    p_bsim = bench_sub.add_parser(
+        "sim", help="simulated seconds per wall second, unpaced, all streams on")
     common(p_bsim)
     sim_choices(p_bsim)
     p_bsim.add_argument(
-        "--duration", type=float, default=10.0, help="simulated seconds (default 10)"
+        "--duration", type=positive_float, default=10.0, help="simulated seconds (default 10)"
     )
     p_bsim.add_argument("--json", action="store_true", help="print one JSON object")
     p_bsim.set_defaults(func=_cmd_bench_sim)
     p_bacc = bench_sub.add_parser(
         "accuracy", help="RMSE and lag tables: dynest vs raw, low-pass and kinematic EKF")
     common(p_bacc)
-    p_bacc.add_argument("--seed", type=int, help="random seed (overrides sim.seed)")
+    p_bacc.add_argument("--seed", type=nonneg_int, help="random seed >= 0 (overrides sim.seed)")
     p_bacc.add_argument("--quick", action="store_true",
                         help="figure-eight only, no sensitivity sweep")
     p_bacc.add_argument("--baselines-only", action="store_true", dest="baselines_only",
@@ -297,18 +410,21 @@ def build_parser() -> argparse.ArgumentParser:
     p_bacc.set_defaults(func=_cmd_bench_accuracy)
     p_bflt = bench_sub.add_parser(
         "filters", help="microseconds per filter tick, against filterpy's EKF on the same model")
-    p_bflt.add_argument("--ticks", type=int, default=20000, help="timed ticks (default 20000)")
+    p_bflt.add_argument("--ticks", type=positive_int, default=20000,
+                        help="timed ticks (default 20000)")
     p_bflt.add_argument("--json", action="store_true", help="print one JSON object")
     p_bflt.set_defaults(func=_cmd_bench_filters)
     p_bid = bench_sub.add_parser(
         "identification", help="DNN-MRFT identification of random box processes (J, errors)")
-    p_bid.add_argument("--n", type=int, default=500, help="random processes (default 500)")
-    p_bid.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p_bid.add_argument("--noise", type=float, default=0.02,
-                       help="output noise, 2 sigma as a fraction of the amplitude (default 0.02)")
-    p_bid.add_argument("--workers", type=int, default=1,
+    p_bid.add_argument("--n", type=positive_int, default=500,
+                       help="random processes (default 500)")
+    p_bid.add_argument("--seed", type=nonneg_int, default=0, help="random seed (default 0)")
+    p_bid.add_argument("--noise", type=fraction, default=0.02,
+                       help="output noise, 2 sigma as a fraction of the amplitude, in [0, 1) "
+                            "(default 0.02)")
+    p_bid.add_argument("--workers", type=positive_int, default=1,
                        help="parallel processes (default 1; >1 contends the inference timing)")
-    p_bid.add_argument("--lateral-n", type=int, default=None,
+    p_bid.add_argument("--lateral-n", type=positive_int, default=None,
                        help="random lateral (cascade) processes (default: --n)")
     p_bid.add_argument("--no-lateral", action="store_true", help="skip the lateral box")
     p_bid.add_argument("--no-vehicles", action="store_true",
@@ -324,7 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_bvid.add_argument("--loop", action="append",
                         choices=("roll", "pitch", "altitude", "x", "y"),
                         help="loop (repeatable; default: all five)")
-    p_bvid.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    p_bvid.add_argument("--seed", type=nonneg_int, default=0, help="world seed (default 0)")
     p_bvid.add_argument("--soiptd-lateral", action="store_true",
                         help="x / y through the SOIPTD classifier (diagnosis; default: the "
                              "lateral classifier built on the cascade)")
@@ -339,8 +455,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_train = sub.add_parser("train", help="train the identification classifiers (extra: train)")
     p_train.add_argument("--quick", action="store_true", help="small smoke run (minutes)")
-    p_train.add_argument("--out", metavar="DIR",
-                         help="output directory (default: the package's identification/models)")
+    where = p_train.add_mutually_exclusive_group()
+    where.add_argument("--out", metavar="DIR",
+                       help=f"output directory (default ./{DEFAULT_TRAIN_OUT}; never the "
+                            "installed package unless --into-package)")
+    where.add_argument("--into-package", action="store_true", dest="into_package",
+                       help="write into the installed package's identification/models, "
+                            "replacing the shipped classifiers")
     p_train.add_argument("--cache", metavar="DIR",
                          help="key-set cache (default ~/.cache/dynest/keysets)")
     p_train.add_argument("--kind", choices=("soiptd", "foiptd", "lateral", "all"),
@@ -352,7 +473,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a flag error (2), already printed
+        return exc.code if isinstance(exc.code, int) else 2
     if args.version:
         from importlib.metadata import version
 
@@ -365,6 +489,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except DynestError as exc:
         print(f"dynest: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or socket the environment refused, mid-run
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"dynest: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -37,10 +37,12 @@ from dynest.identification.processes import SoiptdBatch
 from dynest.tools.train.data import CycleSet, DataConfig, generate
 from dynest.tools.train.model import NetConfig, evaluate, export_onnx, predict, soft_targets, train
 
-__all__ = ["MANIFEST_FORMAT", "KINDS", "TrainPlan", "run_training", "class_table"]
+__all__ = ["MANIFEST_FORMAT", "KINDS", "DEFAULT_OUT", "PACKAGE_MODELS", "TrainPlan",
+           "run_training", "class_table"]
 
 MANIFEST_FORMAT = "dynest-classifier/1"
 PACKAGE_MODELS = Path(__file__).resolve().parents[2] / "identification" / "models"
+DEFAULT_OUT = Path("dynest-models")  # relative to the working directory
 BOXES = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
 KINDS = (*BOXES, "all")  # the CLI's --kind choices
 # lateral: K = g T (m/s per rad, T 0.2-6 s); the relay commands a tilt angle of 0.05-0.2 rad
@@ -232,10 +234,11 @@ def run_training(out_dir: str | Path | None = None, *, quick: bool = False,
                  progress: Callable[[str], None] = print,
                  kind: str | None = None) -> list[dict]:
     """Train every box of the plan (``kind``: only that box, see the module docstring);
-    ONNX models and manifests into ``out_dir`` (default: the package's
-    ``identification/models``)."""
+    ONNX models and manifests into ``out_dir`` (default ``./dynest-models``; the shipped
+    models are replaced only when ``out_dir`` is :data:`PACKAGE_MODELS` explicitly). Load a
+    result with ``Classifier.load(out_dir / "soiptd.yaml")``."""
     plan = (TrainPlan.quick() if quick else TrainPlan()).with_kind(kind)
-    out = Path(out_dir) if out_dir is not None else PACKAGE_MODELS
+    out = Path(out_dir) if out_dir is not None else DEFAULT_OUT
     cache = (Path(cache_dir) if cache_dir is not None
              else Path.home() / ".cache" / "dynest" / "keysets")
     return [train_box(box, plan, out, cache, progress) for box in plan.boxes]

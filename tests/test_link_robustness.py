@@ -1,5 +1,6 @@
-"""Garbage, truncated packets, MAVLink1, messages for other systems, NaN setpoints: the
-vehicle counts them, ignores them and keeps streaming."""
+"""Garbage, truncated packets, messages for other systems, NaN setpoints: the vehicle counts
+them, ignores them and keeps streaming. (MAVLink1 is counted and accepted with the MAVLink2
+checks: test_link_mavlink1.py.)"""
 
 from __future__ import annotations
 

@@ -7,6 +7,10 @@ wrong with it. The ArduPilot dialect (``ardupilotmega``, a superset of ``common`
 imported directly from ``pymavlink.dialects.v20``, so MAVLink2 framing is used without
 the ``MAVLINK20`` environment variable.
 
+MAVLink1 packets (0xFE) are decoded by the same parser into the same message classes and
+counted in :attr:`DecodeResult.mavlink1`; the vehicle accepts them like ArduPilot does
+(:mod:`dynest.tools.sim.link.commands`).
+
 Datagram semantics: every datagram is parsed from a clean state (a truncated packet at the
 end of one datagram never swallows the start of the next), which is how UDP MAVLink peers
 (ArduPilot, PX4, mavlink-router) frame their traffic.

@@ -39,6 +39,11 @@ ArduCopter, outside GUIDED they are ignored silently):
 Anything non-finite where a value is used, a zero quaternion, a partial type_mask group:
 counted in ``invalid_setpoints_rx`` and dropped. Messages for another system or component
 are counted in ``wrong_target_rx`` and dropped.
+
+MAVLink1 packets (accepted, like ArduPilot; counted by the decoder) arrive here as the same
+message objects and take exactly the same path: there is no protocol-dependent branch, so
+every check above applies to them (a forced disarm in flight is accepted for both, as in
+ArduPilot; an unforced one is refused for both).
 """
 
 from __future__ import annotations

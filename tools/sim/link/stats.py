@@ -17,7 +17,7 @@ class LinkStats:
     bad_packets_rx: int = 0  # CRC errors, bad prefix/length, undecodable
     truncated_rx: int = 0  # datagrams ending in an incomplete packet
     unknown_msgid_rx: int = 0
-    mavlink1_rx: int = 0  # accepted, like ArduPilot; counted
+    mavlink1_rx: int = 0  # accepted like ArduPilot, same checks as MAVLink2; counted
     wrong_target_rx: int = 0  # target system/component not ours
     own_echo_rx: int = 0  # packets with our own system + component id
     ignored_rx: int = 0  # valid messages the vehicle has no use for

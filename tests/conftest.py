@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 
+import pytest
+
 THREAD_VARIABLES = (
     "OMP_NUM_THREADS",
     "OPENBLAS_NUM_THREADS",
@@ -28,3 +30,11 @@ except ImportError:  # pragma: no cover - not a dependency
     pass
 else:  # pragma: no cover
     threadpool_limits(limits=1)
+
+
+@pytest.fixture(scope="session")
+def soiptd_classifier():
+    """The shipped SOIPTD classifier, loaded once for the session (it is read-only)."""
+    from dynest.identification.classifier import Classifier
+
+    return Classifier.load()

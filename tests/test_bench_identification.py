@@ -20,8 +20,25 @@ KEYS = ("j_within_1_10_fraction", "j_mean", "j_max", "cycles_to_steady_median",
 
 
 @pytest.fixture(scope="module")
-def small():
-    return bench_identification(n=3, seed=1, progress=False)
+def cli_out():
+    """One tiny CLI run (3 SOIPTD processes, 1 lateral) shared by the tests of this file:
+    its stdout must be exactly one JSON object."""
+    import contextlib
+    import io
+
+    from dynest.tools.cli import main
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(io.StringIO()):
+        rc = main(["bench", "identification", "--n", "3", "--lateral-n", "1", "--no-vehicles",
+                   "--seed", "1", "--json"])
+    assert rc == 0
+    return json.loads(buf.getvalue())
+
+
+@pytest.fixture(scope="module")
+def small(cli_out):
+    return {k: v for k, v in cli_out.items() if k != "lateral"}
 
 
 def test_small_run_returns_the_keys_with_sane_values(small):
@@ -71,15 +88,10 @@ def test_bad_arguments_are_refused():
         bench_identification(n=0, progress=False)
 
 
-def test_cli_prints_one_object_with_the_lateral_box(capsys):
-    from dynest.tools.cli import main
-
-    rc = main(["bench", "identification", "--n", "1", "--lateral-n", "1", "--no-vehicles",
-               "--seed", "4", "--json"])
-    assert rc == 0
-    out = json.loads(capsys.readouterr().out)  # exactly one JSON object
+def test_cli_prints_one_object_with_the_lateral_box(cli_out):
+    out = cli_out
     assert out["classes_foiptd"] == out["lateral"]["classes_foiptd"] == 9
-    assert out["lateral"]["n"] == 1 and out["n"] == 1
+    assert out["lateral"]["n"] == 1 and out["n"] == 3
     assert "vehicles" not in out
     for key in ("j_within_1_10_fraction", "cycles_to_steady_median", "inference_ms"):
         assert key in out["lateral"]

@@ -25,8 +25,8 @@ BAND = 0.1  # the relay's peak band, fraction of the oscillation amplitude (as i
 
 
 @pytest.fixture(scope="module")
-def clf() -> Classifier:
-    return Classifier.load()
+def clf(soiptd_classifier) -> Classifier:
+    return soiptd_classifier
 
 
 def _runs(unit: SoiptdBatch, gain, h, bias_h, noise, seed: int, periods: float = 14.0):

@@ -26,8 +26,8 @@ BAND = 0.1  # relay peak band, fraction of the amplitude (as in training and the
 
 
 @pytest.fixture(scope="module")
-def clf() -> Classifier:
-    return Classifier.load()
+def clf(soiptd_classifier) -> Classifier:
+    return soiptd_classifier
 
 
 def _run(t1, t2, tau, gain, h, bias_h, noise, seed, periods=14.0):

@@ -93,8 +93,8 @@ def _rate_label(rate_hz: float) -> str:
     return f"{rate_hz:g} Hz"
 
 
-def dynest_factory(model, config=None) -> Callable[[], Any]:
-    """A zero-argument factory of ``DynamicEstimator(model, config)``."""
+def _estimator_class():
+    """dynest's ``DynamicEstimator``, or :class:`EstimatorUnavailableError`."""
     try:
         from dynest.filters.estimator import DynamicEstimator
     except ImportError as exc:
@@ -102,6 +102,12 @@ def dynest_factory(model, config=None) -> Callable[[], Any]:
             f"dynest's DynamicEstimator is not available ({exc}); run with "
             f"--baselines-only to measure the baselines alone"
         ) from exc
+    return DynamicEstimator
+
+
+def dynest_factory(model, config=None) -> Callable[[], Any]:
+    """A zero-argument factory of ``DynamicEstimator(model, config)``."""
+    DynamicEstimator = _estimator_class()  # noqa: N806 - a class
 
     def make():
         return DynamicEstimator(model, config)
@@ -209,6 +215,8 @@ def bench_accuracy(
     ``duration_s`` None flies each trajectory to its end (plus the spec's tail)."""
     from dynest.filters.baselines import LowPassConfig
 
+    if include_dynest:
+        _estimator_class()  # refuse before flying anything
     specs = [ScenarioSpec(trajectory=s, mocap_rate_hz=float(r), seed=seed,  # type: ignore[arg-type]
                           duration_s=duration_s)
              for s in scenarios for r in rates]

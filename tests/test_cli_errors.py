@@ -225,3 +225,16 @@ def test_train_api_default_is_not_the_package(monkeypatch):
     assert seen == [run.DEFAULT_OUT] and not run.DEFAULT_OUT.is_absolute()
     run.run_training(run.PACKAGE_MODELS, kind="soiptd")  # explicitly
     assert seen[-1] == run.PACKAGE_MODELS
+
+
+def test_a_file_refused_mid_run_is_one_line(monkeypatch, tmp_path, capsys):
+    import dynest.tools.sim.link.run as run
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "truth.npz"))
+
+    monkeypatch.setattr(run, "run_sim", refuse)
+    monkeypatch.chdir(tmp_path)
+    assert main(["sim", "--duration", "1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"dynest: error: {tmp_path / 'truth.npz'}: Permission denied\n"

@@ -67,7 +67,7 @@ _ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE",
     "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
     "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN")}
-_IMU_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0)
+_RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,11 +140,14 @@ class ServiceCore:
         self.estimator_rate_hz: float | None = None
         self.imu_rate = _RateMeter(settings.streams.rate_window_s)
         self.rate_error: str | None = None
+        self._rate_changing = False
         self.builder: OdometryBuilder | None = None
         self.odom = OdometryState()
         self._reset_base = 0
         self._returns = 0
         self._last_msg_s = -math.inf
+        self._last_hb_in = -math.inf
+        self._hb_missing = False
         self._last_hb_out = -math.inf
         self._last_ts_out = -math.inf
         self._origin_tries = 0
@@ -243,6 +246,10 @@ class ServiceCore:
             if not self.connected:
                 return self._reconnected(now)
             if mid == _ID["HEARTBEAT"]:
+                self._last_hb_in = now
+                if self._hb_missing:
+                    self._hb_missing = False
+                    log.info("flight controller heartbeat back")
                 return None
             h = self._handlers.get(mid)
             return h(msg, now) if h is not None else None
@@ -267,8 +274,15 @@ class ServiceCore:
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)))
         if self.fc is None:
             return out
-        if self.connected and now - self._last_msg_s > self.s.flight_controller.heartbeat_timeout_s:
+        timeout = self.s.flight_controller.heartbeat_timeout_s
+        if self.connected and now - self._last_msg_s > timeout:
             self._lost(now)
+        elif (self.connected and not self._hb_missing and now - self._last_hb_in > timeout
+              and now - self._last_msg_s < 0.25):
+            self._hb_missing = True
+            self.counters["fc_heartbeat_missing"] += 1
+            log.warning("no HEARTBEAT from the flight controller for %.1f s (its streams still "
+                        "flow; a GCS would call the link lost)", now - self._last_hb_in)
         if not self.connected:
             return out
         if self.params is not None:
@@ -318,6 +332,8 @@ class ServiceCore:
         self.counters["connections"] += 1
         self.connected = True
         self._last_msg_s = now
+        self._last_hb_in = now
+        self._hb_missing = False
         if was:
             log.warning("flight controller back (system %d): requesting its streams again",
                         fc.system_id)
@@ -331,8 +347,9 @@ class ServiceCore:
         st = self.s.streams
         self.outputs_ready = not prof.pwm_parameters
         if prof.pwm_parameters:
+            # a name the autopilot lacks is never answered (ArduPilot): 3 tries 0.5 s apart
             self.params = ParamReader(fc.system_id, fc.component_id, prof.pwm_parameters,
-                                      retry_s=st.request_retry_s)
+                                      retry_s=0.5 * st.request_retry_s)
         self.streams = StreamRequester(fc.system_id, fc.component_id,
                                        retry_s=st.request_retry_s, retries=st.request_retries,
                                        log=log.info)
@@ -344,21 +361,29 @@ class ServiceCore:
         return self.poll(now)
 
     def _stream_requests(self) -> list[StreamRequest]:
+        """IMU, attitude and actuator outputs at the configured rates; on refusal the same
+        message at the next lower rate of the ladder, then the profile's fall-back message
+        (ArduPilot refuses rates above SCHED_LOOP_RATE / 2, PX4 caps the IMU at its loop)."""
         fc = self.fc
         assert fc is not None
         prof = fc.profile
         st = self.s.streams
-        reqs = []
-        ladder = [r for r in _IMU_LADDER if r < st.imu_hz and r >= st.min_imu_hz]
-        imu = [_ID[n] for n in prof.imu_messages]
-        fall = [(imu[0], r) for r in ladder] + [(mid, st.imu_hz) for mid in imu[1:]]
-        reqs.append(StreamRequest(imu[0], st.imu_hz, fall))
-        att = [_ID[n] for n in prof.attitude_messages]
-        reqs.append(StreamRequest(att[0], st.attitude_hz, [(a, st.attitude_hz) for a in att[1:]]))
-        act = [_ID[n] for n in prof.actuator_messages]
-        act_hz = st.actuator_hz or st.imu_hz
-        reqs.append(StreamRequest(act[0], act_hz, [(a, act_hz) for a in act[1:]]
-                                  + [(act[0], r) for r in ladder]))
+
+        def req(names: tuple[str, ...], hz: float, floor: float) -> StreamRequest:
+            ids = [_ID[n] for n in names]
+            ladder = [r for r in _RATE_LADDER if r < hz and r >= floor]
+            fall = [(ids[0], r) for r in ladder]
+            for other in ids[1:]:
+                fall += [(other, hz)] + [(other, r) for r in ladder]
+            return StreamRequest(ids[0], hz, fall)
+
+        imu_hz = st.imu_hz
+        reqs = [
+            req(prof.imu_messages, imu_hz, st.min_imu_hz),
+            req(prof.attitude_messages, st.attitude_hz, min(st.attitude_hz, 50.0)),
+            req(prof.actuator_messages, st.actuator_hz or imu_hz,
+                min(st.actuator_hz or imu_hz, st.min_imu_hz)),
+        ]
         if self.s.position.source == "local_position_ned":
             reqs.append(StreamRequest(_ID["LOCAL_POSITION_NED"], st.local_position_hz or 50.0))
         if self.s.position.clock == "unix":
@@ -392,6 +417,7 @@ class ServiceCore:
                     "streams requested again")
         self._drop_estimator()
         self.imu_rate.reset()
+        self._rate_changing = False
         self._last_fix_us = None
         self._next_pub_us = self._next_acc_us = 0  # the schedule is on the FC clock
         if self.decoder is not None:
@@ -458,14 +484,21 @@ class ServiceCore:
         return None
 
     def _check_rate(self) -> None:
+        """A rate off by more than 25 % starts a fresh measurement window (the old filters
+        run on meanwhile); the filters are rebuilt at the rate that window measures."""
         r = self.imu_rate.rate_hz()
         cfg = self.estimator_rate_hz
         if r is None or cfg is None:
             return
-        if abs(r - cfg) > 0.25 * cfg:
-            log.warning("IMU rate changed: %.0f Hz -> %.0f Hz: filters rebuilt", cfg, r)
-            self._drop_estimator()
-            self._ensure_estimator()
+        if self._rate_changing:
+            self._rate_changing = False
+            if abs(r - cfg) > 0.1 * cfg:
+                log.warning("IMU rate changed: %.0f Hz -> %.0f Hz: filters rebuilt", cfg, r)
+                self._drop_estimator()
+                self._ensure_estimator()
+        elif abs(r - cfg) > 0.25 * cfg:
+            self._rate_changing = True
+            self.imu_rate.reset()
 
     def _ensure_estimator(self) -> bool:
         if self.model is None or not self.outputs_ready:

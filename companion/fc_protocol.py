@@ -109,10 +109,15 @@ class StreamRequester:
         if result == M.MAV_RESULT_TEMPORARILY_REJECTED and self._tries <= self.retries:
             self._sent_at = now - self.retry_s * 0.5  # retry soon
             return
-        self._finish(cur, RESULT_NAMES.get(result, f"result {result}"))
+        # DENIED: the rate is too high, try lower ones; FAILED / UNSUPPORTED: the autopilot
+        # cannot stream this message at all, go to the next message
+        skip_message = result in (M.MAV_RESULT_FAILED, M.MAV_RESULT_UNSUPPORTED)
+        self._finish(cur, RESULT_NAMES.get(result, f"result {result}"), skip_message)
 
-    def _finish(self, cur: StreamRequest, why: str) -> None:
+    def _finish(self, cur: StreamRequest, why: str, skip_message: bool = False) -> None:
         self._current = None
+        if skip_message:
+            cur.fallbacks = [(m, r) for m, r in cur.fallbacks if m != cur.msg_id]
         if cur.fallbacks:
             mid, rate = cur.fallbacks[0]
             nxt = StreamRequest(mid, rate, cur.fallbacks[1:])

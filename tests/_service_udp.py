@@ -63,8 +63,8 @@ class UdpRig:
 
     async def __aenter__(self) -> UdpRig:
         self._task = asyncio.create_task(self.service.run())
-        for _ in range(1000):
-            await asyncio.sleep(0)
+        for _ in range(3000):
+            await asyncio.sleep(0.01)
             try:
                 port = self.service.link.local_address[1]
                 break

@@ -609,7 +609,7 @@ class InputHandler:
             "time_usec": int(getattr(m, "time_usec", getattr(m, "usec", 0))),
             "arrival_t_us": self._arrival(),
         }
-        for key in ("frame_id", "child_frame_id", "estimator_type", "quality"):
+        for key in ("frame_id", "child_frame_id", "estimator_type", "quality", "reset_counter"):
             if hasattr(m, key):
                 d[key] = int(getattr(m, key))
         try:

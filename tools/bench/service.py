@@ -11,11 +11,15 @@ clock (the wall-clock arrival mapped through the pacing anchor), so
 
     latency = arrival on the vehicle's clock - ODOMETRY.time_usec
 
-where ``time_usec`` is the measurement time of the newest IMU sample the estimate used.
-It includes the IMU's own latency (``sim.imu.latency_s``, 1 ms: the sample is measured
-before it is sent), reported apart as ``sensor_latency_ms``; ``latency_after_send_*`` is
-what the link, the service and the way back add. Runs at 1 kHz and at 400 Hz IMU (a 400 Hz
-stream sampled from the 1 kHz loop, 2 / 3 ms steps, as ArduPilot's).
+where ``time_usec`` is the measurement time of the newest IMU sample the estimate used
+(arrival from the kernel's receive stamp). It includes the IMU's own latency
+(``sim.imu.latency_s``, 1 ms: the sample is measured before it is sent), reported as
+``sensor_latency_ms``, and the simulator's own pacing delay: its physics ticks run in
+batches, so a tick's packets leave after the tick's time (``sim_send_lag_*``, measured per
+tick). ``latency_without_sim_lag_*`` subtracts, per estimate, the send delay of the very
+IMU sample it used: what a flight controller that sends each sample as it is taken sees.
+Runs at 1 kHz and at 400 Hz IMU (a 400 Hz stream sampled from the 1 kHz loop, 2 / 3 ms
+steps, as ArduPilot's).
 """
 
 from __future__ import annotations
@@ -131,9 +135,11 @@ async def _fly(sim_cfg, warmup_s: float, duration_s: float, pid: int, port: int
         await warm.wait()
         await task
         m0 = (_cpu_s(pid), time.perf_counter(), _rss_mb(pid), len(ep.events))
+        ep.send_lag_us.clear()
         await ep.wait_done()
         m1 = (_cpu_s(pid), time.perf_counter(), _rss_mb(pid))
         return {"ep": ep, "cpu": (m1[0] - m0[0]) / (m1[1] - m0[1]), "rss": (m0[2], m1[2]),
+                "send_lag_us": dict(ep.send_lag_us),
                 "events": list(ep.events)[m0[3]:], "drops": _udp_drops(port)}
     finally:
         await ep.stop()
@@ -184,6 +190,13 @@ def _run_once(imu_hz: float, duration_s: float, seed: int, mocap_hz: float,
            and e.detail.get("message") == "ODOMETRY"]
     lat = np.array([(e.detail["arrival_t_us"] - e.detail["time_usec"]) * 1e-3 for e in odo])
     sensor_ms = sim_cfg.imu.latency_s * 1e3
+    # the same, less the simulator's pacing delay in sending the IMU sample the estimate
+    # used (the tick it was sent at is its measurement time + the IMU latency)
+    lag = fly["send_lag_us"]
+    imu_lat_us = int(round(sim_cfg.imu.latency_s * 1e6))
+    lags = [lag.get(e.detail["time_usec"] + imu_lat_us) for e in odo]
+    lat_fc = np.array([v - g * 1e-3 for v, g in zip(lat, lags, strict=True) if g is not None])
+    send_lag = np.array(list(lag.values())) * 1e-3
     sent_imu = ep.stats.tx_counts.get((sim_cfg.mavlink.autopilot_component_id, 105), 0)
     rx_imu = stats.get("rx_counts", {}).get("HIGHRES_IMU")
     dropped = None if rx_imu is None else int(sent_imu - rx_imu)
@@ -199,8 +212,12 @@ def _run_once(imu_hz: float, duration_s: float, seed: int, mocap_hz: float,
         "latency_p99_ms": pct(lat, 99),
         "latency_max_ms": float(lat.max()) if lat.size else None,
         "sensor_latency_ms": sensor_ms,
-        "latency_after_send_p50_ms": None if not lat.size else pct(lat, 50) - sensor_ms,
-        "latency_after_send_p99_ms": None if not lat.size else pct(lat, 99) - sensor_ms,
+        # the simulated vehicle's own pacing delay (packets leave after their tick's time);
+        # a flight controller sends each sample as it is taken
+        "sim_send_lag_p50_ms": pct(send_lag, 50),
+        "sim_send_lag_p99_ms": pct(send_lag, 99),
+        "latency_without_sim_lag_p50_ms": pct(lat_fc, 50),
+        "latency_without_sim_lag_p99_ms": pct(lat_fc, 99),
         "cpu_fraction": fly["cpu"],
         "published_hz": len(odo) / duration_s,
         "odometry_received": len(odo),
@@ -240,8 +257,8 @@ def bench_service(*, duration_s: float = 60.0, imu_rates: tuple[float, ...] = (1
 def format_report(r: dict[str, Any]) -> str:
     lines = ["dynest bench service: dynest run vs the simulated vehicle over loopback UDP, "
              "disturbances on", ""]
-    lines.append(f"{'IMU':>6} {'lat p50':>8} {'lat p99':>8} {'after send p99':>15} {'cpu':>6} "
-                 f"{'odom Hz':>8} {'dropped':>8} {'RSS MB':>12}")
+    lines.append(f"{'IMU':>6} {'lat p50':>8} {'lat p99':>8} {'w/o sim lag p99':>16} "
+                 f"{'sim lag p99':>12} {'cpu':>6} {'odom Hz':>8} {'dropped':>8} {'RSS MB':>12}")
     for k, v in r.items():
         if not k.startswith("imu_") or not isinstance(v, dict):
             continue
@@ -250,12 +267,15 @@ def format_report(r: dict[str, Any]) -> str:
             return "-" if x is None else fmt.format(x)
         lines.append(
             f"{int(v['imu_hz']):>5}Hz {f(v['latency_p50_ms']):>8} {f(v['latency_p99_ms']):>8} "
-            f"{f(v['latency_after_send_p99_ms']):>15} {f(v['cpu_fraction'], '{:.3f}'):>6} "
+            f"{f(v['latency_without_sim_lag_p99_ms']):>16} {f(v['sim_send_lag_p99_ms']):>12} "
+            f"{f(v['cpu_fraction'], '{:.3f}'):>6} "
             f"{f(v['published_hz'], '{:.1f}'):>8} {f(v['dropped_messages'], '{}'):>8} "
             f"{f(v['rss_mb_start'], '{:.0f}')}->{f(v['rss_mb_end'], '{:.0f}'):<6}")
     lines.append("")
     lines.append("targets: latency_p99_ms <= 2 (includes the IMU's own 1 ms latency), "
                  "cpu_fraction <= 0.20")
+    lines.append("w/o sim lag: less the simulated vehicle's own delay in sending the sample "
+                 "(its real-time pacing; a flight controller sends each sample as taken)")
     return "\n".join(lines)
 
 

@@ -32,6 +32,7 @@ import contextlib
 import errno
 import logging
 import socket
+import struct
 import time
 from collections import deque
 from pathlib import Path
@@ -48,6 +49,8 @@ __all__ = ["SimEndpoint"]
 log = logging.getLogger(__name__)
 
 _RX_QUEUE_MAX = 4096
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", None)
+_ANC_SIZE = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 64
 _RX_MAX_SIZE = 65535
 
 
@@ -118,6 +121,10 @@ class SimEndpoint:
         self._send_warned = False
         # pacing anchor (wall0, sim0_us, scale) for datagram arrival times; None = lockstep
         self._anchor: tuple[float, int, float] | None = None
+        self._kernel_stamps = False
+        # paced runs: (tick time, simulated time at which its packets were sent minus the
+        # tick time): the pacing's own delay, for latency benchmarks; last 100k ticks
+        self.send_lag_us: deque[tuple[int, float]] = deque(maxlen=100_000)
         # scripted link faults (own RNG stream, apart from the world's) and the scenario
         self.faults = LinkFaults(np.random.default_rng([int(cfg.seed), 0x5CE7A110]))
         self.scenario = scenario
@@ -145,6 +152,12 @@ class SimEndpoint:
                 with contextlib.suppress(OSError):
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+                if self.paced and _SO_TIMESTAMPNS is not None:  # kernel receive times
+                    try:
+                        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                        self._kernel_stamps = True
+                    except OSError:
+                        self._kernel_stamps = False
                 sock.bind(addr)
             except BaseException:
                 sock.close()
@@ -279,6 +292,11 @@ class SimEndpoint:
         pkts = self.link.outputs()
         if pkts:
             self._send(pkts)
+            anchor = self._anchor
+            if anchor is not None:  # how late this tick's packets left (paced runs)
+                wall0, sim0, scale = anchor
+                t = w.t_us
+                self.send_lag_us.append((t, sim0 + (time.perf_counter() - wall0) * scale * 1e6 - t))
         self.stats.ticks += 1
 
     async def advance(self, sim_seconds: float, *, batch_ticks: int | None = None) -> None:
@@ -367,9 +385,21 @@ class SimEndpoint:
             return
         rx = self._rx
         st = self.stats
+        stamped = self._kernel_stamps
+        # realtime - perf_counter, read together: maps kernel receive stamps onto the anchor
+        wall_off = time.time() - time.perf_counter() if stamped else 0.0
         while True:
+            t_kernel = None
             try:
-                data, addr = sock.recvfrom(_RX_MAX_SIZE)
+                if stamped:
+                    data, anc, _, addr = sock.recvmsg(_RX_MAX_SIZE, _ANC_SIZE)
+                    for level, kind, cdata in anc:
+                        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS \
+                                and len(cdata) >= 16:
+                            sec, nsec = struct.unpack_from("qq", cdata)
+                            t_kernel = sec + nsec * 1e-9 - wall_off
+                else:
+                    data, addr = sock.recvfrom(_RX_MAX_SIZE)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -382,10 +412,11 @@ class SimEndpoint:
             anchor = self._anchor
             if anchor is None:
                 rx.append((data, addr, None, False))
-            else:  # arrival on the simulated clock, through the pacing anchor
+            else:  # arrival on the simulated clock, through the pacing anchor: the kernel's
+                # receive stamp where it gives one (the event loop may read it later)
                 wall0, sim0, scale = anchor
-                rx.append((data, addr, sim0 + int((time.perf_counter() - wall0) * scale * 1e6),
-                           False))
+                t_rx = time.perf_counter() if t_kernel is None else t_kernel
+                rx.append((data, addr, sim0 + int((t_rx - wall0) * scale * 1e6), False))
 
     def _drain_input(self) -> None:
         rx = self._rx

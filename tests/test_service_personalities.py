@@ -58,9 +58,11 @@ def test_px4_profile_bytewise_parameters_and_the_imu_cap():
     # accepted at 1 kHz, but PX4 streams the IMU at its loop (IMU_GYRO_RATEMAX 400 Hz):
     # the filters run at the achieved rate
     assert core.estimator_rate_hz == pytest.approx(400.0, rel=0.03)
-    # the simulated PX4 does not stream ACTUATOR_OUTPUT_STATUS: SERVO_OUTPUT_RAW instead
-    assert core.streams.results["SERVO_OUTPUT_RAW"].startswith("accepted")
-    assert "ACTUATOR_OUTPUT_STATUS" not in core.streams.results
+    # PX4's motor outputs: ACTUATOR_OUTPUT_STATUS (float PWM, u64 time), the profile's choice
+    assert core.streams.results["ACTUATOR_OUTPUT_STATUS"].startswith("accepted")
+    assert core.rx_counts["ACTUATOR_OUTPUT_STATUS"] > 1000
+    assert core.rx_counts.get("SERVO_OUTPUT_RAW", 0) < 100  # its default 10 Hz, unused
+    assert not any(k.startswith("command") for k in core.estimator.rejections)
     assert core.decoder.outputs.source == "parameters"
     odo = rig.fused()
     assert len(odo) >= 150

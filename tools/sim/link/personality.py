@@ -325,6 +325,10 @@ _PX4_ONBOARD = {
     MSG.BATTERY_STATUS: 0.5, MSG.SERVO_OUTPUT_RAW: 10.0, MSG.SYS_STATUS: 5.0,
     MSG.SYSTEM_TIME: 1.0,
 }
+# PX4 streams ACTUATOR_OUTPUT_STATUS on request (src/modules/mavlink/streams/
+# ACTUATOR_OUTPUT_STATUS.hpp); ArduPilot has no such message
+_PX4_NORMAL[MSG.ACTUATOR_OUTPUT_STATUS] = 0.0
+_PX4_ONBOARD[MSG.ACTUATOR_OUTPUT_STATUS] = 0.0
 
 
 def _streams_px4(params: Mapping[str, float], s: Any) -> dict[int, int]:

@@ -56,6 +56,7 @@ class MSG:
     STATUSTEXT = M.MAVLINK_MSG_ID_STATUSTEXT
     COMMAND_ACK = M.MAVLINK_MSG_ID_COMMAND_ACK
     MESSAGE_INTERVAL = M.MAVLINK_MSG_ID_MESSAGE_INTERVAL
+    ACTUATOR_OUTPUT_STATUS = M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
     PARAM_VALUE = M.MAVLINK_MSG_ID_PARAM_VALUE
 
 
@@ -134,6 +135,7 @@ class Telemetry:
             MSG.ATTITUDE_QUATERNION: self.attitude_quaternion,
             MSG.LOCAL_POSITION_NED: self.local_position_ned,
             MSG.SERVO_OUTPUT_RAW: self.servo_output_raw,
+            MSG.ACTUATOR_OUTPUT_STATUS: self.actuator_output_status,
             MSG.HIGHRES_IMU: self.highres_imu,
             MSG.TIMESYNC: self.timesync_request,
             MSG.BATTERY_STATUS: self.battery_status,
@@ -211,6 +213,16 @@ class Telemetry:
             self.ap.mav.attitude_encode(
                 ((att.t_us - self.boot_us) // 1000) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2]
             )
+        )
+
+    def actuator_output_status(self) -> bytes:
+        """PX4's output values (PWM us of motors 1-4), u64 boot time, active bitmask."""
+        w = self.world
+        p = w.motor_pwm_us
+        return self._pack(
+            self.ap.mav.actuator_output_status_encode(
+                w.t_us - self.boot_us, 0x0F, [float(p[0]), float(p[1]), float(p[2]),
+                                              float(p[3])] + [0.0] * 28)
         )
 
     def servo_output_raw(self) -> bytes:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
 import time
@@ -269,6 +270,23 @@ async def _run_async(service: Service) -> None:
             loop.remove_signal_handler(sig)
 
 
+def resolve_directories(settings: ServiceSettings, env: Any) -> ServiceSettings:
+    """Relative paths under systemd: the parameters file in ``$STATE_DIRECTORY``, the tlogs
+    in ``$LOGS_DIRECTORY`` (the unit's StateDirectory= / LogsDirectory=); elsewhere they are
+    relative to the working directory."""
+    import dataclasses
+
+    state, logs = env.get("STATE_DIRECTORY"), env.get("LOGS_DIRECTORY")
+    if state and not Path(settings.parameters_file).is_absolute():
+        settings = dataclasses.replace(
+            settings, parameters_file=str(Path(state.split(":")[0]) / settings.parameters_file))
+    if logs and not Path(settings.record.directory).is_absolute():
+        rec = dataclasses.replace(settings.record, directory=str(
+            Path(logs.split(":")[0]) / Path(settings.record.directory).name))
+        settings = dataclasses.replace(settings, record=rec)
+    return settings
+
+
 def run_service(config_path: str | Path | None, *, parameters: str | None = None,
                 endpoint: str | None = None, log_level: str = "INFO",
                 stats_out: str | None = None) -> int:
@@ -277,6 +295,7 @@ def run_service(config_path: str | Path | None, *, parameters: str | None = None
     import dataclasses
 
     settings, filters = load_service_config(config_path)
+    settings = resolve_directories(settings, os.environ)
     if parameters is not None:
         settings = dataclasses.replace(settings, parameters_file=parameters)
     if endpoint is not None:

@@ -64,8 +64,12 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
                     tmp_path / "parameters.yaml")
     (tmp_path / "config.yaml").write_text(yaml.safe_dump({"service": {
         "link": {"endpoint": f"udpin:127.0.0.1:{port}"}, "profile": "loopback",
-        "record": {"directory": "tlogs"}}}))
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+        "record": {"directory": "tlogs"}, "status_interval_s": 0.5}}))
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # systemd's side
+    notify.bind(str(tmp_path / "notify.sock"))
+    notify.setblocking(False)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", NOTIFY_SOCKET=str(tmp_path / "notify.sock"),
+               WATCHDOG_USEC="5000000")
     proc = subprocess.Popen([sys.executable, "-m", "dynest.tools.cli", "run", "--config",
                              "config.yaml", "--stats-out", "stats.json"], cwd=tmp_path,
                             stderr=subprocess.PIPE, text=True, env=env)
@@ -94,6 +98,17 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert "Traceback" not in err and "stopping:" in err
+    states = []
+    while True:
+        try:
+            states.append(notify.recv(4096).decode())
+        except BlockingIOError:
+            break
+    notify.close()
+    keys = [line.split("=")[0] for st in states for line in st.splitlines()]
+    assert keys.count("READY") == 1 and keys[-1] in ("STOPPING", "STATUS")
+    assert "STOPPING" in keys and keys.count("WATCHDOG") >= 3 and "STATUS" in keys
+    assert keys.index("READY") < keys.index("STOPPING")
     assert (tmp_path / "stats.json").exists()
     files = sorted((tmp_path / "tlogs").glob("*.tlog"))
     assert files
@@ -107,3 +122,17 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
         i += 8 + 12 + plen + (13 if signed else 0)
         n += 1
     assert i == len(data) and n > 1000
+
+
+def test_relative_paths_go_to_the_systemd_directories():
+    from dynest.companion.service import resolve_directories
+    from dynest.companion.settings import ServiceSettings
+
+    s = resolve_directories(ServiceSettings(), {"STATE_DIRECTORY": "/var/lib/dynest",
+                                                "LOGS_DIRECTORY": "/var/log/dynest"})
+    assert s.parameters_file == "/var/lib/dynest/parameters.yaml"
+    assert s.record.directory == "/var/log/dynest/tlogs"
+    assert resolve_directories(ServiceSettings(), {}) == ServiceSettings()
+    absolute = dataclasses.replace(ServiceSettings(), parameters_file="/etc/dynest/p.yaml")
+    assert resolve_directories(absolute, {"STATE_DIRECTORY": "/x"}).parameters_file == \
+        "/etc/dynest/p.yaml"

@@ -153,3 +153,33 @@ def test_figure_eight_on_10hz_mocap_tracks_as_well_on_the_services_odometry():
     # the same vehicle, seed and trajectory: only the FC's position source differs
     assert track_dynest <= 1.02 * track_raw, (track_dynest, track_raw)
     assert est_dynest < 0.01
+
+
+def test_vision_messages_and_the_acceleration_on_a_second_endpoint():
+    """publish.message vision: VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE to the
+    vehicle; the filtered acceleration (LOCAL_POSITION_NED_COV) to a second endpoint."""
+    from dynest.tools.sim.link.client import MavClient
+
+    async def main():
+        sink = MavClient(system_id=1, component_id=50)
+        await sink.start()
+        try:
+            svc = {"publish": {"message": "vision",
+                               "accel_endpoint": f"udpout:127.0.0.1:{sink.port}"}}
+            async with UdpRig(service=svc) as rig:
+                await rig.run(4.0)
+                return rig.ep.stats.as_dict(), sink.of_type("LOCAL_POSITION_NED_COV"), \
+                    rig.ep.world.truth
+        finally:
+            sink.close()
+
+    vstats, acc, truth = asyncio.run(main())
+    rx = vstats["rx_by_name"]
+    assert rx.get("VISION_POSITION_ESTIMATE", 0) >= 100
+    assert rx.get("VISION_SPEED_ESTIMATE", 0) == rx["VISION_POSITION_ESTIMATE"]
+    assert rx.get("ODOMETRY", 0) == 0 and rx.get("LOCAL_POSITION_NED_COV", 0) == 0
+    assert vstats["external_positions_applied"] == rx["VISION_POSITION_ESTIMATE"]
+    assert len(acc) >= 100
+    a = acc[-1]
+    assert np.allclose([a.x, a.y, a.z], truth.pos_ned_m, atol=0.02)
+    assert abs(a.az) < 3.0  # inertial acceleration in hover, not specific force (-g)

@@ -215,3 +215,21 @@ def test_events_jsonl_beside_the_truth(tmp_path):
     kinds = [x["kind"] for x in lines]
     assert kinds.count("scenario") == 2 and "param_set" in kinds and "mode_change" in kinds
     assert (tmp_path / "truth.npz").exists()
+
+
+def test_dynest_sim_runs_a_shipped_scenario_with_a_personality(tmp_path, capsys):
+    """The command line: --scenario NAME --personality px4; the vehicle's record says so."""
+    import json
+
+    import yaml
+
+    from dynest.tools.cli import main
+
+    rc = main(["sim", "--scenario", "mocap_loss", "--personality", "px4", "--duration", "3",
+               "--time-scale", "0", "--peer", "", "--out", str(tmp_path)])
+    assert rc == 0
+    events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    scen = [e for e in events if e["kind"] == "scenario"]
+    assert scen and scen[0]["t_us"] == 2_000_000
+    meta = yaml.safe_load((tmp_path / "truth.yaml").read_text())
+    assert meta["sim"]["mavlink"]["personality"] == "px4"

@@ -2,6 +2,26 @@
 # `dynest config` prints the full effective configuration; unknown keys and bad values are
 # errors that name the key. Units are SI; frames are world NED and body FRD.
 
+# The companion service (`dynest run`; companion/README.md has every key and the autopilot
+# set-up). These defaults work against `dynest sim` on this machine.
+service:
+  link:
+    endpoint: udpin:127.0.0.1:14550   # udpin:/udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyACM0:921600
+    component_id: 197          # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+  profile: auto                # auto (from the autopilot's HEARTBEAT), loopback, ardupilot, px4
+  streams:
+    imu_hz: 1000.0             # requested; the filters run at the rate achieved
+  position:
+    source: att_pos_mocap      # att_pos_mocap, vision_position_estimate, odometry, local_position_ned
+    clock: fc                  # the fix's time field: fc, companion, unix, arrival
+    latency_s: 0.0
+  publish:
+    rate_hz: 50.0
+    message: auto              # auto (ODOMETRY LOCAL_FRD / BODY_FRD), odometry, vision, none
+  parameters_file: parameters.yaml   # `dynest sim lumped --write parameters.yaml` for the sim
+  record:
+    directory: runs/tlogs
+
 # The built-in simulated vehicle (`dynest sim`, benchmarks, tests).
 sim:
   seed: 1                      # everything random derives from this: same seed, same flight

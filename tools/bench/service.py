@@ -15,9 +15,11 @@ where ``time_usec`` is the measurement time of the newest IMU sample the estimat
 (arrival from the kernel's receive stamp). It includes the IMU's own latency
 (``sim.imu.latency_s``, 1 ms: the sample is measured before it is sent), reported as
 ``sensor_latency_ms``, and the simulator's own pacing delay: its physics ticks run in
-batches, so a tick's packets leave after the tick's time (``sim_send_lag_*``, measured per
-tick). ``latency_without_sim_lag_*`` subtracts, per estimate, the send delay of the very
-IMU sample it used: what a flight controller that sends each sample as it is taken sees.
+batches, so a tick's packets leave after the tick's time (measured per
+tick, ``sim_pacing_lag_*``). ``latency_without_sim_lag_*`` subtracts, per estimate, the
+pacing delay of the very IMU packet it used: what a flight controller that sends each
+sample when its stream is due sees. ``latency_after_send_*``: from that IMU packet leaving
+the vehicle to the ODOMETRY arriving back (the link, the service, the way back).
 Runs at 1 kHz and at 400 Hz IMU (a 400 Hz stream sampled from the 1 kHz loop, 2 / 3 ms
 steps, as ArduPilot's).
 """
@@ -135,11 +137,11 @@ async def _fly(sim_cfg, warmup_s: float, duration_s: float, pid: int, port: int
         await warm.wait()
         await task
         m0 = (_cpu_s(pid), time.perf_counter(), _rss_mb(pid), len(ep.events))
-        ep.send_lag_us.clear()
+        ep.imu_sends.clear()
         await ep.wait_done()
         m1 = (_cpu_s(pid), time.perf_counter(), _rss_mb(pid))
         return {"ep": ep, "cpu": (m1[0] - m0[0]) / (m1[1] - m0[1]), "rss": (m0[2], m1[2]),
-                "send_lag_us": dict(ep.send_lag_us),
+                "imu_sends": {t: (tick, sent) for t, tick, sent in ep.imu_sends},
                 "events": list(ep.events)[m0[3]:], "drops": _udp_drops(port)}
     finally:
         await ep.stop()
@@ -190,13 +192,16 @@ def _run_once(imu_hz: float, duration_s: float, seed: int, mocap_hz: float,
            and e.detail.get("message") == "ODOMETRY"]
     lat = np.array([(e.detail["arrival_t_us"] - e.detail["time_usec"]) * 1e-3 for e in odo])
     sensor_ms = sim_cfg.imu.latency_s * 1e3
-    # the same, less the simulator's pacing delay in sending the IMU sample the estimate
-    # used (the tick it was sent at is its measurement time + the IMU latency)
-    lag = fly["send_lag_us"]
-    imu_lat_us = int(round(sim_cfg.imu.latency_s * 1e6))
-    lags = [lag.get(e.detail["time_usec"] + imu_lat_us) for e in odo]
-    lat_fc = np.array([v - g * 1e-3 for v, g in zip(lat, lags, strict=True) if g is not None])
-    send_lag = np.array(list(lag.values())) * 1e-3
+    # per estimate, the IMU sample it used: the tick that sent it and when it really left
+    # (the simulator's pacing runs ticks in batches: a tick's packets leave after its time)
+    sends = fly["imu_sends"]
+    used = [sends.get(e.detail["time_usec"]) for e in odo]
+    pacing = np.array([(s[1] - s[0]) * 1e-3 for s in used if s is not None])
+    lat_fc = np.array([v - (s[1] - s[0]) * 1e-3 for v, s in zip(lat, used, strict=True)
+                       if s is not None])
+    after_send = np.array([(e.detail["arrival_t_us"] - s[1]) * 1e-3
+                           for e, s in zip(odo, used, strict=True) if s is not None])
+    matched = len(lat_fc)
     sent_imu = ep.stats.tx_counts.get((sim_cfg.mavlink.autopilot_component_id, 105), 0)
     rx_imu = stats.get("rx_counts", {}).get("HIGHRES_IMU")
     dropped = None if rx_imu is None else int(sent_imu - rx_imu)
@@ -214,13 +219,18 @@ def _run_once(imu_hz: float, duration_s: float, seed: int, mocap_hz: float,
         "sensor_latency_ms": sensor_ms,
         # the simulated vehicle's own pacing delay (packets leave after their tick's time);
         # a flight controller sends each sample as it is taken
-        "sim_send_lag_p50_ms": pct(send_lag, 50),
-        "sim_send_lag_p99_ms": pct(send_lag, 99),
+        "sim_pacing_lag_p50_ms": pct(pacing, 50),
+        "sim_pacing_lag_p99_ms": pct(pacing, 99),
+        # from the IMU packet leaving the vehicle to the ODOMETRY arriving back: the link,
+        # the service and the way back (what dynest adds)
+        "latency_after_send_p50_ms": pct(after_send, 50),
+        "latency_after_send_p99_ms": pct(after_send, 99),
         "latency_without_sim_lag_p50_ms": pct(lat_fc, 50),
         "latency_without_sim_lag_p99_ms": pct(lat_fc, 99),
         "cpu_fraction": fly["cpu"],
         "published_hz": len(odo) / duration_s,
         "odometry_received": len(odo),
+        "odometry_matched_to_imu_sends": matched,
         "dropped_messages": dropped,
         "imu_sent": int(sent_imu),
         "imu_received": rx_imu,
@@ -258,7 +268,7 @@ def format_report(r: dict[str, Any]) -> str:
     lines = ["dynest bench service: dynest run vs the simulated vehicle over loopback UDP, "
              "disturbances on", ""]
     lines.append(f"{'IMU':>6} {'lat p50':>8} {'lat p99':>8} {'w/o sim lag p99':>16} "
-                 f"{'sim lag p99':>12} {'cpu':>6} {'odom Hz':>8} {'dropped':>8} {'RSS MB':>12}")
+                 f"{'after send':>12} {'cpu':>6} {'odom Hz':>8} {'dropped':>8} {'RSS MB':>12}")
     for k, v in r.items():
         if not k.startswith("imu_") or not isinstance(v, dict):
             continue
@@ -267,7 +277,7 @@ def format_report(r: dict[str, Any]) -> str:
             return "-" if x is None else fmt.format(x)
         lines.append(
             f"{int(v['imu_hz']):>5}Hz {f(v['latency_p50_ms']):>8} {f(v['latency_p99_ms']):>8} "
-            f"{f(v['latency_without_sim_lag_p99_ms']):>16} {f(v['sim_send_lag_p99_ms']):>12} "
+            f"{f(v['latency_without_sim_lag_p99_ms']):>16} {f(v['latency_after_send_p99_ms']):>12} "
             f"{f(v['cpu_fraction'], '{:.3f}'):>6} "
             f"{f(v['published_hz'], '{:.1f}'):>8} {f(v['dropped_messages'], '{}'):>8} "
             f"{f(v['rss_mb_start'], '{:.0f}')}->{f(v['rss_mb_end'], '{:.0f}'):<6}")

@@ -122,9 +122,10 @@ class SimEndpoint:
         # pacing anchor (wall0, sim0_us, scale) for datagram arrival times; None = lockstep
         self._anchor: tuple[float, int, float] | None = None
         self._kernel_stamps = False
-        # paced runs: (tick time, simulated time at which its packets were sent minus the
-        # tick time): the pacing's own delay, for latency benchmarks; last 100k ticks
-        self.send_lag_us: deque[tuple[int, float]] = deque(maxlen=100_000)
+        # paced runs, for latency benchmarks: (HIGHRES_IMU time_usec, the tick that sent it,
+        # the simulated time at which it actually left: later than the tick by the pacing's
+        # own delay); the last 100k
+        self.imu_sends: deque[tuple[int, int, float]] = deque(maxlen=100_000)
         # scripted link faults (own RNG stream, apart from the world's) and the scenario
         self.faults = LinkFaults(np.random.default_rng([int(cfg.seed), 0x5CE7A110]))
         self.scenario = scenario
@@ -289,14 +290,17 @@ class SimEndpoint:
         tw = self.truth_writer
         if tw is not None:
             tw.record(w.truth, w.imu, w.attitude, w.motor_command, w.armed, w.mode, w.mocap)
-        pkts = self.link.outputs()
+        link = self.link
+        imu_before = link.last_imu_sent_us
+        pkts = link.outputs()
         if pkts:
             self._send(pkts)
             anchor = self._anchor
-            if anchor is not None:  # how late this tick's packets left (paced runs)
+            if anchor is not None and link.last_imu_sent_us != imu_before:
+                # when this tick's HIGHRES_IMU left, on the simulated clock (paced runs)
                 wall0, sim0, scale = anchor
-                t = w.t_us
-                self.send_lag_us.append((t, sim0 + (time.perf_counter() - wall0) * scale * 1e6 - t))
+                self.imu_sends.append((link.last_imu_sent_us, w.t_us,
+                                       sim0 + (time.perf_counter() - wall0) * scale * 1e6))
         self.stats.ticks += 1
 
     async def advance(self, sim_seconds: float, *, batch_ticks: int | None = None) -> None:

@@ -88,7 +88,7 @@ class VehicleLink:
             owner=self,
         )
         self._builders = self.telemetry.builders
-        self._last_imu_us: int | None = None
+        self.last_imu_sent_us: int | None = None
         self._last_att_us: int | None = None
         # scripted link state (scenario events) and the FC reboot
         self.output_muted = False  # link cut: nothing leaves the autopilot
@@ -194,7 +194,7 @@ class VehicleLink:
         self.input._pending_setpoint = None
         self.input._sp_arrivals.clear()
         self._overrides.clear()
-        self._last_imu_us = self._last_att_us = None
+        self.last_imu_sent_us = self._last_att_us = None
         w.pop_status_texts()
 
     @property
@@ -241,9 +241,9 @@ class VehicleLink:
                 continue
             if mid == _IMU:  # never the same sample twice (IMU slower than the stream)
                 imu = w.imu
-                if imu is None or imu.t_us == self._last_imu_us:
+                if imu is None or imu.t_us == self.last_imu_sent_us:
                     continue
-                self._last_imu_us = imu.t_us
+                self.last_imu_sent_us = imu.t_us
             elif mid == _ATTQ:
                 att = w.attitude
                 if att is None or att.t_us == self._last_att_us:

@@ -43,6 +43,7 @@ from dynest.companion.samples import (
     PositionSample,
 )
 from dynest.companion.settings import PositionSettings
+from dynest.filters.quat import quat_from_euler
 
 __all__ = ["EdgeDecoder", "SourceSelector", "POSITION_MESSAGES", "quat_from_euler"]
 
@@ -63,19 +64,6 @@ _NED_FRAMES = frozenset({
     getattr(M, "MAV_FRAME_MOCAP_NED", 14), getattr(M, "MAV_FRAME_VISION_NED", 16),
     getattr(M, "MAV_FRAME_ESTIM_NED", 18),
 })
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """ZYX Euler (rad) -> (w, x, y, z) rotating body FRD vectors into NED."""
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
 
 
 def _pose_std(cov: Any) -> float | None:

@@ -22,7 +22,6 @@ Every covariance is finite and positive definite (variances floored at ``_VAR_FL
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,8 +30,9 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from dynest.companion.profiles import AutopilotProfile
 from dynest.filters.estimator import DynamicEstimator, Estimate
 from dynest.filters.layout import Rot, Trans
+from dynest.filters.quat import euler_from_quat, rotmat
 
-__all__ = ["OdometryBuilder", "upper_triangle", "quat_to_euler", "OdometryState"]
+__all__ = ["OdometryBuilder", "upper_triangle", "OdometryState"]
 
 _VAR_FLOOR = 1e-12
 _IU6 = np.triu_indices(6)
@@ -47,23 +47,8 @@ def upper_triangle(cov: np.ndarray) -> list[float]:
     return cov[iu].tolist()
 
 
-def quat_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """(w, x, y, z) -> ZYX Euler roll, pitch, yaw (rad)."""
-    w, x, y, z = q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    s = 2.0 * (w * y - z * x)
-    pitch = math.asin(-1.0 if s < -1.0 else (1.0 if s > 1.0 else s))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
 def _rotation(q: tuple[float, float, float, float]) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(rotmat(q))
 
 
 def _floor(c: np.ndarray) -> np.ndarray:
@@ -118,7 +103,7 @@ class OdometryBuilder:
                ) -> tuple[M.MAVLink_message, M.MAVLink_message]:
         _, P_tr, _, pose = self._blocks(est, f)
         p, v = est.pos_ned_m, est.vel_ned_m_s
-        r, pi, y = quat_to_euler(est.q_ned_from_body)
+        r, pi, y = euler_from_quat(est.q_ned_from_body)
         rc = st.reset_counter & 0xFF
         pos = M.MAVLink_vision_position_estimate_message(
             est.t_us, p[0], p[1], p[2], r, pi, y, upper_triangle(pose), rc)

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["qmul", "qnormalize", "qexp_mul", "qerror", "rotmat", "qconj"]
+__all__ = ["qmul", "qnormalize", "qexp_mul", "qerror", "rotmat", "qconj", "euler_from_quat",
+           "quat_from_euler"]
 
 Quat = tuple[float, float, float, float]
 
@@ -72,3 +73,22 @@ def rotmat(q: Quat) -> tuple[tuple[float, float, float], ...]:
         (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
         (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
     )
+
+
+def euler_from_quat(q: Quat) -> tuple[float, float, float]:
+    """ZYX Euler (roll, pitch, yaw) of ``q_ned_from_body`` (w, x, y, z), rad."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> Quat:
+    """``q_ned_from_body`` (w, x, y, z) of ZYX Euler angles (rad)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)

@@ -82,6 +82,7 @@ from numpy.typing import NDArray
 
 from dynest.companion.errors import ConfigError, InputError
 from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.filters.quat import euler_from_quat, quat_from_euler
 from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
 from dynest.identification.relay import MrftBatch, MrftConfig
 
@@ -276,25 +277,6 @@ class ExperimentRecord:
 
 
 # ---------------------------------------------------------------------------- helpers
-def euler_from_quat(q) -> tuple[float, float, float]:
-    """ZYX Euler (roll, pitch, yaw) of ``q_ned_from_body`` (w, x, y, z), rad."""
-    w, x, y, z = q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    s = 2.0 * (w * y - z * x)
-    pitch = math.asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """``q_ned_from_body`` of ZYX Euler angles (rad)."""
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
-
-
 def _finite(*vals: float) -> bool:
     return all(v - v == 0.0 for v in vals)
 

@@ -68,6 +68,8 @@ _ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
     "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN")}
 _RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
+_IMU_SILENT_S = 1.0  # the FC connected, no IMU for this long: request the streams again
+_RE_REQUEST_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,6 +150,8 @@ class ServiceCore:
         self._last_msg_s = -math.inf
         self._last_hb_in = -math.inf
         self._hb_missing = False
+        self._last_imu_s = -math.inf
+        self._last_re_request_s = -math.inf
         self._last_hb_out = -math.inf
         self._last_ts_out = -math.inf
         self._origin_tries = 0
@@ -290,6 +294,7 @@ class ServiceCore:
             if self.params.done and not self.outputs_ready:
                 self._apply_params()
         if self.streams is not None:
+            self._check_imu_flowing(now)
             out.extend(("fc", m) for m in self.streams.poll(now))
         if now - self._last_ts_out >= 1.0:
             self._last_ts_out = now
@@ -334,6 +339,7 @@ class ServiceCore:
         self._last_msg_s = now
         self._last_hb_in = now
         self._hb_missing = False
+        self._last_imu_s = now  # the streams are requested now: give them time
         if was:
             log.warning("flight controller back (system %d): requesting its streams again",
                         fc.system_id)
@@ -389,6 +395,23 @@ class ServiceCore:
         if self.s.position.clock == "unix":
             reqs.append(StreamRequest(_ID["SYSTEM_TIME"], 1.0))
         return reqs
+
+    def _check_imu_flowing(self, now: float) -> None:
+        """The FC speaks but its IMU stream stopped (a reboot restarts ArduPilot with its
+        streams off; a GCS may change the rates): request the streams again, at most every
+        ``_RE_REQUEST_S``. The IMU's return then shows the reboot (its clock went back)."""
+        st = self.streams
+        if not (self.s.streams.request and st is not None and st.done):
+            return
+        silent = now - self._last_imu_s
+        if silent <= _IMU_SILENT_S or now - self._last_re_request_s < _RE_REQUEST_S:
+            return
+        self._last_re_request_s = now
+        self.counters["streams_re_requested"] += 1
+        log.warning("no IMU from the flight controller for %.1f s while it is connected "
+                    "(rebooted, or its stream rates were changed): requesting its streams "
+                    "again", silent)
+        st.request(self._stream_requests())
 
     def _apply_params(self) -> None:
         fc, dec, pr = self.fc, self.decoder, self.params
@@ -465,6 +488,7 @@ class ServiceCore:
             self._reboot()
             return self._start_session(now)
         self.imu_rate.add(s.t_us)
+        self._last_imu_s = now
         if not self.ready:
             self.ready = True
             log.info("flight controller streams flowing")

@@ -21,9 +21,9 @@ pytestmark = pytest.mark.udp
 FAST = {"streams": {"rate_window_s": 0.5}}
 
 
-def _run(scenario: str, seconds: float, service: dict | None = None, **kw):
+def _run(scenario: str, seconds: float, service: dict | None = None, sim=None, **kw):
     async def main():
-        async with UdpRig(service={**FAST, **(service or {})},
+        async with UdpRig(sim, service={**FAST, **(service or {})},
                           scenario=load_scenario(scenario), **kw) as rig:
             await rig.run(seconds)
             return rig
@@ -108,3 +108,23 @@ def test_gust_and_motor_loss_keep_the_estimate_healthy():
     e = rig.core.last_estimate
     truth = rig.ep.world.truth
     assert np.allclose(e.pos_ned_m, truth.pos_ned_m, atol=0.01)
+
+
+def test_ardupilot_reboot_comes_back_with_its_streams_off_and_they_are_requested_again(caplog):
+    """ArduPilot reboots with every stream off (its SRx_ defaults): the service sees the FC
+    speak without IMU, requests the streams again, then sees the reboot on the IMU's clock."""
+    import dataclasses
+
+    from _service_harness import sim_config
+
+    sim = sim_config()
+    sim = dataclasses.replace(sim, mavlink=dataclasses.replace(sim.mavlink,
+                                                               personality="ardupilot"))
+    rig = _run("fc_reboot", 10.0, {"profile": "auto"}, sim=sim)
+    core = rig.core
+    assert core.counters["streams_re_requested"] >= 1
+    assert core.counters["fc_reboot"] == 1
+    assert "requesting its streams again" in caplog.text
+    after = [e for e in rig.fused() if e.t_us > 7_000_000]
+    assert len(after) >= 100 and after[-1].detail["reset_counter"] >= 1
+    assert core.health() == "ok"

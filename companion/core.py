@@ -68,6 +68,9 @@ _ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
     "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN")}
 _RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
+_FIX_MAX_AHEAD_US = 200_000  # a fix stamped later than the FC's newest time by more
+_FIX_MAX_AGE_US = 2_000_000  # or older than this is on another clock
+_CLOCK_MISMATCH_N = 10
 _IMU_SILENT_S = 1.0  # the FC connected, no IMU for this long: request the streams again
 _RE_REQUEST_S = 5.0
 
@@ -164,6 +167,7 @@ class ServiceCore:
         self._acc_us = int(round(1e6 / acc_hz))
         self._last_fix_us: int | None = None
         self._est_has_fix = False
+        self._clock_mismatch = 0
         self.position_stale = False
         self._pos_msg = POSITION_MESSAGES.get(settings.position.source)
         self.published = Counter()
@@ -599,17 +603,42 @@ class ServiceCore:
     def _fix(self, s) -> None:
         if s is None:
             return
+        fc_now = self.fc_clock.t_us
+        if fc_now is not None and not self._fix_time_plausible(s.t_us, fc_now):
+            return
         self.counters["position_fixes"] += 1
         if self.position_stale:
             self.position_stale = False
             self._returns += 1
             log.warning("position source back: odometry resumes (reset_counter %d)",
                         self._reset_counter())
-        self._last_fix_us = s.t_us
+        # freshness is when a fix arrives (on the FC clock), whatever its own stamp says
+        self._last_fix_us = fc_now if fc_now is not None else s.t_us
         if self.estimator is not None:
             self.estimator.push_position(s)
             self._est_has_fix = True
 
+    def _fix_time_plausible(self, t_us: int, fc_now_us: int) -> bool:
+        """A fix stamped far from the FC's clock (a source that does not stamp on it, or the
+        FC rebooted and its clock restarted while the source's went on) is refused; after
+        ``_CLOCK_MISMATCH_N`` in a row the decoder takes fixes at their arrival instead
+        (``position.clock: arrival``), and says so."""
+        d = t_us - fc_now_us
+        if -_FIX_MAX_AGE_US <= d <= _FIX_MAX_AHEAD_US:
+            self._clock_mismatch = 0
+            return True
+        self._clock_mismatch += 1
+        self.counters["position_clock_mismatch"] += 1
+        dec = self.decoder
+        if self._clock_mismatch == 1:
+            log.warning("position fix stamped %+.3f s from the flight controller's clock: "
+                        "refused (service.position.clock is %r)", d * 1e-6, dec.clock_mode)
+        if self._clock_mismatch >= _CLOCK_MISMATCH_N and dec.clock_mode != "arrival":
+            dec.clock_mode = "arrival"
+            log.warning("the position source does not stamp on the flight controller's clock: "
+                        "fixes are now taken at their arrival minus position.latency_s (set "
+                        "service.position.clock: arrival or companion to say so)")
+        return False
     def _timesync(self, m: Any, now: float) -> Outgoing | None:
         fc_now = self.fc_clock.now_us(now)
         tc1 = self.timesync.on_timesync(int(m.tc1), int(m.ts1), now, fc_now)

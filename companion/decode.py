@@ -136,6 +136,8 @@ class EdgeDecoder:
         self.actuator_selector = SourceSelector(profile.actuator_messages)
         self.unix_offset_us: int | None = None  # FC boot time - unix time (SYSTEM_TIME)
         self._latency_us = int(round(position.latency_s * 1e6))
+        # what the position time field means; the service may fall back to "arrival"
+        self.clock_mode: str = position.clock
         self.set_outputs(outputs)
 
     def set_outputs(self, outputs: OutputMap) -> None:
@@ -246,7 +248,7 @@ class EdgeDecoder:
 
     # -- position ----------------------------------------------------------------------
     def _position_time(self, stamp_us: int, fc_now_us: int | None) -> int | None:
-        clock = self.position.clock
+        clock = self.clock_mode
         if clock == "fc":
             t = stamp_us
         elif clock == "arrival":

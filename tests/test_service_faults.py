@@ -59,6 +59,12 @@ def test_fc_reboot_resets_the_filters_and_requests_streams_again(caplog):
     assert after[-1].detail["time_usec"] < 3_100_000  # on the new boot clock
     assert after[-1].detail["reset_counter"] >= 1
     assert core.health() == "ok"
+    # the motion capture's stamps went on from the old boot: 3 s ahead of the new FC clock;
+    # refused, then taken at their arrival
+    assert core.counters["position_clock_mismatch"] >= 10
+    assert core.decoder.clock_mode == "arrival" and "does not stamp" in caplog.text
+    e = core.last_estimate
+    assert np.allclose(e.pos_ned_m, rig.ep.world.truth.pos_ned_m, atol=0.02)
 
 
 def test_heartbeat_loss_and_link_cut_reconnect(caplog):

@@ -90,12 +90,18 @@ class AutopilotProfile:
         return OutputMap.uniform(default_min, default_max)
 
 
+def _pwm_range(a: float | None, b: float | None) -> bool:
+    """A usable PWM range read from the autopilot (garbage, inf and NaN are not)."""
+    return (a is not None and b is not None and math.isfinite(a) and math.isfinite(b)
+            and 0 < a < b)
+
+
 def _ardupilot_outputs(p: Mapping[str, float], lo: float, hi: float) -> OutputMap:
     # ArduCopter: motors use MOT_PWM_MIN/MAX; 0 means "use RC3_MIN/MAX" (AP_MotorsMulticopter)
     pmin, pmax = p.get("MOT_PWM_MIN", 0.0), p.get("MOT_PWM_MAX", 0.0)
-    if not (pmin > 0 and pmax > pmin):
+    if not _pwm_range(pmin, pmax):
         pmin, pmax = p.get("RC3_MIN", 0.0), p.get("RC3_MAX", 0.0)
-    read = pmin > 0 and pmax > pmin
+    read = _pwm_range(pmin, pmax)
     if not read:
         pmin, pmax = lo, hi
     chans = {}
@@ -123,7 +129,7 @@ def _px4_outputs(p: Mapping[str, float], lo: float, hi: float) -> OutputMap:
     mins, maxs, read = [], [], True
     for c in channels:
         a, b = p.get(f"PWM_MAIN_MIN{c}"), p.get(f"PWM_MAIN_MAX{c}")
-        if a is None or b is None or not (0 < a < b):
+        if not _pwm_range(a, b):
             a, b, read = lo, hi, False
         mins.append(float(a))
         maxs.append(float(b))

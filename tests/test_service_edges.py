@@ -1,0 +1,63 @@
+"""ServiceCore edge cases driven message by message (no simulator): garbage from the link,
+clock resets, senders that are not who they seem to be."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from dynest.companion.core import ServiceCore
+from dynest.companion.settings import service_from_mapping
+from dynest.filters.config import FilterConfig
+from dynest.identification.parameters import VehicleModel
+from dynest.tools.sim.config import SimConfig
+from dynest.tools.sim.world import World
+
+
+@pytest.fixture(scope="module")
+def model() -> VehicleModel:
+    world = World(SimConfig(time_scale=0.0, seed=3))
+    return VehicleModel.from_simulator_truth(world.lumped.to_mapping())
+
+
+def _from(m, sys_id: int = 1, comp: int = 1):
+    m._header = M.MAVLink_header(m.id, srcSystem=sys_id, srcComponent=comp)
+    return m
+
+
+def _hb(autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type=M.MAV_TYPE_QUADROTOR, sys_id=1):
+    return _from(M.MAVLink_heartbeat_message(mav_type, autopilot, 0, 0, M.MAV_STATE_ACTIVE, 3),
+                 sys_id)
+
+
+def _imu(t_us: int):
+    return _from(M.MAVLink_highres_imu_message(t_us, 0.0, 0.0, -9.80665, 0.0, 0.0, 0.0,
+                                               0, 0, 0, 0, 0, 0, 0, 0x3F, 0))
+
+
+def _core(model=None, **service) -> ServiceCore:
+    s = service_from_mapping({"profile": "loopback",
+                              "parameters_file": "/nonexistent/parameters.yaml", **service})
+    return ServiceCore(s, FilterConfig(), model=model, load_model=False, clock=lambda: 0.0)
+
+
+@pytest.mark.parametrize("profile,bad", [
+    ("ardupilot", {"MOT_PWM_MIN": 1000.0, "MOT_PWM_MAX": math.inf}),
+    ("ardupilot", {"MOT_PWM_MIN": 0.0, "MOT_PWM_MAX": 0.0, "RC3_MIN": 1100.0,
+                   "RC3_MAX": math.inf}),
+    ("px4", {"PWM_MAIN_MIN1": 1000.0, "PWM_MAIN_MAX1": math.inf}),
+])
+def test_garbage_pwm_parameters_fall_back_instead_of_killing_poll(profile, bad):
+    core = _core(profile=profile)
+    ap = M.MAV_AUTOPILOT_PX4 if profile == "px4" else M.MAV_AUTOPILOT_ARDUPILOTMEGA
+    core.handle(_hb(ap), 0.0)
+    for name in core.fc.profile.pwm_parameters:
+        v = bad.get(name, 0.0)
+        core.handle(_from(M.MAVLink_param_value_message(
+            name.encode(), v, M.MAV_PARAM_TYPE_REAL32, 100, 0)), 0.1)
+    core.poll(0.2)  # raised ValueError out of the daemon's periodic task
+    assert core.outputs_ready
+    om = core.decoder.outputs
+    assert om.source == "configured" and (om.pwm_min[0], om.pwm_max[0]) == (1000.0, 2000.0)

@@ -149,6 +149,12 @@ class TimeSync:
         self.rtt_us, self.offset_us = best
         return None
 
+    def reset(self) -> None:
+        """After an FC reboot: the offset to its old boot clock is meaningless."""
+        self._pending.clear()
+        self._samples.clear()
+        self.offset_us = self.rtt_us = None
+
     def to_fc_us(self, companion_us: float) -> int | None:
         off = self.offset_us
         return None if off is None else int(companion_us + off)

@@ -420,6 +420,7 @@ class ServiceCore:
         self._rate_changing = False
         self._last_fix_us = None
         self._next_pub_us = self._next_acc_us = 0  # the schedule is on the FC clock
+        self.timesync.reset()  # its offset was to the old boot's clock
         if self.decoder is not None:
             self.decoder.reset()
 

@@ -23,7 +23,7 @@ def model() -> VehicleModel:
 
 
 def _from(m, sys_id: int = 1, comp: int = 1):
-    m._header = M.MAVLink_header(m.id, srcSystem=sys_id, srcComponent=comp)
+    m._header = M.MAVLink_header(m.get_msgId(), srcSystem=sys_id, srcComponent=comp)
     return m
 
 
@@ -61,3 +61,29 @@ def test_garbage_pwm_parameters_fall_back_instead_of_killing_poll(profile, bad):
     assert core.outputs_ready
     om = core.decoder.outputs
     assert om.source == "configured" and (om.pwm_min[0], om.pwm_max[0]) == (1000.0, 2000.0)
+
+
+def _timesync_round(core: ServiceCore, now: float, fc_us_at_now: int, rtt_s: float) -> None:
+    """Our TIMESYNC request at ``now``, the FC's answer ``rtt_s`` later."""
+    reqs = [m for _, m in core.poll(now) if m.get_type() == "TIMESYNC"]
+    assert reqs, "no TIMESYNC request"
+    tc1 = (fc_us_at_now + int(rtt_s * 0.5e6)) * 1000
+    core.handle(_from(M.MAVLink_timesync_message(tc1, reqs[0].ts1)), now + rtt_s)
+
+
+def test_fc_reboot_forgets_the_timesync_offset_of_the_old_boot(model):
+    core = _core(model, position={"clock": "companion"})
+    core.handle(_hb(M.MAV_AUTOPILOT_GENERIC), 10.0)
+    # old boot: FC time 100 s at companion 10 s (offset +90 s), fast round trips
+    for k in range(5):
+        now = 10.0 + k * 1.0
+        for i in range(1000):
+            core.handle(_imu(100_000_000 + int((now - 10.0) * 1e6) + i * 1000), now + i * 1e-3)
+        _timesync_round(core, now + 1.0, 100_000_000 + int((now + 1.0 - 10.0) * 1e6), 0.002)
+    assert core.timesync.offset_us == pytest.approx(90e6, abs=2e3)
+    # reboot: FC time 0.5 s at companion 20 s (offset -19.5 s); slower round trips
+    for i in range(20):
+        core.handle(_imu(500_000 + i * 1000), 20.0 + i * 1e-3)
+    assert core.counters["fc_reboot"] == 1
+    _timesync_round(core, 21.5, 2_000_000, 0.005)
+    assert core.timesync.offset_us == pytest.approx(-19.5e6, abs=5e3)

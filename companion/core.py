@@ -162,6 +162,9 @@ class ServiceCore:
         self._est_has_fix = False
         self.position_stale = False
         self._pos_msg = POSITION_MESSAGES.get(settings.position.source)
+        # from a sender other than the FC (LOCAL_POSITION_NED is the FC's own estimate)
+        self._ext_pos_msg = (None if settings.position.source == "local_position_ned"
+                             else self._pos_msg)
         self.published = Counter()
         self.ready = False  # the FC's streams flow (systemd READY=1)
         self.last_estimate: Estimate | None = None
@@ -253,7 +256,7 @@ class ServiceCore:
                 return None
             h = self._handlers.get(mid)
             return h(msg, now) if h is not None else None
-        if self._pos_msg is not None and msg.get_type() == self._pos_msg:
+        if self._ext_pos_msg is not None and msg.get_type() == self._ext_pos_msg:
             return self._position(msg, src_sys, src_comp)
         if src_sys != fc.system_id:
             self.counters["foreign_system"] += 1

@@ -87,3 +87,13 @@ def test_fc_reboot_forgets_the_timesync_offset_of_the_old_boot(model):
     assert core.counters["fc_reboot"] == 1
     _timesync_round(core, 21.5, 2_000_000, 0.005)
     assert core.timesync.offset_us == pytest.approx(-19.5e6, abs=5e3)
+
+
+def test_local_position_ned_of_another_system_is_foreign_not_a_handler_error():
+    core = _core(position={"source": "local_position_ned"})
+    core.handle(_hb(M.MAV_AUTOPILOT_GENERIC), 0.0)
+    lp = M.MAVLink_local_position_ned_message(1000, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
+    assert core.handle(_from(lp, sys_id=2), 0.01) == []
+    assert core.counters["handler_error"] == 0
+    assert core.counters["foreign_system"] == 1
+    assert core.counters["position_fixes"] == 0

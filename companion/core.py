@@ -68,6 +68,7 @@ _ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
     "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN")}
 _RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
+_IMU_SILENT_S = 1.0  # no IMU for this long while the FC speaks: its streams are requested again
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,6 +149,7 @@ class ServiceCore:
         self._last_msg_s = -math.inf
         self._last_hb_in = -math.inf
         self._hb_missing = False
+        self._last_imu_s = -math.inf  # companion time of the last IMU message from the FC
         self._last_hb_out = -math.inf
         self._last_ts_out = -math.inf
         self._origin_tries = 0
@@ -286,6 +288,18 @@ class ServiceCore:
             self.counters["fc_heartbeat_missing"] += 1
             log.warning("no HEARTBEAT from the flight controller for %.1f s (its streams still "
                         "flow; a GCS would call the link lost)", now - self._last_hb_in)
+        elif (self.connected and self.ready and now - self._last_imu_s > _IMU_SILENT_S
+              and now - self._last_msg_s < 0.25):
+            # it speaks but its IMU stream stopped: a reboot shorter than the heartbeat
+            # timeout (the requested intervals are lost; ArduCopter streams no IMU by
+            # default), or someone else changed the rates. Ask again; a reboot is then
+            # seen on the returning IMU stamps.
+            self.ready = False
+            self.counters["imu_stream_lost"] += 1
+            log.warning("flight controller speaks but its IMU stream stopped %.1f s ago: "
+                        "requesting its streams again", now - self._last_imu_s)
+            out.extend(self._start_session(now))
+            return out
         if not self.connected:
             return out
         if self.params is not None:
@@ -461,6 +475,7 @@ class ServiceCore:
             s = dec.raw_imu(m)
         if s is None:
             return None
+        self._last_imu_s = now
         seen = self.fc_clock.observe(s.t_us, now)
         if seen:
             if seen == HELD:
@@ -691,6 +706,8 @@ class ServiceCore:
             return "IMU rate too low"
         if self.estimator is None:
             return "starting filters"
+        if not self.ready:
+            return "IMU stream stopped"
         if self.position_stale:
             return "position source stale"
         return "ok"

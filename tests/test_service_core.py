@@ -162,3 +162,23 @@ def test_bad_samples_are_counted_not_fatal(hover):
     assert core.handle(bad) == []
     assert core.decoder.rejected["imu_non_finite"] == n + 1
     assert core.fc_clock.t_us == t - 1000  # a rejected sample never moves the FC clock
+
+
+def test_quick_ardupilot_reboot_with_its_default_streams_off_is_not_a_dead_end():
+    # ArduCopter's SRx_ defaults stream no IMU: after a reboot shorter than the heartbeat
+    # timeout only HEARTBEATs come, so the clock never goes back where the service looks
+    sim = sim_config()
+    sim = dataclasses.replace(sim, mavlink=dataclasses.replace(sim.mavlink,
+                                                               personality="ardupilot"))
+    loop = CoreLoop(sim, {"profile": "auto"})
+    loop.run(3.0)
+    n_od = len(loop.sent("ODOMETRY"))
+    assert n_od > 50
+    loop.vlink.schedule_reboot(down_s=1.0, stay_flying=True)
+    loop.run(4.0)
+    core = loop.core
+    assert core.counters["imu_stream_lost"] == 1
+    assert core.counters["fc_reboot"] == 1
+    od = loop.sent("ODOMETRY")[n_od:]
+    assert len(od) > 30 and od[-1].time_usec < 4_000_000  # on the new boot's clock
+    assert core.health() == "ok"

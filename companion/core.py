@@ -161,6 +161,7 @@ class ServiceCore:
         acc_hz = settings.publish.accel_rate_hz or settings.publish.rate_hz
         self._acc_us = int(round(1e6 / acc_hz))
         self._last_fix_us: int | None = None
+        self._stale_us = int(settings.position.stale_timeout_s * 1e6)
         self._est_has_fix = False
         self.position_stale = False
         self._pos_msg = POSITION_MESSAGES.get(settings.position.source)
@@ -594,13 +595,20 @@ class ServiceCore:
     def _fix(self, s) -> None:
         if s is None:
             return
+        fc_now = self.fc_clock.t_us
+        if fc_now is not None and s.t_us - fc_now > self._stale_us:
+            # ahead of the FC clock by more than the timeout: a wrong stamp (or clock
+            # setting) that would otherwise count as fresh long after the source stopped
+            self.counters["position_future"] += 1
+            return
         self.counters["position_fixes"] += 1
         if self.position_stale:
             self.position_stale = False
             self._returns += 1
             log.warning("position source back: odometry resumes (reset_counter %d)",
                         self._reset_counter())
-        self._last_fix_us = s.t_us
+        last = self._last_fix_us
+        self._last_fix_us = s.t_us if last is None else max(last, s.t_us)  # a late one too
         if self.estimator is not None:
             self.estimator.push_position(s)
             self._est_has_fix = True
@@ -733,7 +741,8 @@ class ServiceCore:
             parts.append("published " + ",".join(f"{k}={v}" for k, v in
                                                  sorted(self.published.items())))
         dropped = {k: v for k, v in self.counters.items()
-                   if k in ("foreign_system", "handler_error", "position_other_sender") and v}
+                   if k in ("foreign_system", "handler_error", "position_other_sender",
+                            "position_future") and v}
         if self.decoder is not None:
             dropped.update({k: v for k, v in self.decoder.rejected.items() if v})
         if dropped:

@@ -182,3 +182,21 @@ def test_quick_ardupilot_reboot_with_its_default_streams_off_is_not_a_dead_end()
     od = loop.sent("ODOMETRY")[n_od:]
     assert len(od) > 30 and od[-1].time_usec < 4_000_000  # on the new boot's clock
     assert core.health() == "ok"
+
+
+def test_a_fix_stamped_in_the_future_does_not_keep_odometry_alive():
+    loop = CoreLoop()
+    loop.run(3.0)
+    core = loop.core
+    # one stray fix from the mocap bridge, stamped 100 s ahead of the FC clock
+    t = core.fc_clock.t_us + 100_000_000
+    m = M.MAVLink_att_pos_mocap_message(t, [1, 0, 0, 0], 0.0, 0.0, -1.0)
+    m._header = M.MAVLink_header(m.get_msgId(), srcSystem=1, srcComponent=158)
+    loop.vlink.mocap_stream.set_interval(-1)  # and then the motion capture drops out
+    loop.send(core.handle(m))
+    n0 = len(loop.sent("ODOMETRY"))
+    loop.run(1.5)
+    assert core.position_stale and core.health() == "position source stale"
+    assert len(loop.sent("ODOMETRY")) - n0 <= 0.5 * 50 + 2
+    assert core.counters["position_future"] == 1
+

@@ -349,7 +349,10 @@ class Telemetry:
         p = sample.pos_ned_m
         return self.mocap.pack(
             self.mocap.mav.att_pos_mocap_encode(
-                sample.t_measured_us, sample.q_ned_from_body, p[0], p[1], p[2], _NAN_COV
+                # on the autopilot's boot clock, as a bridge synchronised to it stamps (after
+                # an FC reboot too)
+                sample.t_measured_us - self.boot_us, sample.q_ned_from_body, p[0], p[1], p[2],
+                _NAN_COV
             )
         )
 

@@ -255,7 +255,8 @@ class VehicleLink:
                 if mid == MSG.TIMESYNC:
                     self.input.note_timesync_sent(self.telemetry.fc_time_ns())
         mocap = w.mocap
-        if mocap is not None and self.mocap_stream.accept(mocap.t_us):
+        if (mocap is not None and mocap.t_measured_us >= self.telemetry.boot_us
+                and self.mocap_stream.accept(mocap.t_us)):  # measured after the FC booted
             out.append(self.telemetry.att_pos_mocap(mocap))
         if self._mocap_hb.due(t):
             out.append(self.telemetry.mocap_heartbeat())

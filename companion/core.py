@@ -679,7 +679,9 @@ class ServiceCore:
                     self.published["ODOMETRY"] += 1
                 if self.on_publish is not None:
                     self.on_publish(e)
-        if pub.accel and t >= self._next_acc_us:
+        # before the first fix the position and velocity it carries are unconstrained
+        if pub.accel and t >= self._next_acc_us and (
+                self._est_has_fix or self.s.position.source == "none"):
             self._next_acc_us = max(self._next_acc_us + self._acc_us, t + self._acc_us // 2)
             dest = "accel" if pub.accel_endpoint else "fc"
             out.append((dest, builder.local_position_ned_cov(e, est)))

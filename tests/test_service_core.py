@@ -200,3 +200,14 @@ def test_a_fix_stamped_in_the_future_does_not_keep_odometry_alive():
     assert len(loop.sent("ODOMETRY")) - n0 <= 0.5 * 50 + 2
     assert core.counters["position_future"] == 1
 
+
+def test_nothing_is_published_before_the_first_fix():
+    loop = CoreLoop()
+    loop.vlink.mocap_stream.set_interval(-1)  # no motion capture yet
+    loop.run(2.5)
+    core = loop.core
+    assert core.estimator is not None and core.counters["publish_no_fix"] > 20
+    assert not loop.sent("ODOMETRY") and not loop.sent("LOCAL_POSITION_NED_COV")
+    loop.vlink.mocap_stream.set_interval(0)
+    loop.run(1.0)
+    assert len(loop.sent("ODOMETRY")) > 30 and len(loop.sent("LOCAL_POSITION_NED_COV")) > 30

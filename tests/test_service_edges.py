@@ -97,3 +97,4 @@ def test_local_position_ned_of_another_system_is_foreign_not_a_handler_error():
     assert core.counters["handler_error"] == 0
     assert core.counters["foreign_system"] == 1
     assert core.counters["position_fixes"] == 0
+

@@ -495,6 +495,9 @@ class ServiceCore:
             est = self.estimator
         else:
             self._check_rate()
+            est = self.estimator  # rebuilt (or dropped: rate too low) by the check
+            if est is None:
+                return None
         e = est.push_imu(s)
         if e is None:
             return None

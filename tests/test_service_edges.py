@@ -98,3 +98,21 @@ def test_local_position_ned_of_another_system_is_foreign_not_a_handler_error():
     assert core.counters["foreign_system"] == 1
     assert core.counters["position_fixes"] == 0
 
+
+def test_the_sample_that_rebuilds_the_filters_goes_to_the_new_ones(model):
+    core = _core(model, streams={"rate_window_s": 0.5})
+    core.handle(_hb(M.MAV_AUTOPILOT_GENERIC), 0.0)
+    t, est0, rebuilt = 1_000_000, None, None
+    for i in range(4000):
+        t += 1000 if i < 1000 else 2500  # 1 kHz, then 400 Hz: rebuilt after two windows
+        core.handle(_imu(t), t * 1e-6)
+        if est0 is None:
+            est0 = core.estimator
+        elif core.estimator is not est0:
+            rebuilt = core.estimator
+            break
+    assert rebuilt is not None and core.estimator_rate_hz == pytest.approx(400.0, rel=0.01)
+    # the old filters were dropped before this sample: it went to (and is published from)
+    # the new ones, whose reset_counter step marks the discontinuity
+    assert rebuilt.estimate is not None and rebuilt.estimate.t_us == t
+    assert core.last_estimate is rebuilt.estimate

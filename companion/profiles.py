@@ -137,8 +137,9 @@ def _px4_outputs(p: Mapping[str, float], lo: float, hi: float) -> OutputMap:
                      "parameters" if read else "configured")
 
 
+# SERVO_OUTPUT_RAW carries outputs 1..16: the motors may be on any of them
 _AP_PWM = ("MOT_PWM_MIN", "MOT_PWM_MAX", "RC3_MIN", "RC3_MAX") + tuple(
-    f"SERVO{n}_FUNCTION" for n in range(1, 9))
+    f"SERVO{n}_FUNCTION" for n in range(1, 17))
 _PX4_PWM = tuple(f"PWM_MAIN_FUNC{n}" for n in range(1, 9)) + tuple(
     f"PWM_MAIN_{k}{n}" for n in range(1, 9) for k in ("MIN", "MAX"))
 

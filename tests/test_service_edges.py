@@ -116,3 +116,24 @@ def test_the_sample_that_rebuilds_the_filters_goes_to_the_new_ones(model):
     # the new ones, whose reset_counter step marks the discontinuity
     assert rebuilt.estimate is not None and rebuilt.estimate.t_us == t
     assert core.last_estimate is rebuilt.estimate
+
+
+def test_ardupilot_motors_on_outputs_9_to_12_are_found():
+    # SERVO_OUTPUT_RAW carries outputs 1..16 and ArduCopter may put its motors on any of them
+    params = {"MOT_PWM_MIN": 1100.0, "MOT_PWM_MAX": 1900.0,
+              **{f"SERVO{n}_FUNCTION": 0.0 for n in range(1, 17)},
+              **{f"SERVO{8 + k}_FUNCTION": 32.0 + k for k in range(1, 5)}}
+    core = _core(profile="ardupilot")
+    core.handle(_hb(), 0.0)
+    now = 0.0
+    for _ in range(10):
+        now += 0.5
+        for _, m in core.poll(now):
+            if m.get_type() == "PARAM_REQUEST_READ":
+                name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+                if name in params:
+                    core.handle(_from(M.MAVLink_param_value_message(
+                        name.encode(), params[name], M.MAV_PARAM_TYPE_INT16, 900, 0)), now)
+    assert core.outputs_ready
+    assert core.decoder.outputs.channels == (9, 10, 11, 12)
+    assert core.decoder.outputs.pwm_min[0] == 1100.0

@@ -116,7 +116,9 @@ class SourceSelector:
         cur = self.current
         if cur is not None:
             crank = self.preference.index(cur)
-            if crank < rank and t_us - self.last_us.get(cur, t_us) <= self.hold_us:
+            # a stamp far behind the preferred one's last is a new FC boot: not flowing
+            if crank < rank and -self.hold_us <= t_us - self.last_us.get(cur, t_us) \
+                    <= self.hold_us:
                 return False  # a preferred source is flowing
         self.current = name
         self.switches += 1

@@ -151,3 +151,13 @@ def test_timesync_answers_on_the_fc_clock_and_measures_the_offset():
     assert ts.offset_us == pytest.approx(15e6, abs=1.0)
     assert ts.rtt_us == pytest.approx(1000.0)
     assert ts.to_fc_us(1e6) == pytest.approx(16e6, abs=1.0)
+
+
+def test_source_selector_after_an_fc_reboot_takes_the_fall_back_on_the_new_clock():
+    # the preferred message's last stamp is from the old boot: it is not flowing, and the
+    # fall-back's samples must get through (the service detects the reboot from them)
+    sel = SourceSelector(("HIGHRES_IMU", "SCALED_IMU"), hold_us=1_000_000)
+    assert sel.accept("HIGHRES_IMU", 100_000_000)
+    assert sel.accept("SCALED_IMU", 2_000_000)
+    assert sel.accept("HIGHRES_IMU", 2_001_000)  # and the preferred one wins when back
+    assert not sel.accept("SCALED_IMU", 2_002_000)

@@ -454,8 +454,9 @@ class ServiceCore:
         if fc is None:
             return []
         send = fc.profile.needs_origin if o.send is None else o.send
-        if (not send or self.origin_confirmed or self._origin_tries >= 10
-                or now - self._origin_sent < 2.0):
+        # every 2 s, after 10 tries every 10 s: until it answers (README)
+        if (not send or self.origin_confirmed
+                or now - self._origin_sent < (2.0 if self._origin_tries < 10 else 10.0)):
             return []
         self._origin_tries += 1
         self._origin_sent = now

@@ -137,3 +137,18 @@ def test_ardupilot_motors_on_outputs_9_to_12_are_found():
     assert core.outputs_ready
     assert core.decoder.outputs.channels == (9, 10, 11, 12)
     assert core.decoder.outputs.pwm_min[0] == 1100.0
+
+
+def test_ekf_origin_is_sent_until_ardupilot_answers():
+    core = _core(profile="ardupilot")
+    core.handle(_hb(), 0.0)
+    sent = []
+    for k in range(1, 1201):  # 2 min of 10 Hz polls without an answer
+        now = 0.1 * k
+        core.handle(_hb(), now)  # the FC is there
+        sent += [m for _, m in core.poll(now) if m.get_type() == "SET_GPS_GLOBAL_ORIGIN"]
+    # 10 tries 2 s apart, then on at a slower pace (ArduPilot's EKF may not take it yet)
+    assert 15 <= len(sent) < 30 and sent[-1].target_system == 1
+    core.handle(_from(M.MAVLink_gps_global_origin_message(0, 0, 0, 0)), 120.1)
+    assert core.origin_confirmed
+    assert not [m for _, m in core.poll(200.0) if m.get_type() == "SET_GPS_GLOBAL_ORIGIN"]

@@ -71,8 +71,8 @@ _RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
 _FIX_MAX_AHEAD_US = 200_000  # a fix stamped later than the FC's newest time by more
 _FIX_MAX_AGE_US = 2_000_000  # or older than this is on another clock
 _CLOCK_MISMATCH_N = 10
-_IMU_SILENT_S = 1.0  # the FC connected, no IMU for this long: request the streams again
-_RE_REQUEST_S = 5.0
+_IMU_SILENT_S = 1.0  # no IMU for this long while the FC speaks: its streams are requested again
+_RE_REQUEST_S = 5.0  # and again at this interval while it stays silent
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,7 +153,7 @@ class ServiceCore:
         self._last_msg_s = -math.inf
         self._last_hb_in = -math.inf
         self._hb_missing = False
-        self._last_imu_s = -math.inf
+        self._last_imu_s = -math.inf  # companion time of the last IMU message from the FC
         self._last_re_request_s = -math.inf
         self._last_hb_out = -math.inf
         self._last_ts_out = -math.inf
@@ -166,10 +166,14 @@ class ServiceCore:
         acc_hz = settings.publish.accel_rate_hz or settings.publish.rate_hz
         self._acc_us = int(round(1e6 / acc_hz))
         self._last_fix_us: int | None = None
+        self._stale_us = int(settings.position.stale_timeout_s * 1e6)
         self._est_has_fix = False
         self._clock_mismatch = 0
         self.position_stale = False
         self._pos_msg = POSITION_MESSAGES.get(settings.position.source)
+        # from a sender other than the FC (LOCAL_POSITION_NED is the FC's own estimate)
+        self._ext_pos_msg = (None if settings.position.source == "local_position_ned"
+                             else self._pos_msg)
         self.published = Counter()
         self.ready = False  # the FC's streams flow (systemd READY=1)
         self.last_estimate: Estimate | None = None
@@ -261,7 +265,7 @@ class ServiceCore:
                 return None
             h = self._handlers.get(mid)
             return h(msg, now) if h is not None else None
-        if self._pos_msg is not None and msg.get_type() == self._pos_msg:
+        if self._ext_pos_msg is not None and msg.get_type() == self._ext_pos_msg:
             return self._position(msg, src_sys, src_comp)
         if src_sys != fc.system_id:
             self.counters["foreign_system"] += 1
@@ -291,6 +295,18 @@ class ServiceCore:
             self.counters["fc_heartbeat_missing"] += 1
             log.warning("no HEARTBEAT from the flight controller for %.1f s (its streams still "
                         "flow; a GCS would call the link lost)", now - self._last_hb_in)
+        elif (self.connected and self.ready and now - self._last_imu_s > _IMU_SILENT_S
+              and now - self._last_msg_s < 0.25):
+            # it speaks but its IMU stream stopped: a reboot shorter than the heartbeat
+            # timeout (the requested intervals are lost; ArduCopter streams no IMU by
+            # default), or someone else changed the rates. Ask again; a reboot is then
+            # seen on the returning IMU stamps.
+            self.ready = False
+            self.counters["imu_stream_lost"] += 1
+            log.warning("flight controller speaks but its IMU stream stopped %.1f s ago: "
+                        "requesting its streams again", now - self._last_imu_s)
+            out.extend(self._start_session(now))
+            return out
         if not self.connected:
             return out
         if self.params is not None:
@@ -410,11 +426,13 @@ class ServiceCore:
         silent = now - self._last_imu_s
         if silent <= _IMU_SILENT_S or now - self._last_re_request_s < _RE_REQUEST_S:
             return
+        first = self._last_re_request_s < self._last_imu_s
         self._last_re_request_s = now
         self.counters["streams_re_requested"] += 1
-        log.warning("no IMU from the flight controller for %.1f s while it is connected "
-                    "(rebooted, or its stream rates were changed): requesting its streams "
-                    "again", silent)
+        log.log(logging.WARNING if first else logging.DEBUG,
+                "no IMU from the flight controller for %.1f s while it is connected: "
+                "requesting its streams again (every %.0f s while it stays silent)",
+                silent, _RE_REQUEST_S)
         st.request(self._stream_requests())
 
     def _apply_params(self) -> None:
@@ -447,6 +465,7 @@ class ServiceCore:
         self._rate_changing = False
         self._last_fix_us = None
         self._next_pub_us = self._next_acc_us = 0  # the schedule is on the FC clock
+        self.timesync.reset()  # its offset was to the old boot's clock
         if self.decoder is not None:
             self.decoder.reset()
 
@@ -462,8 +481,9 @@ class ServiceCore:
         if fc is None:
             return []
         send = fc.profile.needs_origin if o.send is None else o.send
-        if (not send or self.origin_confirmed or self._origin_tries >= 10
-                or now - self._origin_sent < 2.0):
+        # every 2 s, after 10 tries every 10 s: until it answers (README)
+        if (not send or self.origin_confirmed
+                or now - self._origin_sent < (2.0 if self._origin_tries < 10 else 10.0)):
             return []
         self._origin_tries += 1
         self._origin_sent = now
@@ -484,6 +504,7 @@ class ServiceCore:
             s = dec.raw_imu(m)
         if s is None:
             return None
+        self._last_imu_s = now
         seen = self.fc_clock.observe(s.t_us, now)
         if seen:
             if seen == HELD:
@@ -503,6 +524,9 @@ class ServiceCore:
             est = self.estimator
         else:
             self._check_rate()
+            est = self.estimator  # rebuilt (or dropped: rate too low) by the check
+            if est is None:
+                return None
         e = est.push_imu(s)
         if e is None:
             return None
@@ -629,6 +653,8 @@ class ServiceCore:
             return True
         self._clock_mismatch += 1
         self.counters["position_clock_mismatch"] += 1
+        if d > 0:  # ahead: it would count as fresh long after the source stopped
+            self.counters["position_future"] += 1
         dec = self.decoder
         if self._clock_mismatch == 1:
             log.warning("position fix stamped %+.3f s from the flight controller's clock: "
@@ -705,7 +731,9 @@ class ServiceCore:
                     self.published["ODOMETRY"] += 1
                 if self.on_publish is not None:
                     self.on_publish(e)
-        if pub.accel and t >= self._next_acc_us:
+        # before the first fix the position and velocity it carries are unconstrained
+        if pub.accel and t >= self._next_acc_us and (
+                self._est_has_fix or self.s.position.source == "none"):
             self._next_acc_us = max(self._next_acc_us + self._acc_us, t + self._acc_us // 2)
             dest = "accel" if pub.accel_endpoint else "fc"
             out.append((dest, builder.local_position_ned_cov(e, est)))
@@ -740,6 +768,8 @@ class ServiceCore:
             return "IMU rate too low"
         if self.estimator is None:
             return "starting filters"
+        if not self.ready:
+            return "IMU stream stopped"
         if self.position_stale:
             return "position source stale"
         return "ok"
@@ -765,7 +795,8 @@ class ServiceCore:
             parts.append("published " + ",".join(f"{k}={v}" for k, v in
                                                  sorted(self.published.items())))
         dropped = {k: v for k, v in self.counters.items()
-                   if k in ("foreign_system", "handler_error", "position_other_sender") and v}
+                   if k in ("foreign_system", "handler_error", "position_other_sender",
+                            "position_future") and v}
         if self.decoder is not None:
             dropped.update({k: v for k, v in self.decoder.rejected.items() if v})
         if dropped:

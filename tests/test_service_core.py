@@ -162,3 +162,79 @@ def test_bad_samples_are_counted_not_fatal(hover):
     assert core.handle(bad) == []
     assert core.decoder.rejected["imu_non_finite"] == n + 1
     assert core.fc_clock.t_us == t - 1000  # a rejected sample never moves the FC clock
+
+
+def test_quick_ardupilot_reboot_with_its_default_streams_off_is_not_a_dead_end():
+    # ArduCopter's SRx_ defaults stream no IMU: after a reboot shorter than the heartbeat
+    # timeout only HEARTBEATs come, so the clock never goes back where the service looks
+    sim = sim_config()
+    sim = dataclasses.replace(sim, mavlink=dataclasses.replace(sim.mavlink,
+                                                               personality="ardupilot"))
+    loop = CoreLoop(sim, {"profile": "auto"})
+    loop.run(3.0)
+    n_od = len(loop.sent("ODOMETRY"))
+    assert n_od > 50
+    loop.vlink.schedule_reboot(down_s=1.0, stay_flying=True)
+    loop.run(4.0)
+    core = loop.core
+    assert core.counters["imu_stream_lost"] == 1
+    assert core.counters["fc_reboot"] == 1
+    od = loop.sent("ODOMETRY")[n_od:]
+    assert len(od) > 30 and od[-1].time_usec < 4_000_000  # on the new boot's clock
+    assert core.health() == "ok"
+
+
+def test_a_fix_stamped_in_the_future_does_not_keep_odometry_alive():
+    loop = CoreLoop()
+    loop.run(3.0)
+    core = loop.core
+    # one stray fix from the mocap bridge, stamped 100 s ahead of the FC clock
+    t = core.fc_clock.t_us + 100_000_000
+    m = M.MAVLink_att_pos_mocap_message(t, [1, 0, 0, 0], 0.0, 0.0, -1.0)
+    m._header = M.MAVLink_header(m.get_msgId(), srcSystem=1, srcComponent=158)
+    loop.vlink.mocap_stream.set_interval(-1)  # and then the motion capture drops out
+    loop.send(core.handle(m))
+    n0 = len(loop.sent("ODOMETRY"))
+    loop.run(1.5)
+    assert core.position_stale and core.health() == "position source stale"
+    assert len(loop.sent("ODOMETRY")) - n0 <= 0.5 * 50 + 2
+    assert core.counters["position_future"] == 1
+
+
+def test_nothing_is_published_before_the_first_fix():
+    loop = CoreLoop()
+    loop.vlink.mocap_stream.set_interval(-1)  # no motion capture yet
+    loop.run(2.5)
+    core = loop.core
+    assert core.estimator is not None and core.counters["publish_no_fix"] > 20
+    assert not loop.sent("ODOMETRY") and not loop.sent("LOCAL_POSITION_NED_COV")
+    loop.vlink.mocap_stream.set_interval(0)
+    loop.run(1.0)
+    assert len(loop.sent("ODOMETRY")) > 30 and len(loop.sent("LOCAL_POSITION_NED_COV")) > 30
+
+
+def test_fixes_on_another_clock_are_refused_then_taken_at_their_arrival(caplog):
+    """A motion-capture bridge that stamps on its own clock (3 s ahead of the FC's) while
+    ``position.clock`` says ``fc``: refused and counted, then taken at their arrival."""
+    loop = CoreLoop()
+    loop.vlink.mocap_stream.set_interval(-1)  # the simulator's own bridge is silent
+    core = loop.core
+    fed = 0
+    for _ in range(60):  # 3 s at 20 Hz
+        loop.run(0.05)
+        fc_now = core.fc_clock.t_us
+        if fc_now is None:
+            continue
+        p = loop.world.truth.pos_ned_m
+        m = M.MAVLink_att_pos_mocap_message(fc_now + 3_000_000, [1, 0, 0, 0], *p)
+        m._header = M.MAVLink_header(m.get_msgId(), srcSystem=1, srcComponent=158)
+        loop.send(core.handle(m))
+        fed += 1
+    assert core.counters["position_clock_mismatch"] == 10
+    assert core.counters["position_future"] == 10
+    assert core.decoder.clock_mode == "arrival"
+    assert "does not stamp on the flight controller's clock" in caplog.text
+    assert core.counters["position_fixes"] == fed - 10
+    od = loop.sent("ODOMETRY")
+    assert len(od) > 20
+    assert np.allclose([od[-1].x, od[-1].y, od[-1].z], loop.world.truth.pos_ned_m, atol=0.02)

@@ -154,6 +154,9 @@ class EdgeDecoder:
 
     # -- IMU ---------------------------------------------------------------------------
     def highres_imu(self, m: Any) -> ImuSample | None:
+        if m.id:  # another IMU instance: one IMU feeds the filters (their noise, their rate)
+            self._reject("imu_other_instance")
+            return None
         if (m.fields_updated & _HIGHRES_ACC_GYRO) != _HIGHRES_ACC_GYRO and m.fields_updated:
             self._reject("imu_fields_missing")
             return None
@@ -176,6 +179,9 @@ class EdgeDecoder:
     def raw_imu(self, m: Any) -> ImuSample | None:
         if not self.profile.raw_imu_scaled:
             self._reject("raw_imu_unscaled")
+            return None
+        if m.id:
+            self._reject("imu_other_instance")
             return None
         t = int(m.time_usec)
         if not self.imu_selector.accept("RAW_IMU", t):

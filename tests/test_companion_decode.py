@@ -161,3 +161,13 @@ def test_source_selector_after_an_fc_reboot_takes_the_fall_back_on_the_new_clock
     assert sel.accept("SCALED_IMU", 2_000_000)
     assert sel.accept("HIGHRES_IMU", 2_001_000)  # and the preferred one wins when back
     assert not sel.accept("SCALED_IMU", 2_002_000)
+
+
+def test_only_the_first_imu_instance_feeds_the_filters():
+    dec, _ = _dec()
+    imu1 = M.MAVLink_highres_imu_message(5, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F, 1)
+    assert dec.highres_imu(imu1) is None and dec.rejected["imu_other_instance"] == 1
+    imu0 = M.MAVLink_highres_imu_message(5, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F, 0)
+    assert dec.highres_imu(imu0) is not None
+    raw1 = M.MAVLink_raw_imu_message(5, 0, 0, -1000, 0, 0, 0, 0, 0, 0, 1, 0)
+    assert dec.raw_imu(raw1) is None and dec.rejected["imu_other_instance"] == 2

@@ -11,8 +11,10 @@ current one) gets the update it would have had::
 
     x_k += C_k S^-1 nu,   P_k -= C_k S^-1 C_k^T,   S = H P_m H^T + R,  nu = z - H x_m
 
-so later delayed fixes see corrected history too. The chain ``C_k`` is sequential; the
-updates of all the stored states are then applied at once (stacked matrix products).
+so later delayed fixes see corrected history too. The chain ``C_k`` is sequential (written in
+place into a preallocated buffer); the updates of all the stored states are then applied at
+once on ``[P_k; x_k^T]``, as the accelerometer block update does, over ring slices (no
+gather/scatter): a fix costs a few numpy calls per slot, not a dozen.
 ``H = [I, (t_m - t_k) I, 0]`` also covers a measurement time between two filter ticks
 (first-order in the sub-tick offset). ``S`` is 3x3: it is factored once (Cholesky, in
 plain floats) and the three axes are gated together.
@@ -45,7 +47,15 @@ if TYPE_CHECKING:
 __all__ = ["fuse_position"]
 
 _P, _V = Trans.POS, Trans.VEL
-_PV = slice(Trans.POS.start, Trans.VEL.stop)
+_N = Trans.N
+
+
+def _update_history(Px: np.ndarray, U: np.ndarray) -> None:
+    """``[P; x^T] -= U`` over a run of ring slots, then ``P <- (P + P^T) / 2`` per slot."""
+    Px -= U
+    P = Px[:, :_N]
+    np.add(P, P.transpose(0, 2, 1), out=P)  # numpy buffers the overlapping operand
+    P *= 0.5
 
 
 def _locked_out(f: TranslationalFilter, st: AidSourceStatus, t_meas_us: int) -> bool:
@@ -66,13 +76,17 @@ def fuse_position(
     m = f.history_index(t_meas_us)
     if m is None:
         return "too_old"
-    Pm = f.ring_P[m]
+    # [C; (H x_m)^T] = [P_m; x_m^T] H^T, C = P_m H^T, in the chain buffer's first slot;
+    # [S - R; (H x_m)^T] = [[H, 0], [0, 1]] [C; (H x_m)^T] (one product each, as in .accel)
     tau = (t_meas_us - f.ring_t[m]) * 1e-6
-    C = Pm[:, _P] + tau * Pm[:, _V]  # P_m H^T, H = [I, tau I, 0]
-    p0, p1, p2, v0, v1, v2 = f.ring_x[m][_PV].tolist()
+    f.pos_Ht_tau[:] = tau
+    f.pos_Ha_tau[:] = tau
+    D = f.pos_D
+    np.dot(f.ring_Px[m], f.pos_Ht, out=D[0])
+    (s00, s01, s02), (_, s11, s12), (_, _, s22), (h0, h1, h2) = (
+        np.dot(f.pos_Ha, D[0], out=f.S4).tolist())
     z0, z1, z2 = z
-    innov = (z0 - (p0 + tau * v0), z1 - (p1 + tau * v1), z2 - (p2 + tau * v2))
-    (s00, s01, s02), (_, s11, s12), (_, _, s22) = (C[_P] + tau * C[_V]).tolist()
+    innov = (z0 - h0, z1 - h1, z2 - h2)
     s00 += r
     s11 += r
     s22 += r
@@ -108,43 +122,50 @@ def fuse_position(
         st.rejected = True
         st.n_rejected += 1
         return "gate"
-    n0, n1, n2 = innov
-    e0 = i00 * n0
-    e1 = i10 * n0 + i11 * n1
-    e2 = i20 * n0 + i21 * n1 + i22 * n2
-    w = np.array((i00 * e0 + i10 * e1 + i20 * e2, i11 * e1 + i21 * e2, i22 * e2))  # S^-1 nu
-    Linv = np.array(((i00, 0.0, 0.0), (i10, i11, 0.0), (i20, i21, i22)))
-    # the chain C_k = A_k C_{k-1} from the measurement's slot to the live one (sequential)
+    # S^-1 = L^-T L^-1, written flat
+    f.sinv_flat[:] = (
+        i00 * i00 + i10 * i10 + i20 * i20, i10 * i11 + i20 * i21, i20 * i22,
+        i10 * i11 + i20 * i21, i11 * i11 + i21 * i21, i21 * i22,
+        i20 * i22, i21 * i22, i22 * i22)
+    # the chain C_k = A_k C_{k-1} from the measurement's slot to the live one (sequential),
+    # written in place into D[i] = [C_k; -nu^T] (no per-slot allocation)
     n = f.ring_len
     head = f.head
-    slots = [m]
-    Cs = [C]
+    C = D[0, :_N]
+    t3, t13 = f.pos_t3, f.pos_t13
+    dot = np.dot
     k = m
+    i = 0
     while k != head:
         k += 1
         if k == n:
             k = 0
-        C = f.ring_F[k] @ C
+        i += 1
+        Cn = D[i, :_N]
+        dot(f.ring_F[k], C, out=Cn)
         if f.ring_block[k]:
-            C -= f.ring_Kt[k].T @ (f.ring_Hb[k] @ C)
+            dot(f.ring_Hb[k], Cn, out=t3)
+            dot(f.ring_Kt[k].T, t3, out=t13)
+            Cn -= t13
         else:
             for j in range(f.ring_nk[k]):
-                C -= np.outer(f.ring_K[k, j], f.ring_H[k, j] @ C)
-        slots.append(k)
-        Cs.append(C)
-    # every state's update at once: x_k += C_k S^-1 nu, P_k -= Y_k^T Y_k (Y_k = L^-1 C_k^T)
-    Cst = np.stack(Cs)  # (n_slots, N, 3)
-    dx = Cst @ w
-    Y = Linv @ Cst.transpose(0, 2, 1)
-    dP = Y.transpose(0, 2, 1) @ Y
-    if len(slots) > 1:  # the stored history (not the live state)
-        hist = slots[:-1]
-        Ph = f.ring_P[hist] - dP[:-1]
-        f.ring_P[hist] = 0.5 * (Ph + Ph.transpose(0, 2, 1))
-        f.ring_x[hist] += dx[:-1]
-    f.x += dx[-1]
+                Cn -= np.outer(f.ring_K[k, j], f.ring_H[k, j] @ Cn)
+        C = Cn
+    ns = i + 1
+    # every state's update at once (Px = [P; x^T] per slot, as in .accel):
+    # [P_k; x_k^T] -= [C_k; -nu^T] S^-1 C_k^T  (P_k -= C_k S^-1 C_k^T, x_k += C_k S^-1 nu)
+    Ds = D[:ns]
+    Ds[:, _N] = (-innov[0], -innov[1], -innov[2])
+    U = Ds @ (f.sinv @ Ds[:, :_N].transpose(0, 2, 1))  # (ns, N + 1, N)
+    if ns > 1:  # the stored history (not the live state): slots m .. head - 1, maybe wrapped
+        if m < head:
+            _update_history(f.ring_Px[m:head], U[:-1])
+        else:
+            _update_history(f.ring_Px[m:], U[: n - m])
+            if head:
+                _update_history(f.ring_Px[:head], U[n - m : ns - 1])
+    f.Px -= U[-1]
     P = f.P
-    P -= dP[-1]
     P += P.T
     P *= 0.5
     f.ring_Px[head] = f.Px

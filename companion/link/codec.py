@@ -14,7 +14,9 @@ packet first, which lets one forged packet block the real stream).
 
 from __future__ import annotations
 
+import binascii
 import hashlib
+import operator
 import struct
 import time
 from collections import deque
@@ -26,7 +28,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from dynest.companion.errors import InputError
 from dynest.companion.link.base import LinkStats, SigningConfig, load_signing_key
 
-__all__ = ["Codec", "MAVLINK_SIGNING_EPOCH", "signing_timestamp", "DUPLICATE_WINDOW"]
+__all__ = ["Codec", "MAVLINK_SIGNING_EPOCH", "signing_timestamp", "DUPLICATE_WINDOW",
+           "fast_decode", "FAST_DECODE_IDS"]
 
 MAVLINK_SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z, signing time unit 10 us
 DUPLICATE_WINDOW = 8  # packets remembered per (system, component)
@@ -39,6 +42,87 @@ _BAD = mavlink2.MAVLink_bad_data
 _UNKNOWN = mavlink2.MAVLink_unknown
 _EXPECTED0 = mavlink2.HEADER_LEN_V1 + 2
 _STAMP = struct.Struct("<IH")
+
+
+# -- fast decode of the high-rate messages --------------------------------------------
+# ``MAVLink.decode`` costs ~8 us a packet, most of it generic Python (the header struct, CRC
+# buffer copies, per-field reordering loops); these streams arrive at 2.6 kHz together.
+FAST_DECODE_IDS = (
+    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink2.MAVLINK_MSG_ID_ATT_POS_MOCAP,
+    mavlink2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS,
+)
+_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def _crc_binascii(buf: bytes, extra: int) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25) of ``buf + [extra]``: the reflected CRC-CCITT is the
+    bit-reversed ``crc_hqx`` (unreflected, same polynomial) of the bit-reversed bytes."""
+    c = binascii.crc_hqx((buf + bytes((extra,))).translate(_REV8), 0xFFFF)
+    return _REV8[c >> 8] | (_REV8[c & 0xFF] << 8)
+
+
+_mcrf4xx = mavlink2.mcrf4xx  # fastcrc's, as pymavlink uses it; None when not installed
+
+
+def _crc_fastcrc(buf: bytes, extra: int) -> int:
+    return _mcrf4xx(bytes((extra,)), _mcrf4xx(buf, 0xFFFF))
+
+
+_crc = _crc_fastcrc if _mcrf4xx is not None else _crc_binascii
+
+
+def _field_builder(cls: type) -> Callable[[tuple], Any]:
+    """The wire tuple -> constructor arguments, as ``MAVLink.decode`` reorders them."""
+    if any(t.startswith("char") for t in cls.fieldtypes):
+        raise ValueError(f"{cls.msgname}: char fields are not on the fast path")
+    lens = cls.lengths
+    if sum(lens) == len(lens):  # no arrays: the wire order permuted
+        return operator.itemgetter(*cls.orders)
+    parts = []
+    for order in cls.orders:
+        tip, n = sum(lens[:order]), lens[order]
+        parts.append((tip, n))
+    return lambda t: [t[a] if n == 1 else list(t[a : a + n]) for a, n in parts]
+
+
+_FAST = {
+    i: (c, c.crc_extra, c.unpacker, c.unpacker.size, _field_builder(c))
+    for i in FAST_DECODE_IDS
+    for c in (mavlink2.mavlink_map[i],)
+}
+_HEADER = mavlink2.MAVLink_header
+
+
+def fast_decode(data: bytes) -> Any | None:
+    """``MAVLink.decode(bytearray(data))`` for one unsigned MAVLink2 packet of a
+    :data:`FAST_DECODE_IDS` message (the same message object: fields, header, ``_msgbuf``,
+    ``_payload``, ``_crc``); None for anything else, a bad CRC included (the caller then runs
+    pymavlink's decode, which raises its own errors). Not for a signing link (the signature
+    policy is pymavlink's)."""
+    n = len(data)
+    if n < 12 or data[0] != _V2 or data[2] or n != data[1] + 12:
+        return None
+    mid = data[7] | (data[8] << 8) | (data[9] << 16)
+    entry = _FAST.get(mid)
+    if entry is None:
+        return None
+    cls, extra, unpacker, size, fields = entry
+    crc = data[n - 2] | (data[n - 1] << 8)
+    if _crc(data[1 : n - 2], extra) != crc:
+        return None
+    mlen = n - 12
+    if mlen >= size:
+        t = unpacker.unpack_from(data, 10)
+    else:  # MAVLink2 trims the payload's trailing zeros
+        t = unpacker.unpack(bytes(data[10 : 10 + mlen]) + bytes(size - mlen))
+    m = cls(*fields(t))
+    buf = bytearray(data)
+    m._msgbuf = buf
+    m._payload = buf[6:-2]  # sic: what pymavlink stores for MAVLink2 too
+    m._crc = crc
+    m._header = _HEADER(mid, 0, data[3], mlen, data[4], data[5], data[6])
+    return m
 
 
 def signing_timestamp(unix_s: float) -> int:
@@ -149,8 +233,9 @@ class Codec:
 
         Fast path: a datagram holding exactly one well-framed packet (what ArduPilot, PX4
         and mavlink-router send) goes straight to ``MAVLink.decode``, skipping pymavlink's
-        byte-stream framing (about half of its per-packet cost); anything else takes the
-        general path.
+        byte-stream framing (about half of its per-packet cost), or, for the high-rate
+        messages on an unsigned link, to :func:`fast_decode` (half the rest); anything else
+        takes the general path.
         """
         n = len(data)
         if n >= 8:
@@ -163,8 +248,11 @@ class Codec:
                 plen = 0
             if plen == n:
                 self.stats.bytes_rx += n
+                mav = self.mav
                 try:
-                    m = self.mav.decode(bytearray(data))
+                    m = fast_decode(data) if mav.signing.secret_key is None else None
+                    if m is None:
+                        m = mav.decode(bytearray(data))
                 except mavlink2.MAVError as exc:
                     m = _BAD(data, exc.message)
                 except Exception:  # noqa: BLE001

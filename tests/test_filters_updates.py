@@ -16,7 +16,7 @@ import numpy as np
 from dynest.filters import FilterConfig
 from dynest.filters.layout import Rot, Trans
 from dynest.filters.quat import qerror, qnormalize, rotmat
-from dynest.filters.rotational import gyro
+from dynest.filters.rotational import attitude, gyro
 from dynest.filters.rotational.filter import RotationalFilter
 from dynest.filters.translational import accel
 from dynest.filters.translational.filter import TranslationalFilter
@@ -62,6 +62,23 @@ def test_gyro_block_equals_sequential_scalar_updates():
         np.testing.assert_allclose(qerror(a.q, b.q), 0.0, atol=1e-13)
         assert a.status_gyro.innovation[0] == b.status_gyro.innovation[0]  # same prior
         assert a.status_gyro.fused and not a.status_gyro.rejected
+        np.linalg.cholesky(a.P)
+
+
+def test_attitude_block_equals_the_previous_sequential_scalar_updates():
+    for seed in range(4):
+        a, b = _rot(seed), _rot(seed)
+        rng = np.random.default_rng(100 + seed)
+        q_meas = qnormalize(tuple(np.array(a.q) + 0.02 * rng.normal(size=4)))
+        z = qerror(a.q, q_meas)
+        assert attitude.fuse_attitude(a, 1000, q_meas)  # the block
+        attitude._fuse_sequential(b, z)  # the formulation before the block
+        b.inject()
+        np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(a.xk, b.xk, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(qerror(a.q, b.q), 0.0, atol=1e-13)
+        assert not np.array_equal(a.xk, _rot(seed).xk)  # it did correct the state
+        assert a.status_attitude.fused and not np.any(a.dx)
         np.linalg.cholesky(a.P)
 
 

@@ -51,6 +51,8 @@ class RotationalFilter:
         self.gyro_G = np.zeros((3, 2))
         self.F_att_buf = np.zeros(9)  # the predict's attitude block, flat, then copied in
         self.gyro_Y3 = np.zeros((3, Rot.N))
+        self.att_G = np.zeros((4, 3))  # attitude block update: [L^-1; e^T L^-1] -> [Y; dx^T]
+        self.att_Y4 = np.zeros((4, Rot.N))
         self.R_pred = rotmat(q0)
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
         self._bind()
@@ -64,6 +66,12 @@ class RotationalFilter:
         self.gyro_Y_T = self.gyro_Y.T
         self.gyro_dtheta = Y3[2, Rot.THETA]
         self.gyro_dkin = Y3[2, Rot.KIN]
+        self.P_theta = self.P[Rot.THETA]  # rows = columns (P symmetric)
+        self.att_G_flat = self.att_G.reshape(-1)
+        self.att_Y = self.att_Y4[:3]
+        self.att_Y_T = self.att_Y.T
+        self.att_dtheta = self.att_Y4[3, Rot.THETA]
+        self.att_dkin = self.att_Y4[3, Rot.KIN]
         self.F_T = self.F.T
         self.F_att = self.F[Rot.THETA, Rot.THETA]
         self.F_att_src = self.F_att_buf.reshape(3, 3)

@@ -29,6 +29,7 @@ filters twice.
 from __future__ import annotations
 
 import math
+import operator
 from collections import Counter
 from typing import Any
 
@@ -156,6 +157,8 @@ class EdgeDecoder:
         self._out_lo = outputs.pwm_min
         self._out_scale = tuple(
             1.0 / (hi - lo) for lo, hi in zip(outputs.pwm_min, outputs.pwm_max, strict=True))
+        # the four mapped SERVO_OUTPUT_RAW fields in one C call (AttributeError if absent)
+        self._servo_pwm = operator.attrgetter(*(f"servo{c}_raw" for c in outputs.channels))
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -223,11 +226,8 @@ class EdgeDecoder:
         t = self.clock.unwrap(int(m.time_usec))
         if not self.actuator_selector.accept("SERVO_OUTPUT_RAW", t):
             return None
-        raw = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw, m.servo5_raw,
-               m.servo6_raw, m.servo7_raw, m.servo8_raw)
-        idx = self._out_idx
         try:
-            pwm = tuple(raw[i] if i < 8 else getattr(m, f"servo{i + 1}_raw") for i in idx)
+            pwm = self._servo_pwm(m)
         except AttributeError:
             self._reject("servo_channel_missing")
             return None
@@ -246,15 +246,23 @@ class EdgeDecoder:
 
     def _normalised(self, t: int, pwm: tuple[float, ...]) -> MotorOutputSample | None:
         lo, sc = self._out_lo, self._out_scale
-        u = tuple((pwm[k] - lo[k]) * sc[k] for k in range(4))
-        for v in u:
-            if not -0.05 <= v <= 1.05:  # disarmed outputs (0 / 900 us) read as 0
-                if v < -0.05:
-                    return MotorOutputSample(t, (0.0, 0.0, 0.0, 0.0))
-                self._reject("actuator_out_of_range")
-                return None
-        return MotorOutputSample(t, tuple(0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
-                                          for v in u))
+        u0 = (pwm[0] - lo[0]) * sc[0]
+        u1 = (pwm[1] - lo[1]) * sc[1]
+        u2 = (pwm[2] - lo[2]) * sc[2]
+        u3 = (pwm[3] - lo[3]) * sc[3]
+        if not (-0.05 <= u0 <= 1.05 and -0.05 <= u1 <= 1.05 and -0.05 <= u2 <= 1.05
+                and -0.05 <= u3 <= 1.05):
+            for v in (u0, u1, u2, u3):  # the first output out of range decides
+                if not -0.05 <= v <= 1.05:  # disarmed outputs (0 / 900 us) read as 0
+                    if v < -0.05:
+                        return MotorOutputSample(t, (0.0, 0.0, 0.0, 0.0))
+                    break
+            self._reject("actuator_out_of_range")
+            return None
+        return MotorOutputSample(t, (0.0 if u0 < 0.0 else (1.0 if u0 > 1.0 else u0),
+                                     0.0 if u1 < 0.0 else (1.0 if u1 > 1.0 else u1),
+                                     0.0 if u2 < 0.0 else (1.0 if u2 > 1.0 else u2),
+                                     0.0 if u3 < 0.0 else (1.0 if u3 > 1.0 else u3)))
 
     # -- position ----------------------------------------------------------------------
     def _position_time(self, stamp_us: int, fc_now_us: int | None) -> int | None:

@@ -151,3 +151,38 @@ def test_timesync_answers_on_the_fc_clock_and_measures_the_offset():
     assert ts.offset_us == pytest.approx(15e6, abs=1.0)
     assert ts.rtt_us == pytest.approx(1000.0)
     assert ts.to_fc_us(1e6) == pytest.approx(16e6, abs=1.0)
+
+
+def _normalised_reference(dec, t, pwm):
+    """The formulation before the unrolled one (generator expressions over the 4 motors)."""
+    lo, sc = dec._out_lo, dec._out_scale
+    u = tuple((pwm[k] - lo[k]) * sc[k] for k in range(4))
+    for v in u:
+        if not -0.05 <= v <= 1.05:
+            if v < -0.05:
+                return (t, (0.0, 0.0, 0.0, 0.0))
+            return None
+    return (t, tuple(0.0 if v < 0.0 else (1.0 if v > 1.0 else v) for v in u))
+
+
+def test_servo_outputs_match_the_reference_normalisation():
+    import random
+
+    rng = random.Random(4)
+    dec, _ = _dec(outputs=OutputMap((3, 1, 8, 12), (1100.0, 1000.0, 990.0, 1005.0),
+                                    (1900.0, 2000.0, 2010.0, 1950.0), "configured"))
+    specials = (0, 900, 950, 1000, 1100, 1900, 2000, 2040, 2100, 65535)
+    for k in range(3000):
+        raw = [rng.choice(specials) if rng.random() < 0.3 else rng.randrange(900, 2100)
+               for _ in range(16)]
+        m = M.MAVLink_servo_output_raw_message(1000 + k, 0, *raw)
+        s = dec.servo_output_raw(m)
+        ref = _normalised_reference(dec, 1000 + k, (raw[2], raw[0], raw[7], raw[11]))
+        got = None if s is None else (s.t_us, s.outputs)
+        assert repr(got) == repr(ref)  # -0.0 and 0.0 told apart
+    for v in (math.nan, -0.0, math.inf, -math.inf, 1e30):
+        pwm = (1500.0, v, 1500.0, 1500.0)
+        got = dec._normalised(7, pwm)
+        assert repr(None if got is None else (got.t_us, got.outputs)) == repr(
+            _normalised_reference(dec, 7, pwm))
+    assert dec.rejected["actuator_out_of_range"] > 0

@@ -68,8 +68,8 @@ def _rotation(q: tuple[float, float, float, float]) -> np.ndarray:
 
 def _floor(c: np.ndarray) -> np.ndarray:
     c = 0.5 * (c + c.T)
-    d = np.diag(c).copy()
-    np.fill_diagonal(c, np.maximum(d, _VAR_FLOOR))
+    d = c.reshape(-1)[:: c.shape[0] + 1]  # the diagonal, a strided view (c is new)
+    np.maximum(d, _VAR_FLOOR, out=d)
     return c
 
 

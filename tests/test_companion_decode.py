@@ -186,3 +186,20 @@ def test_servo_outputs_match_the_reference_normalisation():
         assert repr(None if got is None else (got.t_us, got.outputs)) == repr(
             _normalised_reference(dec, 7, pwm))
     assert dec.rejected["actuator_out_of_range"] > 0
+
+
+def test_covariance_floor_matches_the_previous_form():
+    import numpy as np
+
+    from dynest.companion.publish import _VAR_FLOOR, _floor
+
+    rng = np.random.default_rng(2)
+    for n in (3, 6, 9):
+        for _ in range(20):
+            c = rng.normal(size=(n, n)) * 1e-6
+            c[rng.integers(0, n), rng.integers(0, n)] = rng.choice([np.nan, -1.0, 0.0])
+            ref = 0.5 * (c + c.T)
+            np.fill_diagonal(ref, np.maximum(np.diag(ref).copy(), _VAR_FLOOR))
+            c0 = c.copy()
+            np.testing.assert_array_equal(_floor(c), ref)
+            np.testing.assert_array_equal(c, c0)  # the input is left alone

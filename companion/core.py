@@ -47,7 +47,7 @@ from dynest.companion.profiles import (
     profile_for,
 )
 from dynest.companion.publish import OdometryBuilder, OdometryState
-from dynest.companion.samples import CommandSample
+from dynest.companion.samples import make_command_sample
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
 from dynest.filters.estimator import DynamicEstimator, Estimate
@@ -549,7 +549,7 @@ class ServiceCore:
         if s is None or self.estimator is None:
             return
         t, r, p, y = unmix(s.outputs)
-        self.estimator.push_command(CommandSample(s.t_us, t, r, p, y))
+        self.estimator.push_command(make_command_sample(s.t_us, t, r, p, y))
 
     def _position(self, m: Any, src_sys: int, src_comp: int) -> None:
         ps = self.s.position

@@ -42,6 +42,8 @@ from dynest.companion.samples import (
     ImuSample,
     MotorOutputSample,
     PositionSample,
+    make_imu_sample,
+    make_motor_output_sample,
 )
 from dynest.companion.settings import PositionSettings
 
@@ -176,7 +178,7 @@ class EdgeDecoder:
         t = int(m.time_usec)
         if not self.imu_selector.accept("HIGHRES_IMU", t):
             return None
-        return ImuSample(t, (ax, ay, az), (gx, gy, gz))
+        return make_imu_sample(t, (ax, ay, az), (gx, gy, gz))
 
     def scaled_imu(self, m: Any) -> ImuSample | None:
         t = self.clock.unwrap_ms(int(m.time_boot_ms))
@@ -259,10 +261,10 @@ class EdgeDecoder:
                     break
             self._reject("actuator_out_of_range")
             return None
-        return MotorOutputSample(t, (0.0 if u0 < 0.0 else (1.0 if u0 > 1.0 else u0),
-                                     0.0 if u1 < 0.0 else (1.0 if u1 > 1.0 else u1),
-                                     0.0 if u2 < 0.0 else (1.0 if u2 > 1.0 else u2),
-                                     0.0 if u3 < 0.0 else (1.0 if u3 > 1.0 else u3)))
+        return make_motor_output_sample(t, (0.0 if u0 < 0.0 else (1.0 if u0 > 1.0 else u0),
+                                            0.0 if u1 < 0.0 else (1.0 if u1 > 1.0 else u1),
+                                            0.0 if u2 < 0.0 else (1.0 if u2 > 1.0 else u2),
+                                            0.0 if u3 < 0.0 else (1.0 if u3 > 1.0 else u3)))
 
     # -- position ----------------------------------------------------------------------
     def _position_time(self, stamp_us: int, fc_now_us: int | None) -> int | None:

@@ -73,3 +73,44 @@ class PositionSample:
     t_us: int
     pos_ned_m: Vec3
     std_m: float | None = None  # 1-sigma per axis if the source states it
+
+
+# -- hot-path constructors ----------------------------------------------------------------
+# ``Cls(...)`` of a frozen slotted dataclass sets each field through ``object.__setattr__``
+# (~0.25 us a field); these build the same frozen objects through the slot descriptors (as
+# ``filters.estimator._new_estimate``), for the samples made at the IMU and actuator rates.
+_new = object.__new__
+_I_T, _I_A, _I_G = (ImuSample.__dict__[n].__set__
+                    for n in ("t_us", "accel_frd_m_s2", "gyro_frd_rad_s"))
+_M_T, _M_U = (MotorOutputSample.__dict__[n].__set__ for n in ("t_us", "outputs"))
+_C_T, _C_TH, _C_R, _C_P, _C_Y = (CommandSample.__dict__[n].__set__
+                                 for n in ("t_us", "thrust", "roll", "pitch", "yaw"))
+
+
+def make_imu_sample(t_us: int, accel: Vec3, gyro: Vec3) -> ImuSample:
+    """``ImuSample(t_us, accel, gyro)``."""
+    s = _new(ImuSample)
+    _I_T(s, t_us)
+    _I_A(s, accel)
+    _I_G(s, gyro)
+    return s
+
+
+def make_motor_output_sample(t_us: int, outputs: tuple[float, ...]) -> MotorOutputSample:
+    """``MotorOutputSample(t_us, outputs)``."""
+    s = _new(MotorOutputSample)
+    _M_T(s, t_us)
+    _M_U(s, outputs)
+    return s
+
+
+def make_command_sample(t_us: int, thrust: float, roll: float, pitch: float,
+                        yaw: float) -> CommandSample:
+    """``CommandSample(t_us, thrust, roll, pitch, yaw)``."""
+    s = _new(CommandSample)
+    _C_T(s, t_us)
+    _C_TH(s, thrust)
+    _C_R(s, roll)
+    _C_P(s, pitch)
+    _C_Y(s, yaw)
+    return s

@@ -203,3 +203,22 @@ def test_covariance_floor_matches_the_previous_form():
             c0 = c.copy()
             np.testing.assert_array_equal(_floor(c), ref)
             np.testing.assert_array_equal(c, c0)  # the input is left alone
+
+
+def test_hot_path_sample_constructors_build_the_same_frozen_objects():
+    import dataclasses
+
+    from dynest.companion import samples as S
+
+    cases = [
+        (S.make_imu_sample(5, (0.1, 0.2, -9.8), (0.01, 0.02, 0.03)),
+         S.ImuSample(5, (0.1, 0.2, -9.8), (0.01, 0.02, 0.03))),
+        (S.make_motor_output_sample(6, (0.5, 0.4, 0.6, 0.5)),
+         S.MotorOutputSample(6, (0.5, 0.4, 0.6, 0.5))),
+        (S.make_command_sample(7, 0.5, -0.1, 0.2, 0.0), S.CommandSample(7, 0.5, -0.1, 0.2, 0.0)),
+    ]
+    for fast, ref in cases:
+        assert type(fast) is type(ref) and fast == ref and hash(fast) == hash(ref)
+        assert repr(fast) == repr(ref)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            fast.t_us = 0

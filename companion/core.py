@@ -627,6 +627,7 @@ class ServiceCore:
         builder = self.builder
         pub = self.s.publish
         t = e.t_us
+        cov = None  # DynamicEstimator.covariances(), symmetrised copies: idempotent
         if t >= self._next_pub_us:
             self._next_pub_us = max(self._next_pub_us + self._pub_us, t + self._pub_us // 2)
             if self._last_fix_us is None or not self._est_has_fix:
@@ -643,19 +644,20 @@ class ServiceCore:
                 st.quality = max(1, min(100, int(round(100.0 * (1.25 - age)))))
                 st.reset_counter = self._reset_counter()
                 kind = pub.message if pub.message != "auto" else self.fc.profile.odometry_message
+                cov = est.covariances()  # once per tick for every message built
                 if kind == "vision":
-                    for msg in builder.vision(e, est, st):
+                    for msg in builder.vision(e, est, st, cov):
                         out.append(("fc", msg))
                     self.published["VISION_POSITION_ESTIMATE"] += 1
                 else:
-                    out.append(("fc", builder.odometry(e, est, st)))
+                    out.append(("fc", builder.odometry(e, est, st, cov)))
                     self.published["ODOMETRY"] += 1
                 if self.on_publish is not None:
                     self.on_publish(e)
         if pub.accel and t >= self._next_acc_us:
             self._next_acc_us = max(self._next_acc_us + self._acc_us, t + self._acc_us // 2)
             dest = "accel" if pub.accel_endpoint else "fc"
-            out.append((dest, builder.local_position_ned_cov(e, est)))
+            out.append((dest, builder.local_position_ned_cov(e, est, cov)))
             self.published["LOCAL_POSITION_NED_COV"] += 1
         return out
 

@@ -73,6 +73,12 @@ def _floor(c: np.ndarray) -> np.ndarray:
     return c
 
 
+def _floor_diag(v: float) -> float:
+    """A diagonal entry as ``_floor`` makes it (``np.maximum``: NaN stays NaN)."""
+    v = 0.5 * (v + v)
+    return _VAR_FLOOR if v < _VAR_FLOOR else v
+
+
 @dataclass(slots=True)
 class OdometryState:
     """What the publisher keeps between messages: the reset counter and the quality."""
@@ -88,35 +94,58 @@ class OdometryBuilder:
         self.profile = profile
         self.yaw_rate_var = yaw_rate_var
 
-    def _blocks(self, est: Estimate, f: DynamicEstimator):
-        P_rot, P_tr = f.covariances()
+    def _blocks(self, est: Estimate, f: DynamicEstimator, cov=None):
+        P_rot, P_tr = f.covariances() if cov is None else cov
         R = _rotation(est.q_ned_from_body)
         pose = np.zeros((6, 6))
         pose[:3, :3] = P_tr[Trans.POS, Trans.POS]
         pose[3:, 3:] = P_rot[Rot.THETA, Rot.THETA]
         return P_rot, P_tr, R, _floor(pose)
 
-    def odometry(self, est: Estimate, f: DynamicEstimator, st: OdometryState) -> M.MAVLink_message:
-        P_rot, P_tr, R, pose = self._blocks(est, f)
-        v_ned = np.array(est.vel_ned_m_s)
-        v_body = R.T @ v_ned
-        twist = np.zeros((6, 6))
-        twist[:3, :3] = R.T @ P_tr[Trans.VEL, Trans.VEL] @ R
-        twist[3:5, 3:5] = P_rot[Rot.OMEGA, Rot.OMEGA]
-        twist[5, 5] = self.yaw_rate_var
+    def odometry(self, est: Estimate, f: DynamicEstimator, st: OdometryState,
+                 cov: tuple[np.ndarray, np.ndarray] | None = None) -> M.MAVLink_message:
+        """``cov``: ``f.covariances()`` when the caller has them already (one publish tick).
+
+        The two 6x6 covariances are block diagonal: their upper triangles are assembled
+        from the blocks in floats (``_floor`` of the 6x6, element by element), a numpy call
+        per block instead of a dozen per matrix (50 Hz, the IMU tick's budget).
+        """
+        P_rot, P_tr = f.covariances() if cov is None else cov
+        R = _rotation(est.q_ned_from_body)
+        RT = R.T
+        v_body = RT @ np.array(est.vel_ned_m_s)
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = P_tr[:3, :3].tolist()
+        (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = P_rot[:3, :3].tolist()
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = (
+            RT @ P_tr[Trans.VEL, Trans.VEL] @ R).tolist()
+        (d00, d01), (d10, d11) = P_rot[Rot.OMEGA, Rot.OMEGA].tolist()
+        fl = _floor_diag
+        pose = [fl(a00), 0.5 * (a01 + a10), 0.5 * (a02 + a20), 0.0, 0.0, 0.0,
+                fl(a11), 0.5 * (a12 + a21), 0.0, 0.0, 0.0,
+                fl(a22), 0.0, 0.0, 0.0,
+                fl(b00), 0.5 * (b01 + b10), 0.5 * (b02 + b20),
+                fl(b11), 0.5 * (b12 + b21),
+                fl(b22)]
+        twist = [fl(c00), 0.5 * (c01 + c10), 0.5 * (c02 + c20), 0.0, 0.0, 0.0,
+                 fl(c11), 0.5 * (c12 + c21), 0.0, 0.0, 0.0,
+                 fl(c22), 0.0, 0.0, 0.0,
+                 fl(d00), 0.5 * (d01 + d10), 0.0,
+                 fl(d11), 0.0,
+                 fl(self.yaw_rate_var)]
+        vb0, vb1, vb2 = v_body.tolist()
         p, w = est.pos_ned_m, est.omega_frd_rad_s
         p_ = self.profile
         return M.MAVLink_odometry_message(
             est.t_us, p_.odometry_frame_id, p_.odometry_child_frame_id,
             p[0], p[1], p[2], list(est.q_ned_from_body),
-            float(v_body[0]), float(v_body[1]), float(v_body[2]), w[0], w[1], w[2],
-            upper_triangle(pose), upper_triangle(_floor(twist)),
+            vb0, vb1, vb2, w[0], w[1], w[2], pose, twist,
             st.reset_counter & 0xFF, p_.estimator_type, st.quality,
         )
 
-    def vision(self, est: Estimate, f: DynamicEstimator, st: OdometryState
+    def vision(self, est: Estimate, f: DynamicEstimator, st: OdometryState,
+               cov: tuple[np.ndarray, np.ndarray] | None = None,
                ) -> tuple[M.MAVLink_message, M.MAVLink_message]:
-        _, P_tr, _, pose = self._blocks(est, f)
+        _, P_tr, _, pose = self._blocks(est, f, cov)
         p, v = est.pos_ned_m, est.vel_ned_m_s
         r, pi, y = quat_to_euler(est.q_ned_from_body)
         rc = st.reset_counter & 0xFF
@@ -127,22 +156,25 @@ class OdometryBuilder:
             est.t_us, v[0], v[1], v[2], vcov.reshape(-1).tolist(), rc)
         return pos, speed
 
-    def local_position_ned_cov(self, est: Estimate, f: DynamicEstimator) -> M.MAVLink_message:
+    def local_position_ned_cov(self, est: Estimate, f: DynamicEstimator,
+                               cov: tuple[np.ndarray, np.ndarray] | None = None,
+                               ) -> M.MAVLink_message:
         """Position, velocity and the filtered inertial acceleration (NED) with their
         covariance: acceleration = R (H v + d - a_T e_z) + g, propagated from the TDEKF's
         velocity, disturbance and thrust states (first order)."""
-        _, P_tr = f.covariances()
+        _, P_tr = f.covariances() if cov is None else cov
         R = _rotation(est.q_ned_from_body)
         H = np.array(f.trans.hv, dtype=float).reshape(3, 3)
         J = np.zeros((3, Trans.N))
         J[:, Trans.VEL] = R @ H
         J[:, Trans.DIST] = R
         J[:, Trans.A_T] = -R[:, 2]
-        cov = np.zeros((9, 9))
+        JP = J @ P_tr
+        cov = np.empty((9, 9))
         cov[:6, :6] = P_tr[:6, :6]
-        cov[6:, 6:] = J @ P_tr @ J.T
-        cov[6:, :6] = J @ P_tr[:, :6]
-        cov[:6, 6:] = cov[6:, :6].T
+        cov[6:, 6:] = JP @ J.T
+        cov[6:, :6] = JP[:, :6]
+        cov[:6, 6:] = JP[:, :6].T
         p, v, a = est.pos_ned_m, est.vel_ned_m_s, est.accel_ned_m_s2
         return M.MAVLink_local_position_ned_cov_message(
             est.t_us, M.MAV_ESTIMATOR_TYPE_VISION, p[0], p[1], p[2], v[0], v[1], v[2],

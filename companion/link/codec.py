@@ -91,7 +91,6 @@ _FAST = {
     for i in FAST_DECODE_IDS
     for c in (mavlink2.mavlink_map[i],)
 }
-_HEADER = mavlink2.MAVLink_header
 
 
 def fast_decode(data: bytes) -> Any | None:
@@ -121,7 +120,9 @@ def fast_decode(data: bytes) -> Any | None:
     m._msgbuf = buf
     m._payload = buf[6:-2]  # sic: what pymavlink stores for MAVLink2 too
     m._crc = crc
-    m._header = _HEADER(mid, 0, data[3], mlen, data[4], data[5], data[6])
+    h = m._header  # the constructor's MAVLink_header(mid), filled in (one object fewer)
+    h.mlen, h.seq, h.srcSystem, h.srcComponent = mlen, data[4], data[5], data[6]
+    h.compat_flags = data[3]
     return m
 
 

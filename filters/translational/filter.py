@@ -77,6 +77,7 @@ class TranslationalFilter:
         self.pos_D = np.zeros((nr, n + 1, 3))
         self.pos_t3 = np.zeros((3, 3))
         self.pos_t13 = np.zeros((n, 3))
+        self.pos_work = np.zeros((nr, n, n))
         # step_model's source rows: [[I 0] (constant); F_v (3x11)] then the 9 H entries
         nc = n + 1 - _V0
         self.rows_buf = np.zeros(6 * nc + 9)

@@ -50,12 +50,14 @@ _P, _V = Trans.POS, Trans.VEL
 _N = Trans.N
 
 
-def _update_history(Px: np.ndarray, U: np.ndarray) -> None:
-    """``[P; x^T] -= U`` over a run of ring slots, then ``P <- (P + P^T) / 2`` per slot."""
+def _update_history(Px: np.ndarray, U: np.ndarray, work: np.ndarray) -> None:
+    """``[P; x^T] -= U`` over a run of ring slots, then ``P <- (P + P^T) / 2`` per slot
+    (through ``work``: an in-place transposed add makes numpy copy the operand)."""
     Px -= U
     P = Px[:, :_N]
-    np.add(P, P.transpose(0, 2, 1), out=P)  # numpy buffers the overlapping operand
-    P *= 0.5
+    W = work[: len(P)]
+    np.add(P, P.transpose(0, 2, 1), out=W)
+    np.multiply(W, 0.5, out=P)
 
 
 def _locked_out(f: TranslationalFilter, st: AidSourceStatus, t_meas_us: int) -> bool:
@@ -158,16 +160,17 @@ def fuse_position(
     Ds[:, _N] = (-innov[0], -innov[1], -innov[2])
     U = Ds @ (f.sinv @ Ds[:, :_N].transpose(0, 2, 1))  # (ns, N + 1, N)
     if ns > 1:  # the stored history (not the live state): slots m .. head - 1, maybe wrapped
+        work = f.pos_work
         if m < head:
-            _update_history(f.ring_Px[m:head], U[:-1])
+            _update_history(f.ring_Px[m:head], U[:-1], work)
         else:
-            _update_history(f.ring_Px[m:], U[: n - m])
+            _update_history(f.ring_Px[m:], U[: n - m], work)
             if head:
-                _update_history(f.ring_Px[:head], U[n - m : ns - 1])
+                _update_history(f.ring_Px[:head], U[n - m : ns - 1], work)
     f.Px -= U[-1]
-    P = f.P
-    P += P.T
-    P *= 0.5
+    P, W = f.P, f.work
+    np.add(P, P.T, out=W)  # P <- (P + P^T) / 2 (not f.symmetrise: its counter stays)
+    np.multiply(W, 0.5, out=P)
     f.ring_Px[head] = f.Px
     mark_fused(st, t_meas_us)
     return None

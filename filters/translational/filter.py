@@ -67,13 +67,10 @@ class TranslationalFilter:
         self.ring_block = [False] * nr  # accel fused as one block (K^T: ring_Kt, H: ring_Hb)
         self.ring_Kt = np.zeros((nr, 3, n))
         self.ring_Hb = np.zeros((nr, 3, n))
-        # delayed position fusion (.position): H^T = [I; tau I; 0] and [[H, 0], [0, 1]] (tau
-        # on the views pos_Ht_tau, pos_Ha_tau), the chain [C_k; -nu^T] per slot, scratch
+        # delayed position fusion (.position): H^T = [I; tau I; 0] (tau on the view
+        # pos_Ht_tau), the chain [C_k; -nu^T] per slot, scratch
         self.pos_Ht = np.zeros((n, 3))
         self.pos_Ht[:3] = np.eye(3)
-        self.pos_Ha = np.zeros((4, n + 1))
-        self.pos_Ha[:3, :3] = np.eye(3)
-        self.pos_Ha[3, n] = 1.0
         self.pos_D = np.zeros((nr, n + 1, 3))
         self.pos_t3 = np.zeros((3, 3))
         self.pos_t13 = np.zeros((n, 3))
@@ -140,7 +137,6 @@ class TranslationalFilter:
         self.ring_x = self.ring_Px[:, n]
         self.ring_P = self.ring_Px[:, :n]
         self.pos_Ht_tau = self.pos_Ht.reshape(-1)[9:18:4]  # entries (3, 0), (4, 1), (5, 2)
-        self.pos_Ha_tau = self.pos_Ha.reshape(-1)[3 : 3 * (n + 2) : n + 2]  # (j, 3 + j)
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)

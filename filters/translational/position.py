@@ -12,9 +12,9 @@ current one) gets the update it would have had::
     x_k += C_k S^-1 nu,   P_k -= C_k S^-1 C_k^T,   S = H P_m H^T + R,  nu = z - H x_m
 
 so later delayed fixes see corrected history too. The chain ``C_k`` is sequential (written in
-place into a preallocated buffer); the updates of all the stored states are then applied at
-once on ``[P_k; x_k^T]``, as the accelerometer block update does, over ring slices (no
-gather/scatter): a fix costs a few numpy calls per slot, not a dozen.
+place into a preallocated buffer); the updates of all the stored states, the live one as the
+head slot, are then applied at once on ``[P_k; x_k^T]``, as the accelerometer block update
+does, over ring slices (no gather/scatter): a few numpy calls per slot, not a dozen.
 ``H = [I, (t_m - t_k) I, 0]`` also covers a measurement time between two filter ticks
 (first-order in the sub-tick offset). ``S`` is 3x3: it is factored once (Cholesky, in
 plain floats) and the three axes are gated together.
@@ -50,7 +50,7 @@ _P, _V = Trans.POS, Trans.VEL
 _N = Trans.N
 
 
-def _update_history(Px: np.ndarray, U: np.ndarray, work: np.ndarray) -> None:
+def _update_slots(Px: np.ndarray, U: np.ndarray, work: np.ndarray) -> None:
     """``[P; x^T] -= U`` over a run of ring slots, then ``P <- (P + P^T) / 2`` per slot
     (through ``work``: an in-place transposed add makes numpy copy the operand)."""
     Px -= U
@@ -78,15 +78,19 @@ def fuse_position(
     m = f.history_index(t_meas_us)
     if m is None:
         return "too_old"
-    # [C; (H x_m)^T] = [P_m; x_m^T] H^T, C = P_m H^T, in the chain buffer's first slot;
-    # [S - R; (H x_m)^T] = [[H, 0], [0, 1]] [C; (H x_m)^T] (one product each, as in .accel)
+    # [C; (H x_m)^T] = [P_m; x_m^T] H^T (C = P_m H^T) in the chain buffer's first slot, one
+    # product; S - R = H C = C_p + tau C_v in floats
     tau = (t_meas_us - f.ring_t[m]) * 1e-6
     f.pos_Ht_tau[:] = tau
-    f.pos_Ha_tau[:] = tau
     D = f.pos_D
     np.dot(f.ring_Px[m], f.pos_Ht, out=D[0])
-    (s00, s01, s02), (_, s11, s12), (_, _, s22), (h0, h1, h2) = (
-        np.dot(f.pos_Ha, D[0], out=f.S4).tolist())
+    rows = D[0].tolist()
+    (c00, c01, c02), (_, c11, c12), (_, _, c22), (v00, v01, v02), (_, v11, v12), (_, _, v22) = (
+        rows[:6])
+    s00, s01, s02 = c00 + tau * v00, c01 + tau * v01, c02 + tau * v02
+    s11, s12 = c11 + tau * v11, c12 + tau * v12
+    s22 = c22 + tau * v22
+    h0, h1, h2 = rows[_N]
     z0, z1, z2 = z
     innov = (z0 - h0, z1 - h1, z2 - h2)
     s00 += r
@@ -159,18 +163,15 @@ def fuse_position(
     Ds = D[:ns]
     Ds[:, _N] = (-innov[0], -innov[1], -innov[2])
     U = Ds @ (f.sinv @ Ds[:, :_N].transpose(0, 2, 1))  # (ns, N + 1, N)
-    if ns > 1:  # the stored history (not the live state): slots m .. head - 1, maybe wrapped
-        work = f.pos_work
-        if m < head:
-            _update_history(f.ring_Px[m:head], U[:-1], work)
-        else:
-            _update_history(f.ring_Px[m:], U[: n - m], work)
-            if head:
-                _update_history(f.ring_Px[:head], U[n - m : ns - 1], work)
-    f.Px -= U[-1]
-    P, W = f.P, f.work
-    np.add(P, P.T, out=W)  # P <- (P + P^T) / 2 (not f.symmetrise: its counter stays)
-    np.multiply(W, 0.5, out=P)
-    f.ring_Px[head] = f.Px
+    # slots m .. head (maybe wrapped); the live state joins as the head slot (the publish may
+    # have symmetrised P since end_tick stored it) and is read back
+    ring, work = f.ring_Px, f.pos_work
+    ring[head] = f.Px
+    if m <= head:
+        _update_slots(ring[m : head + 1], U, work)
+    else:
+        _update_slots(ring[m:], U[: n - m], work)
+        _update_slots(ring[: head + 1], U[n - m :], work)
+    f.Px[...] = ring[head]
     mark_fused(st, t_meas_us)
     return None

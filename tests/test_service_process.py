@@ -76,6 +76,15 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
     cfg = dataclasses.replace(sim, mavlink=dataclasses.replace(sim.mavlink,
                                                                peer=f"127.0.0.1:{port}"))
 
+    states = []
+
+    def drain() -> None:  # as systemd does: the kernel queues only max_dgram_qlen (10)
+        while True:
+            try:
+                states.append(notify.recv(4096).decode())
+            except BlockingIOError:
+                return
+
     async def fly() -> int:
         async with SimEndpoint(cfg, paced=False) as ep:
             deadline = time.monotonic() + 300
@@ -84,10 +93,12 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
                 assert time.monotonic() < deadline, "no odometry from dynest run"
                 await ep.advance(0.02)
                 await asyncio.sleep(0.002)  # real time for the other process
+                drain()
             proc.send_signal(signal.SIGTERM)  # mid-flight, streams still coming
             for _ in range(100):
                 await ep.advance(0.01)
                 await asyncio.sleep(0.002)
+                drain()
             return ep.stats.rx_by_name.get("ODOMETRY", 0)
 
     try:
@@ -98,12 +109,7 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert "Traceback" not in err and "stopping:" in err
-    states = []
-    while True:
-        try:
-            states.append(notify.recv(4096).decode())
-        except BlockingIOError:
-            break
+    drain()
     notify.close()
     keys = [line.split("=")[0] for st in states for line in st.splitlines()]
     assert keys.count("READY") == 1 and keys[-1] in ("STOPPING", "STATUS")

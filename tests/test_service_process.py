@@ -78,7 +78,7 @@ def test_sigterm_mid_flight_exits_cleanly_with_a_complete_tlog(tmp_path):
 
     states = []
 
-    def drain() -> None:  # as systemd does: the kernel queues only max_dgram_qlen (10)
+    def drain() -> None:  # as systemd does: the socket queues only net.unix.max_dgram_qlen
         while True:
             try:
                 states.append(notify.recv(4096).decode())

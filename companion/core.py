@@ -513,7 +513,6 @@ class ServiceCore:
             self._reboot()
             return self._start_session(now)
         self.imu_rate.add(s.t_us)
-        self._last_imu_s = now
         if not self.ready:
             self.ready = True
             log.info("flight controller streams flowing")

@@ -139,7 +139,6 @@ class ServiceCore:
         self.decoder: EdgeDecoder | None = None
         self.outputs_ready = False
         self.params: ParamReader | None = None
-        self.param_values: dict[str, float] = {}
         self.streams: StreamRequester | None = None
         self.estimator: DynamicEstimator | None = None
         self.estimator_rate_hz: float | None = None
@@ -166,7 +165,6 @@ class ServiceCore:
         acc_hz = settings.publish.accel_rate_hz or settings.publish.rate_hz
         self._acc_us = int(round(1e6 / acc_hz))
         self._last_fix_us: int | None = None
-        self._stale_us = int(settings.position.stale_timeout_s * 1e6)
         self._est_has_fix = False
         self._clock_mismatch = 0
         self.position_stale = False
@@ -183,7 +181,6 @@ class ServiceCore:
         self._rx_counts_at_status: Counter[str] = Counter()
         self._fc_t_at_status: int | None = None
         self.rates_hz: dict[str, float] = {}
-        self.on_publish: Callable[[Estimate], None] | None = None
 
     # -- model -------------------------------------------------------------------------
     def _try_load_model(self, startup: bool = False) -> None:
@@ -191,7 +188,7 @@ class ServiceCore:
         self._model_checked = self.clock()
         if not p.exists():
             msg = (f"no parameters file at {p}: estimation waits until one exists "
-                   "(identify the vehicle, or `dynest params sim` for the simulator)")
+                   "(identify the vehicle, or `dynest sim lumped --write FILE` for the simulator)")
             if self.model_error != msg:
                 log.warning(msg)
             self.model_error = msg
@@ -295,16 +292,21 @@ class ServiceCore:
             self.counters["fc_heartbeat_missing"] += 1
             log.warning("no HEARTBEAT from the flight controller for %.1f s (its streams still "
                         "flow; a GCS would call the link lost)", now - self._last_hb_in)
-        elif (self.connected and self.ready and now - self._last_imu_s > _IMU_SILENT_S
-              and now - self._last_msg_s < 0.25):
-            # it speaks but its IMU stream stopped: a reboot shorter than the heartbeat
-            # timeout (the requested intervals are lost; ArduCopter streams no IMU by
-            # default), or someone else changed the rates. Ask again; a reboot is then
-            # seen on the returning IMU stamps.
+        elif (self.connected and now - self._last_imu_s > _IMU_SILENT_S
+              and now - self._last_msg_s < 0.25 and (self.streams is None or self.streams.done)
+              and now - self._last_re_request_s >= _RE_REQUEST_S):
+            # it speaks but its IMU stream stopped (or never came): a reboot shorter than
+            # the heartbeat timeout (the requested intervals are lost; ArduCopter streams no
+            # IMU by default), or someone else changed the rates. Ask again, every
+            # _RE_REQUEST_S while it stays silent; a reboot is then seen on the returning
+            # IMU stamps.
+            first = self._last_re_request_s < self._last_imu_s
+            self._last_re_request_s = now
             self.ready = False
             self.counters["imu_stream_lost"] += 1
-            log.warning("flight controller speaks but its IMU stream stopped %.1f s ago: "
-                        "requesting its streams again", now - self._last_imu_s)
+            log.log(logging.WARNING if first else logging.DEBUG,
+                    "flight controller speaks but no IMU from it for %.1f s: requesting its "
+                    "streams again", now - self._last_imu_s)
             out.extend(self._start_session(now))
             return out
         if not self.connected:
@@ -314,7 +316,6 @@ class ServiceCore:
             if self.params.done and not self.outputs_ready:
                 self._apply_params()
         if self.streams is not None:
-            self._check_imu_flowing(now)
             out.extend(("fc", m) for m in self.streams.poll(now))
         if now - self._last_ts_out >= 1.0:
             self._last_ts_out = now
@@ -416,30 +417,10 @@ class ServiceCore:
             reqs.append(StreamRequest(_ID["SYSTEM_TIME"], 1.0))
         return reqs
 
-    def _check_imu_flowing(self, now: float) -> None:
-        """The FC speaks but its IMU stream stopped (a reboot restarts ArduPilot with its
-        streams off; a GCS may change the rates): request the streams again, at most every
-        ``_RE_REQUEST_S``. The IMU's return then shows the reboot (its clock went back)."""
-        st = self.streams
-        if not (self.s.streams.request and st is not None and st.done):
-            return
-        silent = now - self._last_imu_s
-        if silent <= _IMU_SILENT_S or now - self._last_re_request_s < _RE_REQUEST_S:
-            return
-        first = self._last_re_request_s < self._last_imu_s
-        self._last_re_request_s = now
-        self.counters["streams_re_requested"] += 1
-        log.log(logging.WARNING if first else logging.DEBUG,
-                "no IMU from the flight controller for %.1f s while it is connected: "
-                "requesting its streams again (every %.0f s while it stays silent)",
-                silent, _RE_REQUEST_S)
-        st.request(self._stream_requests())
-
     def _apply_params(self) -> None:
         fc, dec, pr = self.fc, self.decoder, self.params
         assert fc is not None and dec is not None and pr is not None
         vals = {n: decode_param_value(fc.profile, v, t) for n, (v, t) in pr.values.items()}
-        self.param_values.update(vals)
         om = fc.profile.output_map(vals, self.s.pwm_min_us, self.s.pwm_max_us)
         dec.set_outputs(om)
         self.outputs_ready = True
@@ -730,8 +711,6 @@ class ServiceCore:
                 else:
                     out.append(("fc", builder.odometry(e, est, st, cov)))
                     self.published["ODOMETRY"] += 1
-                if self.on_publish is not None:
-                    self.on_publish(e)
         # before the first fix the position and velocity it carries are unconstrained
         if pub.accel and t >= self._next_acc_us and (
                 self._est_has_fix or self.s.position.source == "none"):

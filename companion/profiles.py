@@ -61,6 +61,16 @@ class OutputMap:
     def uniform(cls, lo: float, hi: float, source: str = "configured") -> OutputMap:
         return cls((1, 2, 3, 4), (lo,) * 4, (hi,) * 4, source)
 
+    def normalise(self, outputs: tuple[float, ...] | list[float]) -> tuple[float, ...]:
+        """Motor commands 0..1 (quad-X order) from the raw outputs of channels 1..n (PWM
+        us), clipped. The decoder's hot path has its own unrolled form of this, which also
+        reads disarmed outputs (below the range) as zero thrust."""
+        out = []
+        for c, lo, hi in zip(self.channels, self.pwm_min, self.pwm_max, strict=True):
+            u = (outputs[c - 1] - lo) / (hi - lo)
+            out.append(0.0 if u < 0.0 else (1.0 if u > 1.0 else u))
+        return tuple(out)
+
 
 @dataclass(frozen=True, slots=True)
 class AutopilotProfile:

@@ -59,8 +59,7 @@ def _floor(c: np.ndarray) -> np.ndarray:
 
 
 def _floor_diag(v: float) -> float:
-    """A diagonal entry as ``_floor`` makes it (``np.maximum``: NaN stays NaN)."""
-    v = 0.5 * (v + v)
+    """A diagonal entry as ``_floor`` makes it (as ``np.maximum``, NaN stays NaN)."""
     return _VAR_FLOOR if v < _VAR_FLOOR else v
 
 

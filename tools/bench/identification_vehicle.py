@@ -56,7 +56,11 @@ from typing import Any
 
 import numpy as np
 
+from dynest.companion.profiles import OutputMap
+from dynest.filters.mixer import unmix
 from dynest.tools.bench.identification import _finite_or_none, j_identified_vs_true
+
+_SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the simulated vehicle's PWM range
 
 __all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record",
            "identify_lateral_record", "bench_vehicle_identification", "format_report"]
@@ -163,12 +167,7 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
             pwm = world.motor_pwm_us
             if pwm != last_pwm:
                 last_pwm = pwm
-                m = [(p - 1000) * 1e-3 for p in pwm]
-                # inverse unit-factor quad-X mixer (companion/samples.py CommandSample)
-                out = exp.step(CommandSample(
-                    world.t_us, 0.25 * (m[0] + m[1] + m[2] + m[3]),
-                    0.25 * (-m[0] + m[1] + m[2] - m[3]), 0.25 * (m[0] - m[1] + m[2] - m[3]),
-                    0.25 * (m[0] + m[1] - m[2] - m[3])))
+                out = exp.step(CommandSample(world.t_us, *unmix(_SIM_OUTPUTS.normalise(pwm))))
             out = exp.step(AttitudeSample(att.t_us, att.q_ned_from_body))
         mc = world.mocap
         if mc is not None:

@@ -15,7 +15,8 @@ keeps, in memory as numpy arrays:
   IMU       HIGHRES_IMU         ``ImuSample``: float32 accel / gyro; ``t_us`` = time_usec
                                 (the simulator stamps its delivery time; the content is
                                 ``imu.latency_s`` older)
-  command   SERVO_OUTPUT_RAW    ``CommandSample``: PWM -> ``(pwm - 1000) / 1000`` -> inverse
+  command   SERVO_OUTPUT_RAW    ``CommandSample``: PWM -> the product's ``OutputMap`` (the
+                                simulator's 1000-2000 us range) -> inverse
                                 quad-X mixer (unit factors); ``t_us`` = time_usec
   attitude  ATTITUDE_QUATERNION ``AttitudeSample``: the FC's estimate (not truth), float32,
                                 ``t_us`` = time_boot_ms * 1000
@@ -42,6 +43,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dynest.companion.profiles import OutputMap
 from dynest.companion.samples import (
     AttitudeSample,
     CommandSample,
@@ -96,11 +98,14 @@ def product_inverse_mixer() -> Callable[[MotorOutputSample], CommandSample]:
     return commands_from_motor_outputs
 
 
+_SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the loopback vehicle's PWM range
+
+
 def commands_from_pwm(t_us: int, pwm_us, mixer=None) -> CommandSample:
-    """SERVO_OUTPUT_RAW PWM (us) -> normalised ``(pwm - 1000) / 1000`` -> inverse mixer
-    (:func:`product_inverse_mixer` unless ``mixer`` is given)."""
+    """SERVO_OUTPUT_RAW PWM (us) -> 0..1 through the product's :class:`OutputMap` -> inverse
+    mixer (:func:`product_inverse_mixer` unless ``mixer`` is given)."""
     mix = mixer or product_inverse_mixer()
-    return mix(MotorOutputSample(int(t_us), tuple((p - 1000.0) * 1e-3 for p in pwm_us)))
+    return mix(MotorOutputSample(int(t_us), _SIM_OUTPUTS.normalise(pwm_us)))
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,9 @@ class Service:
         self._stop = asyncio.Event()
         self.sent = 0
         self.send_dropped = 0
+        # what `dynest ctl` talks to (companion/control.py); the core by default
+        self.controller: Any = self.core
+        self.control: Any = None
 
     def _open_link(self, endpoint: str) -> Any:
         from dynest.companion.link import SigningConfig, open_link
@@ -137,10 +140,13 @@ class Service:
         log.info("listening on %s as system %d component %d", self.link.name,
                  self.settings.link.system_id, self.settings.link.component_id)
         try:
+            await self._start_control()
             await self._periodic()
         finally:
             if self.notifier is not None:
                 self.notifier.stopping()
+            if self.control is not None:
+                await self.control.close()
             log.info("stopping: %s", self.status_line())
             if self.stats_out is not None:
                 self._write_stats()
@@ -150,6 +156,14 @@ class Service:
                         await lk.close()
             if self.recorder is not None:
                 self.recorder.close()
+
+    async def _start_control(self) -> None:
+        c = self.settings.control
+        if c.enabled:
+            from dynest.companion.control import ControlServer
+
+            self.control = ControlServer(c.socket, lambda: self.controller)
+            await self.control.start()
 
     def poll_once(self) -> None:
         """The periodic work: core.poll, systemd READY / WATCHDOG, the status line."""
@@ -271,15 +285,24 @@ async def _run_async(service: Service) -> None:
 
 
 def resolve_directories(settings: ServiceSettings, env: Any) -> ServiceSettings:
-    """Relative paths under systemd: the parameters file in ``$STATE_DIRECTORY``, the tlogs
-    in ``$LOGS_DIRECTORY`` (the unit's StateDirectory= / LogsDirectory=); elsewhere they are
-    relative to the working directory."""
+    """Relative paths under systemd: the parameters file and the journal in
+    ``$STATE_DIRECTORY``, the tlogs in ``$LOGS_DIRECTORY``, the control socket in
+    ``$RUNTIME_DIRECTORY`` (else ``$STATE_DIRECTORY``) (the unit's StateDirectory= /
+    LogsDirectory= / RuntimeDirectory=); elsewhere they are relative to the working directory."""
     import dataclasses
 
     state, logs = env.get("STATE_DIRECTORY"), env.get("LOGS_DIRECTORY")
     if state and not Path(settings.parameters_file).is_absolute():
         settings = dataclasses.replace(
             settings, parameters_file=str(Path(state.split(":")[0]) / settings.parameters_file))
+    if state and not Path(settings.journal_file).is_absolute():
+        settings = dataclasses.replace(
+            settings, journal_file=str(Path(state.split(":")[0]) / settings.journal_file))
+    run_dir = env.get("RUNTIME_DIRECTORY") or state
+    if run_dir and not Path(settings.control.socket).is_absolute():
+        ctl = dataclasses.replace(settings.control, socket=str(
+            Path(run_dir.split(":")[0]) / settings.control.socket))
+        settings = dataclasses.replace(settings, control=ctl)
     if logs and not Path(settings.record.directory).is_absolute():
         rec = dataclasses.replace(settings.record, directory=str(
             Path(logs.split(":")[0]) / Path(settings.record.directory).name))

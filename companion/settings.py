@@ -11,6 +11,8 @@
       publish: {rate_hz: 50, message: auto, accel: true}
       record: {enabled: true, directory: runs/tlogs}
       parameters_file: parameters.yaml
+      journal_file: param-journal.jsonl   # autopilot parameters to restore (companion/journal.py)
+      control: {enabled: true, socket: dynest.sock}   # `dynest ctl` (companion/control.py)
     filters: {...}                 # dynest.filters.config.FilterConfig (imu_rate_hz is measured)
 
 Every key has a default that works against the built-in simulated vehicle (``dynest sim``
@@ -38,6 +40,7 @@ __all__ = [
     "OriginSettings",
     "PublishSettings",
     "RecordSettings",
+    "ControlSettings",
     "ServiceSettings",
     "load_service_config",
     "PROFILE_NAMES",
@@ -253,6 +256,23 @@ class RecordSettings:
 
 
 @dataclass(frozen=True, slots=True)
+class ControlSettings:
+    """The operator's control socket (``dynest ctl identify | abort | status``), a Unix
+    stream socket of mode 0660. A relative ``socket`` goes to ``$RUNTIME_DIRECTORY``
+    (systemd's RuntimeDirectory=, ``/run/dynest``), else ``$STATE_DIRECTORY``, else the
+    working directory."""
+
+    enabled: bool = True
+    socket: str = "dynest.sock"
+
+    def __post_init__(self) -> None:
+        if not self.socket.strip() or "\0" in self.socket:
+            raise ValueError(f"socket must be a non-empty path, got {self.socket!r}")
+        if len(self.socket.encode()) > 107:
+            raise ValueError(f"socket path must be at most 107 bytes, got {self.socket!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class ServiceSettings:
     """The ``service:`` section (see the module docstring)."""
 
@@ -270,6 +290,8 @@ class ServiceSettings:
     record: RecordSettings = field(default_factory=RecordSettings)
     parameters_file: str = "parameters.yaml"
     status_interval_s: float = 10.0
+    journal_file: str = "param-journal.jsonl"
+    control: ControlSettings = field(default_factory=ControlSettings)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.pwm_min_us) and math.isfinite(self.pwm_max_us)
@@ -280,6 +302,8 @@ class ServiceSettings:
         if not self.parameters_file:
             raise ValueError("parameters_file must be a non-empty path")
         _positive("status_interval_s", self.status_interval_s)
+        if not self.journal_file:
+            raise ValueError("journal_file must be a non-empty path")
 
 
 def load_service_config(

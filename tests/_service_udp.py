@@ -34,7 +34,8 @@ class UdpRig:
         self.sim_cfg = sim or sim_config()
         self.ep: SimEndpoint | None = None
         svc = {"link": {"endpoint": "udpin:127.0.0.1:0"}, "profile": "loopback",
-               "record": {"enabled": False}, "status_interval_s": 1e6}
+               "record": {"enabled": False}, "status_interval_s": 1e6,
+               "control": {"enabled": False}}
         for k, v in (service or {}).items():
             svc[k] = {**svc[k], **v} if isinstance(v, dict) and isinstance(svc.get(k), dict) \
                 else v

@@ -30,6 +30,7 @@ WORK = (
     ("dynest.tools.train.run", "run_training"),
     ("dynest.tools.bench.service", "bench_service"),
     ("dynest.companion.service", "run_service"),
+    ("dynest.companion.control", "send_request"),
 )
 
 # bad values by validator; each must be refused while parsing
@@ -46,6 +47,7 @@ BAD_BY_TYPE = {
     cli.imu_rate: ["50", "5000", "nan", "fast"],
     cli.readable_file: ["/nonexistent/parameters.yaml", "/proc"],
     cli.writable_file: ["/proc/nonexistent/out.json", "/tmp"],
+    cli.socket_path: ["", "s" * 108, "/tmp", "/proc/version", "a\0b"],
 }
 
 
@@ -108,7 +110,7 @@ def test_the_walk_finds_every_subcommand():
     names = {" ".join(p) for p, _ in _commands(build_parser())}
     assert {"sim", "sim lumped", "bench sim", "bench accuracy", "bench filters",
             "bench identification", "bench vehicle-identification", "config",
-            "train"} <= names
+            "train", "ctl identify", "ctl abort", "ctl status"} <= names
 
 
 @pytest.mark.parametrize(("path", "flag", "action"), CASES,

@@ -113,6 +113,7 @@ def test_unit_file_has_the_required_settings():
     assert (one["WatchdogSec"], one["Restart"], one["RestartSec"]) == ("5", "on-failure", "2")
     assert one["DynamicUser"] == "yes" and "dialout" in one["SupplementaryGroups"]
     assert one["StateDirectory"] == "dynest" and one["LogsDirectory"] == "dynest"
+    assert one["RuntimeDirectory"] == "dynest"  # the control socket (companion/control.py)
     for key in ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "ProtectKernelTunables",
                 "ProtectKernelModules", "ProtectControlGroups", "RestrictNamespaces",
                 "LockPersonality", "MemoryDenyWriteExecute"):

@@ -12,6 +12,7 @@ Subcommands (only ones that work exist):
 ``dynest run``           the companion service: estimate and publish odometry to the autopilot
 ``dynest config``        validate a configuration file and print it with defaults filled in
 ``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
+``dynest ctl``           the running service: ``identify``, ``abort``, ``status`` (its Unix socket)
 
 Every subcommand that reads the configuration takes ``--config PATH`` (default:
 ``./config.yaml`` if present, else the built-in defaults). Input errors never print a
@@ -26,6 +27,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import stat
 import sys
 import tempfile
 from collections.abc import Callable
@@ -128,6 +131,22 @@ def endpoint_arg(text: str) -> str:
 def imu_rate(text: str) -> float:
     """An IMU stream rate the service can run at (100..2000 Hz)."""
     return _number(text, float, "a rate in [100, 2000] Hz", lambda v: 100.0 <= v <= 2000.0)
+
+
+def socket_path(text: str) -> str:
+    """A Unix socket path: non-empty, at most 107 bytes, not a file that is not a socket."""
+    from dynest.companion.control import SUN_PATH_MAX
+
+    if not text or "\0" in text or len(os.fsencode(text)) > SUN_PATH_MAX:
+        raise argparse.ArgumentTypeError(
+            f"expected a socket path of 1..{SUN_PATH_MAX} bytes, got {text!r}")
+    try:
+        mode = os.stat(text).st_mode
+    except OSError:
+        return text  # absent (the client says nobody listens) or not ours to look at
+    if not stat.S_ISSOCK(mode):
+        raise argparse.ArgumentTypeError(f"{text!r} exists and is not a socket")
+    return text
 
 
 def readable_file(text: str) -> str:
@@ -314,6 +333,55 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return run_service(_config_path(args.config), parameters=args.params,
                        endpoint=args.endpoint, log_level=args.log_level,
                        stats_out=args.stats_out)
+
+
+def _cmd_ctl(args: argparse.Namespace) -> int:
+    """``dynest ctl ACTION``: exit 0 when the service accepted, 1 when it refused, 2 when
+    no service listens (or the configuration is bad)."""
+    from dynest.companion import control
+
+    if args.socket is not None:
+        paths = [args.socket]
+    else:
+        from dynest.companion.settings import load_service_config
+
+        settings, _ = load_service_config(_config_path(args.config))
+        paths = control.client_socket_paths(settings.control.socket, os.environ)
+    errors: list[control.ControlUnavailable] = []
+    for path in paths:
+        try:
+            reply = control.send_request(path, args.action)
+            break
+        except control.ControlUnavailable as exc:
+            errors.append(exc)
+    else:
+        denied = [e for e in errors if isinstance(e.__cause__, PermissionError)]
+        if denied:
+            raise DynestError(f"ctl {args.action}: {denied[0]}")
+        where = paths[0] if len(paths) == 1 else ", ".join(paths[:-1]) + " or " + paths[-1]
+        raise DynestError(f"ctl {args.action}: no dynest service listens on {where} (is it "
+                          "running? `systemctl status dynest`; --socket PATH names another)")
+    if args.json:
+        print(json.dumps(reply, sort_keys=True))
+    else:
+        print(_format_ctl_reply(args.action, reply), end="")
+    return 0 if reply["ok"] else 1
+
+
+def _format_ctl_reply(action: str, reply: dict[str, Any]) -> str:
+    import yaml
+
+    if action == "status" and reply["ok"]:
+        head = "status:"
+    else:
+        head = (f"{action}: {'accepted' if reply['ok'] else 'refused'}: "
+                f"{reply.get('reason', '')}")
+    lines = [head]
+    status = reply.get("status")
+    if isinstance(status, dict) and status:
+        body = yaml.safe_dump(status, sort_keys=True, default_flow_style=False, width=100)
+        lines += ["  " + ln for ln in body.splitlines()]
+    return "\n".join(lines) + "\n"
 
 
 def _percent(errors: dict[str, float]) -> dict[str, float]:
@@ -606,6 +674,24 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--stats-out", dest="stats_out", metavar="FILE", type=writable_file,
                        help="write the service's counters as JSON here on exit")
     p_run.set_defaults(func=_cmd_run)
+
+    p_ctl = sub.add_parser(
+        "ctl", help="ask the running service to identify the vehicle, abort, or report status")
+    ctl_sub = p_ctl.add_subparsers(dest="action", metavar="ACTION", required=True)
+    for action, what in (
+        ("identify", "start the in-flight identification (the service checks its "
+                     "preconditions and says why it refuses)"),
+        ("abort", "stop the identification, hand back to the holding mode"),
+        ("status", "the identification's state"),
+    ):
+        p_act = ctl_sub.add_parser(action, help=what)
+        common(p_act)
+        p_act.add_argument("--socket", metavar="PATH", type=socket_path,
+                           help="the service's control socket (default service.control."
+                                "socket, looked for in /run/dynest, /var/lib/dynest and here)")
+        p_act.add_argument("--json", action="store_true",
+                           help="print the reply as one JSON object")
+        p_act.set_defaults(func=_cmd_ctl)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)

@@ -109,6 +109,7 @@ def _write_service_files(tmp: Path, sim_cfg, port: int, imu_hz: float) -> tuple[
             "streams": {"imu_hz": imu_hz},
             "parameters_file": str(params),
             "record": {"enabled": True, "directory": str(tmp / "tlogs")},
+            "control": {"socket": str(tmp / "dynest.sock")},
             "status_interval_s": 5.0,
         }
     }

@@ -77,6 +77,9 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
+        present = [a for a in args if a is not type(None)]
+        if len(present) == 1:  # ``X | None``: X's own error, naming the key inside it
+            return _coerce(value, present[0], path)
         errors = []
         for arg in args:
             if arg is type(None):

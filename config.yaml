@@ -19,6 +19,8 @@ service:
     rate_hz: 50.0
     message: auto              # auto (ODOMETRY LOCAL_FRD / BODY_FRD), odometry, vision, none
   parameters_file: parameters.yaml   # `dynest sim lumped --write parameters.yaml` for the sim
+  control:
+    socket: dynest.sock        # `dynest ctl identify | abort | status`; /run/dynest under systemd
   record:
     directory: runs/tlogs
 

@@ -508,3 +508,42 @@ def test_client_refuses_a_reply_that_is_not_the_protocol(sockdir, capsys):
     finally:
         t.join()
         srv.close()
+
+
+@pytest.mark.udp
+def test_dynest_run_serves_ctl_in_its_runtime_directory_and_removes_it(sockdir):
+    """The real process: the socket appears in $RUNTIME_DIRECTORY with mode 0660, `dynest ctl`
+    gets a protocol reply from it, SIGTERM removes it."""
+    import signal
+    import subprocess
+    import sys
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    run_dir = sockdir / "run"
+    run_dir.mkdir()
+    (sockdir / "config.yaml").write_text(
+        f"service:\n  link: {{endpoint: 'udpin:127.0.0.1:{port}'}}\n"
+        "  record: {enabled: false}\n")
+    env = dict(os.environ, RUNTIME_DIRECTORY=str(run_dir))
+    proc = subprocess.Popen([sys.executable, "-m", "dynest.tools.cli", "run", "--config",
+                             "config.yaml"], cwd=sockdir, env=env, stderr=subprocess.PIPE,
+                            text=True)
+    path = run_dir / "dynest.sock"
+    try:
+        while not path.exists():
+            assert proc.poll() is None, proc.stderr.read()
+            threading.Event().wait(0.02)
+        assert stat.S_IMODE(path.stat().st_mode) == 0o660
+        ctl = subprocess.run([sys.executable, "-m", "dynest.tools.cli", "ctl", "status",
+                              "--json"], cwd=sockdir, env=env, capture_output=True, text=True,
+                             timeout=120)
+        reply = json.loads(ctl.stdout)
+        assert ctl.returncode == (0 if reply["ok"] else 1), ctl
+        assert reply["ok"] is True or reply["reason"] == NOT_AVAILABLE
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert not path.exists() and "control socket" in err

@@ -47,9 +47,8 @@ import math
 import os
 import struct
 import zlib
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from dynest.companion.errors import DynestError
 
@@ -65,16 +64,15 @@ class JournalError(DynestError):
     """The journal could not be written: the parameter must not be changed."""
 
 
-@dataclass(frozen=True, slots=True)
-class JournalEntry:
+class JournalEntry(NamedTuple):
     """An autopilot parameter to restore: ``value`` as PARAM_SET sends it (``param_value``,
-    the profile's encoding) with its MAV_PARAM_TYPE."""
+    the profile's encoding) with its MAV_PARAM_TYPE. Unpacks as ``(system_id, name, value,
+    param_type)``, the shape of ``identify_session.MemoryJournal.pending()``."""
 
     system_id: int
     name: str
     value: float
     param_type: int
-    seq: int
 
     def matches(self, param_value: float) -> bool:
         """Whether a PARAM_VALUE's ``param_value`` (a float32 on the wire) is this value."""
@@ -169,7 +167,7 @@ class ParamJournal:
             except ValueError as exc:
                 return str(exc)
             self._pending[seq] = JournalEntry(rec["system_id"], rec["name"],
-                                              float(rec["value"]), rec["param_type"], seq)
+                                              float(rec["value"]), rec["param_type"])
         elif op == "restored":
             self._pending.pop(seq, None)
         else:
@@ -208,9 +206,9 @@ class ParamJournal:
         _fsync_dir(path.parent)
 
     def _rewrite(self) -> None:
-        data = b"".join(_line({"op": "set", "seq": e.seq, "system_id": e.system_id,
+        data = b"".join(_line({"op": "set", "seq": seq, "system_id": e.system_id,
                                "name": e.name, "value": e.value, "param_type": e.param_type})
-                        for e in self._pending.values())
+                        for seq, e in self._pending.items())
         self._replace(self.path, data)
 
     def _append(self, line: bytes) -> None:
@@ -237,7 +235,7 @@ class ParamJournal:
             if e.system_id == system_id and e.name == name:
                 return e
         seq = self._seq + 1
-        entry = JournalEntry(system_id, name, float(original_value), param_type, seq)
+        entry = JournalEntry(system_id, name, float(original_value), param_type)
         try:
             self._append(_line({"op": "set", "seq": seq, "system_id": system_id, "name": name,
                                 "value": entry.value, "param_type": param_type}))
@@ -252,15 +250,15 @@ class ParamJournal:
         """The autopilot confirmed ``name``'s original value (of ``system_id``, or of any
         system): no longer pending. False when nothing was pending for it. A failure to
         write is logged and kept in :attr:`errors`, not raised (the restore would repeat)."""
-        done = [e for e in self._pending.values()
+        done = [seq for seq, e in self._pending.items()
                 if e.name == name and (system_id is None or e.system_id == system_id)]
-        for e in done:
-            del self._pending[e.seq]
+        for seq in done:
+            del self._pending[seq]
         if not done:
             return False
         try:
             if self._pending:
-                self._append(b"".join(_line({"op": "restored", "seq": e.seq}) for e in done))
+                self._append(b"".join(_line({"op": "restored", "seq": seq}) for seq in done))
             else:
                 self._replace(self.path, b"")  # nothing left to restore: start afresh
         except OSError as exc:

@@ -22,6 +22,8 @@ def test_pending_survives_a_restart_until_restored(tmp_path):
         ("GUID_TIMEOUT", 3.0, REAL32), ("GUID_OPTIONS", 0.0, INT32)]
     after_crash = ParamJournal(path)  # a new process reads what the crashed one wrote
     assert after_crash.pending() == [a, b] and after_crash.errors == []
+    assert [tuple(e) for e in after_crash.pending()] == [  # MemoryJournal's shape
+        (1, "GUID_TIMEOUT", 3.0, REAL32), (1, "GUID_OPTIONS", 0.0, INT32)]
     assert after_crash.restored("GUID_TIMEOUT") is True
     assert after_crash.restored("GUID_TIMEOUT") is False  # nothing pending for it any more
     assert ParamJournal(path).pending() == [b]

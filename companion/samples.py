@@ -19,6 +19,7 @@ __all__ = [
     "MotorOutputSample",
     "CommandSample",
     "PositionSample",
+    "TargetSample",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -73,6 +74,16 @@ class PositionSample:
     t_us: int
     pos_ned_m: Vec3
     std_m: float | None = None  # 1-sigma per axis if the source states it
+
+
+@dataclass(slots=True, frozen=True)
+class TargetSample:
+    """The autopilot's own collective setpoint (ATTITUDE_TARGET ``thrust``, 0..1): the unit
+    SET_ATTITUDE_TARGET's thrust is given in, which the motor outputs need not share
+    (thrust curve, battery compensation, spin range)."""
+
+    t_us: int
+    thrust: float
 
 
 # -- hot-path constructors ----------------------------------------------------------------

@@ -4,12 +4,19 @@
 arrival order and answers every sample with what to command *now*::
 
     SETTLE  -> Hold()              the autopilot flies; trim learned, wait for a quiet start
-    EXCITE  -> ActuatorSetpoint    roll / pitch / altitude: relay on the differential
-                                   command or the collective, NaN axes left to the autopilot
-                                   (SET_ACTUATOR_CONTROL_TARGET group 0)
-            -> AttitudeSetpoint    x / y: relay on the tilt angle, the autopilot holds the
-                                   altitude (SET_ATTITUDE_TARGET, thrust None)
-    DONE / ABORTED -> Release(reason)  stop injecting and hand control back at once
+    EXCITE  -> ActuatorSetpoint    injection "actuator" (roll / pitch / altitude): relay on the
+                                   differential command or the collective, NaN axes left to
+                                   the autopilot (SET_ACTUATOR_CONTROL_TARGET group 0)
+            -> RateSetpoint        injection "rate" (roll / pitch): relay on the body rate of
+                                   the axis, the others zero (SET_ATTITUDE_TARGET, attitude
+                                   ignored); the relay sees the autopilot's closed rate loop
+            -> AttitudeSetpoint    injection "thrust" (altitude): attitude held, relay on the
+                                   collective thrust; injection "attitude" (x / y): relay on
+                                   the tilt angle, thrust None (the autopilot holds height)
+    DONE / ABORTED -> Release      stop injecting and hand control back at once; it says what
+                                   to send (clear the override, hold the position it names)
+
+:mod:`dynest.identification.plan` pairs each loop with its injection and relay.
 
 No I/O and no wall clock: time is the samples' ``t_us`` (measurement time).
 
@@ -19,7 +26,9 @@ from the attitude estimate; positive right wing down / nose up), the height up
 the lumped model's ``K`` is defined in (paper eqs. siso_attitude, siso_altitude,
 siso_outer): the normalised differential command of the unit-factor quad-X mixer
 (``m_i = T + ROLL_i u_roll + ...``, as the autopilot's mixer applies an actuator override),
-the normalised collective, or the tilt angle (rad). What is applied is ``trim + s u`` with
+the normalised collective, the body rate (rad/s, injection "rate": the angle is then the
+integral of the closed rate loop's output) or the tilt angle (rad). What is applied is
+``trim + s u`` with
 ``s = sign(K)`` of the loop (``x``: nose up accelerates backwards, ``K < 0``, so ``s = -1``),
 so that the relay always sees a positive-gain process (the ``identification.processes``
 convention); the recorded ``y`` is the output minus the reference: the output at the start of the
@@ -30,7 +39,16 @@ was holding, so that the relay does not set the vehicle drifting).
 command of that axis (:class:`CommandSample`, from the motor outputs: differential command
 or hover collective) for roll / pitch / altitude, the mean tilt angle for x / y (the lean
 that holds the vehicle against the wind). Roll / pitch fall back to 0 when no command
-sample arrived; altitude then aborts (the hover collective is not known).
+sample arrived; altitude then aborts (the hover collective is not known). Injection "rate"
+has trim 0 (zero body rate holds the attitude). Injection "thrust" takes the autopilot's own
+collective setpoint (:class:`TargetSample`, ATTITUDE_TARGET's thrust: the unit
+SET_ATTITUDE_TARGET's thrust is in) when it streams it, else the motor collective.
+
+**Raw series.** Besides the relay grid, the record keeps what the streams delivered during
+the excitation at their own stamps (:attr:`ExperimentRecord.output_series`,
+``command_series``, ``gyro_series``): the refinement of the model fits the open-loop
+response from them (on a stock autopilot the relay drives a setpoint, and the mixer command
+the model is defined in is only seen in the motor outputs).
 
 **Fixed-rate relay.** The relay runs on a fixed grid at ``rate_hz`` (the classifier's
 training rate), anchored at the first sample of the excitation: a sample stamped ``t``
@@ -81,7 +99,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dynest.companion.errors import ConfigError, InputError
-from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.companion.samples import (
+    AttitudeSample,
+    CommandSample,
+    ImuSample,
+    PositionSample,
+    TargetSample,
+)
 from dynest.filters.quat import euler_from_quat, quat_from_euler
 from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
 from dynest.identification.relay import MrftBatch, MrftConfig
@@ -92,8 +116,11 @@ __all__ = [
     "Phase",
     "SafetyEnvelope",
     "ExperimentConfig",
+    "INJECTIONS",
     "ActuatorSetpoint",
+    "RateSetpoint",
     "AttitudeSetpoint",
+    "HoldTarget",
     "Hold",
     "Release",
     "Setpoint",
@@ -106,6 +133,11 @@ __all__ = [
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
 ATTITUDE_LOOPS = ("roll", "pitch")
 LATERAL_LOOPS = ("x", "y")
+INJECTIONS = ("actuator", "thrust", "rate", "attitude")
+#: the injections each loop can take (the first is the default)
+_LOOP_INJECTIONS = {"roll": ("actuator", "rate"), "pitch": ("actuator", "rate"),
+                    "altitude": ("actuator", "thrust"), "x": ("attitude",),
+                    "y": ("attitude",)}
 #: sign of the lumped gain K of each loop (x: nose up accelerates backwards)
 LOOP_SIGN = {"roll": 1, "pitch": 1, "altitude": 1, "x": -1, "y": 1}
 _NAN = float("nan")
@@ -147,6 +179,7 @@ class ExperimentConfig:
     loop: str
     relay: MrftConfig
     envelope: SafetyEnvelope = field(default_factory=SafetyEnvelope)
+    injection: str = ""  # "" = the loop's default (actuator; attitude for x / y)
     trim: float | None = None  # None: learned in the settle phase (module docstring)
     rate_hz: float = 1000.0  # relay grid = the classifier's sample rate
     cycles: CycleConfig = field(default_factory=CycleConfig)  # steadiness (the manifest's)
@@ -170,6 +203,12 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         if self.loop not in LOOPS:
             raise ConfigError(f"experiment.loop must be one of {LOOPS}, got {self.loop!r}")
+        allowed = _LOOP_INJECTIONS[self.loop]
+        if self.injection == "":
+            object.__setattr__(self, "injection", allowed[0])
+        elif self.injection not in allowed:
+            raise ConfigError(f"experiment.injection for {self.loop} must be one of {allowed}, "
+                              f"got {self.injection!r}")
         if not isinstance(self.relay, MrftConfig):
             raise ConfigError("experiment.relay must be an MrftConfig")
         if self.relay.h > self.envelope.max_relay_amplitude:
@@ -198,12 +237,14 @@ class ExperimentConfig:
     def for_loop(cls, loop: str, relay: MrftConfig, **kw) -> ExperimentConfig:
         """Defaults per loop: the quiet band (peak-to-peak over the quiet window) is 0.03 rad
         for attitude, 0.05 m for altitude, 0.1 m for lateral; relay amplitude limit 0.15
-        (command) or 0.2 rad (tilt)."""
+        (command), 0.2 rad (tilt) or 1.0 rad/s (body rate)."""
         quiet = {"roll": 0.03, "pitch": 0.03, "altitude": 0.05, "x": 0.1, "y": 0.1}
         if loop in quiet:
             kw.setdefault("quiet_band", quiet[loop])
         if "envelope" not in kw and loop in LATERAL_LOOPS:
             kw["envelope"] = SafetyEnvelope(max_relay_amplitude=0.2)
+        elif "envelope" not in kw and kw.get("injection") == "rate":
+            kw["envelope"] = SafetyEnvelope(max_relay_amplitude=1.0)
         return cls(loop=loop, relay=relay, **kw)
 
 
@@ -223,11 +264,28 @@ class ActuatorSetpoint:
 
 
 @dataclass(frozen=True, slots=True)
+class RateSetpoint:
+    """Body-rate target (SET_ATTITUDE_TARGET, attitude ignored, all three rates given);
+    ``thrust=None``: the autopilot holds height."""
+
+    body_rates_frd_rad_s: tuple[float, float, float]
+    thrust: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class AttitudeSetpoint:
     """Attitude target (SET_ATTITUDE_TARGET); ``thrust=None``: the autopilot holds height."""
 
     q_ned_from_body: tuple[float, float, float, float]
     thrust: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class HoldTarget:
+    """Where to hold after a release: the position (world NED) and heading at the release."""
+
+    pos_ned_m: tuple[float, float, float]
+    yaw_rad: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,12 +295,18 @@ class Hold:
 
 @dataclass(frozen=True, slots=True)
 class Release:
-    """Stop injecting and hand control back now; ``reason`` is '' when done."""
+    """Stop injecting and hand control back now; ``reason`` is '' when done.
+
+    What the caller must send, so that no caller improvises it: ``clear_override`` (an
+    actuator override was injected: send one with every channel NaN), then a position hold
+    at ``hold`` (None: no position is known, level the attitude and hold the height)."""
 
     reason: str = ""
+    clear_override: bool = False
+    hold: HoldTarget | None = None
 
 
-Setpoint = ActuatorSetpoint | AttitudeSetpoint | Hold | Release
+Setpoint = ActuatorSetpoint | RateSetpoint | AttitudeSetpoint | Hold | Release
 
 
 @dataclass(frozen=True)
@@ -267,6 +331,13 @@ class ExperimentRecord:
     settle_s: float
     max_excursion: dict[str, float]  # tilt (rad), altitude (m), lateral (m) over the run
     window_start: int = 0  # sample index: identification window (see :meth:`window`)
+    injection: str = "actuator"
+    # raw streams during the excitation, at their own stamps (module docstring):
+    # (t_us, output - reference); (t_us, thrust, roll, pitch) unmixed motor outputs;
+    # (t_us, p, q, r) body rates of the IMU
+    output_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    command_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
+    gyro_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
 
     def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
         """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
@@ -289,6 +360,7 @@ class MrftExperiment:
         self.config = config
         c = config
         self.loop = c.loop
+        self.injection = c.injection
         self.loop_sign = LOOP_SIGN[c.loop]
         self.dt_s = 1.0 / c.rate_hz
         self._dt_us = 1e6 / c.rate_hz
@@ -317,6 +389,11 @@ class MrftExperiment:
         # settle statistics
         self._win: list[tuple[int, float]] = []  # (t_us, y) over the quiet window
         self._cmd: list[tuple[int, float]] = []  # (t_us, autopilot command of the axis)
+        self._target_thrust: list[tuple[int, float]] = []  # (t_us, ATTITUDE_TARGET thrust)
+        # raw series during the excitation (ExperimentRecord.output_series ...)
+        self._out_series: list[tuple[float, float]] = []
+        self._cmd_series: list[tuple[float, float, float, float]] = []
+        self._gyro_series: list[tuple[float, float, float, float]] = []
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
         self._relay: MrftBatch | None = None
@@ -370,7 +447,16 @@ class MrftExperiment:
         if isinstance(sample, CommandSample):
             return self._on_command(sample)
         if isinstance(sample, ImuSample):
-            return self._out  # not used by the experiment
+            if self.phase == Phase.EXCITE:
+                g = sample.gyro_frd_rad_s
+                if _finite(*g):
+                    self._gyro_series.append((float(sample.t_us), float(g[0]), float(g[1]),
+                                              float(g[2])))
+            return self._out  # not used by the relay
+        if isinstance(sample, TargetSample):
+            if self.phase == Phase.SETTLE and _finite(sample.thrust):
+                self._target_thrust.append((int(sample.t_us), float(sample.thrust)))
+            return self._out
         raise InputError(f"experiment: unsupported sample type {type(sample).__name__}")
 
     def _clock(self, stream: str, t_us: int) -> bool:
@@ -455,6 +541,11 @@ class MrftExperiment:
         return self._check_stale(int(s.t_us))
 
     def _on_command(self, s: CommandSample) -> Setpoint:
+        if self.phase == Phase.EXCITE:
+            if _finite(s.thrust, s.roll, s.pitch):
+                self._cmd_series.append((float(s.t_us), float(s.thrust), float(s.roll),
+                                         float(s.pitch)))
+            return self._out
         if self.phase != Phase.SETTLE or self.loop in LATERAL_LOOPS:
             return self._out
         v = {"roll": s.roll, "pitch": s.pitch, "altitude": s.thrust}[self.loop]
@@ -479,6 +570,8 @@ class MrftExperiment:
 
     # ------------------------------------------------------------------ the loop output
     def _on_output(self, t_us: int, y: float) -> Setpoint:
+        if self.phase == Phase.EXCITE:
+            self._out_series.append((float(t_us), y - self.reference))
         tc = self.config.output_lpf_tc_s
         if tc > 0:  # first-order low-pass of the loop's output (exact for the sample interval)
             last = self._lpf_t
@@ -525,6 +618,12 @@ class MrftExperiment:
         t_lo = t_us - c.settle_min_s * 1e6
         if c.trim is not None:
             trim = float(c.trim)
+        elif self.injection == "rate":
+            trim = 0.0  # zero body rate holds the attitude
+        elif self.injection == "thrust" and self._target_thrust:
+            tt = [v for t, v in self._target_thrust if t >= t_lo] or [
+                v for _, v in self._target_thrust]
+            trim = float(np.mean(tt))
         elif self.loop in LATERAL_LOOPS:
             tl = [(r, p) for t, r, p in self._tilt if t >= t_lo] or [self._att[:2]]
             arr = np.array(tl)
@@ -549,6 +648,8 @@ class MrftExperiment:
             tl = [(r, p) for t, r, p in self._tilt if t >= t_lo] or [(roll, pitch)]
             arr = np.array(tl)
             self._hold_angles = (float(np.mean(arr[:, 0])), float(np.mean(arr[:, 1])), yaw)
+        else:
+            self._hold_angles = (roll, pitch, yaw)
         # initial peak band from the settle-phase noise (detrended by first differences)
         noise = float(np.std(np.diff(ys)) / math.sqrt(2)) if ys.size > 2 else 0.0
         band = c.band_noise_factor * noise
@@ -651,13 +752,18 @@ class MrftExperiment:
         if count >= c.cycles_after_steady + 1:
             self.phase = Phase.DONE
             self.reason = ""
-            self._out = Release("")
+            self._out = self._release("")
 
     def _command(self, u: float) -> Setpoint:
         """The setpoint for relay output ``u`` (already within +/- max_relay_amplitude)."""
         lim = self.config.envelope.max_relay_amplitude
         u = lim if u > lim else (-lim if u < -lim else u)
         v = self.trim + self.loop_sign * u
+        inj = self.injection
+        if inj == "rate":
+            return RateSetpoint((v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0))
+        if inj == "thrust":
+            return AttitudeSetpoint(quat_from_euler(*self._hold_angles), min(1.0, max(0.0, v)))
         if self.loop == "roll":
             return ActuatorSetpoint(roll=min(1.0, max(-1.0, v)))
         if self.loop == "pitch":
@@ -685,11 +791,20 @@ class MrftExperiment:
             pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
         return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), None)
 
+    def _release(self, reason: str) -> Release:
+        hold = None
+        if self._pos is not None:
+            yaw = self._att[2] if self._att is not None else 0.0
+            hold = HoldTarget(self._pos, float(yaw))
+        # an override was sent once the excitation produced its first output
+        return Release(reason, clear_override=self.injection == "actuator" and bool(self._u),
+                       hold=hold)
+
     def _abort(self, reason: str) -> Release:
         if self.active:
             self.phase = Phase.ABORTED
             self.reason = reason
-            self._out = Release(reason)
+            self._out = self._release(reason)
         return self._out  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ the result
@@ -707,4 +822,8 @@ class MrftExperiment:
             reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
             steady_cycle=self._steady_at, excite_s=n * self.dt_s,
             settle_s=(self._t0 - t_first) * 1e-6, max_excursion=dict(self._max),
-            window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0)
+            window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0,
+            injection=self.injection,
+            output_series=np.asarray(self._out_series, dtype=float).reshape(-1, 2),
+            command_series=np.asarray(self._cmd_series, dtype=float).reshape(-1, 4),
+            gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4))

@@ -313,3 +313,97 @@ def test_closed_loop_roll_on_the_simulated_vehicle():
                       (true.K, true.T_prop_s, true.T_drag_s, true.tau_s))],
                     default_classifier().beta)
     assert j < 1.2
+
+
+# ---------------------------------------------------------------- injections (plan)
+def test_injection_is_validated_per_loop():
+    with pytest.raises(ConfigError, match="injection"):
+        _config("x", injection="rate")
+    with pytest.raises(ConfigError, match="injection"):
+        _config("altitude", injection="rate")
+    assert _config("roll").injection == "actuator"
+    assert _config("x").injection == "attitude"
+
+
+def test_rate_injection_commands_body_rates_with_zero_trim():
+    exp = MrftExperiment(_config("pitch", h=0.3, injection="rate", trim=None))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        out = exp.step(_att(t))
+        t += 1000
+    from dynest.identification.experiment import RateSetpoint
+
+    assert isinstance(out, RateSetpoint)
+    assert exp.trim == 0.0
+    p, q, r = out.body_rates_frd_rad_s
+    assert p == 0.0 and r == 0.0 and q == pytest.approx(0.3)
+    assert out.thrust is None
+
+
+def test_thrust_injection_holds_attitude_and_takes_the_autopilots_thrust_as_trim():
+    from dynest.companion.samples import TargetSample
+
+    exp = MrftExperiment(_config("altitude", h=0.05, injection="thrust", trim=None))
+    t = 0
+    out = None
+    while exp.phase == Phase.SETTLE and t < 2_000_000:
+        exp.step(CommandSample(t, 0.61, 0.0, 0.0, 0.0))  # motor collective: another unit
+        exp.step(TargetSample(t, 0.42))
+        exp.step(_att(t, 0.02, -0.01))
+        out = exp.step(PositionSample(t, (1.0, 2.0, -3.0)))
+        t += 10_000
+    assert exp.phase == Phase.EXCITE
+    assert isinstance(out, AttitudeSetpoint)
+    assert exp.trim == pytest.approx(0.42)
+    assert out.thrust == pytest.approx(0.42 + 0.05)
+    roll, pitch, _ = euler_from_quat(out.q_ned_from_body)
+    assert roll == pytest.approx(0.02, abs=1e-9) and pitch == pytest.approx(-0.01, abs=1e-9)
+
+
+def test_release_says_what_to_send_and_raw_series_are_recorded():
+    exp = MrftExperiment(_config("roll"))
+    t = _to_excite(exp)
+    for k in range(200):
+        exp.step(ImuSample(t, (0.0, 0.0, -9.8), (0.01 * k, 0.0, 0.0)))
+        exp.step(CommandSample(t, 0.5, 0.001 * k, 0.0, 0.0))
+        exp.step(PositionSample(t, (0.5, -0.5, -2.0)))
+        exp.step(_att(t, 0.001 * math.sin(k / 10)))
+        t += 1000
+    rel = exp.abort("operator")
+    assert rel.clear_override  # an override went out
+    assert rel.hold is not None and rel.hold.pos_ned_m == (0.5, -0.5, -2.0)
+    assert rel.hold.yaw_rad == pytest.approx(0.3)
+    rec = exp.record()
+    assert rec.injection == "actuator"
+    assert rec.output_series.shape[1] == 2 and len(rec.output_series) >= 200
+    assert rec.command_series.shape == (200, 4)
+    assert rec.gyro_series.shape == (200, 4)
+    assert rec.command_series[-1, 2] == pytest.approx(0.199)
+
+
+def test_release_before_any_injection_clears_nothing():
+    exp = MrftExperiment(_config("roll"))
+    exp.step(_att(0))
+    rel = exp.abort("operator")
+    assert not rel.clear_override and rel.hold is None
+
+
+def test_flight_plan_orders_loops_and_pairs_injections():
+    from dynest.identification.plan import SEQUENCE, LoopPlan, experiment_config, flight_plan
+
+    stock = flight_plan(actuator_override=False)
+    assert tuple(p.loop for p in stock) == SEQUENCE == ("altitude", "roll", "pitch", "x", "y")
+    assert [p.injection for p in stock] == ["thrust", "rate", "rate", "attitude", "attitude"]
+    assert [p.classifier_kind for p in stock] == ["soiptd", "rate", "rate", "lateral",
+                                                  "lateral"]
+    sim = flight_plan(actuator_override=True, loops=["y", "roll"], h={"roll": 0.07})
+    assert [(p.loop, p.injection, p.h) for p in sim] == [("roll", "actuator", 0.07),
+                                                         ("y", "attitude", 0.1)]
+    with pytest.raises(ConfigError):
+        flight_plan(True, loops=["yaw"])
+    with pytest.raises(ConfigError):
+        LoopPlan("x", "rate", 0.1)
+    cfg = experiment_config(sim[0], default_classifier())
+    clf = default_classifier()
+    assert cfg.relay.beta == clf.beta and cfg.relay.h == 0.07
+    assert cfg.rate_hz == clf.sample_rate_hz and cfg.injection == "actuator"

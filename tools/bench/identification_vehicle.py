@@ -58,6 +58,8 @@ import numpy as np
 
 from dynest.companion.profiles import OutputMap
 from dynest.filters.mixer import unmix
+from dynest.identification.plan import LoopPlan, flight_plan
+from dynest.identification.plan import experiment_config as plan_experiment_config
 from dynest.tools.bench.identification import _finite_or_none, j_identified_vs_true
 
 _SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the simulated vehicle's PWM range
@@ -67,9 +69,8 @@ __all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record",
 
 PRESETS = ("small_1kg", "heavy_4kg")
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
-#: relay amplitude per loop: normalised command (attitude 0.04-0.1, altitude 0.07-0.1 in
-#: flight configs) or rad of tilt (lateral)
-DEFAULT_H = {"roll": 0.1, "pitch": 0.1, "altitude": 0.1, "x": 0.1, "y": 0.1}
+#: relay amplitude per loop on the actuator-override path (the product's flight plan)
+DEFAULT_H = {p.loop: p.h for p in flight_plan(actuator_override=True)}
 HOVER_BEFORE_S = 3.0  # simulated hover after boot before GUIDED (start transients)
 SIM_LIMIT_S = 40.0  # simulated seconds per loop at most (the envelope's duration aborts first)
 
@@ -97,16 +98,12 @@ def _world_config(preset: str, seed: int, calm: bool = False):
 
 
 def experiment_config(loop: str, h: float | None = None, classifier=None, **kw):
-    """The experiment of ``loop`` matched to the classifier's manifest (beta, relay settings,
-    sample rate, steady-cycle settings)."""
-    from dynest.identification.experiment import ExperimentConfig
-
-    clf = classifier or _classifier()
-    relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(h or DEFAULT_H[loop]),
-                                peak_noise_band=0.0)
-    return ExperimentConfig.for_loop(loop, relay, rate_hz=clf.sample_rate_hz,
-                                     cycles=clf.feature_config,
-                                     peak_band_fraction=clf.peak_band_fraction, **kw)
+    """The product's experiment of ``loop`` on the actuator-override path
+    (:func:`dynest.identification.plan.experiment_config`), matched to ``classifier``'s
+    manifest (default: the SOIPTD classifier, for every loop as before)."""
+    plan = next(p for p in flight_plan(actuator_override=True) if p.loop == loop)
+    plan = LoopPlan(loop, plan.injection, float(h or plan.h))
+    return plan_experiment_config(plan, classifier or _classifier(), **kw)
 
 
 @dataclasses.dataclass

@@ -1,0 +1,151 @@
+"""The identification flight plan: which loops, in which order, injected how, with which relay.
+
+Paper Sec. IV: the loops are identified one at a time, inner before outer, each by replacing its
+controller with the MRFT relay while the others stay closed: altitude first (so that its class's
+controller can hold the height where the autopilot does not, item 3 of issue 11), then roll and
+pitch, then x and y (the outer loops, behind the closed attitude loop).
+
+**Injection** (how a relay output reaches the vehicle) depends on what the autopilot takes over
+MAVLink (``../shared/notes/mavlink.md``, "Injecting setpoints"):
+
+==========  ====================================  ==========================================
+loop        ``loopback`` (sim, actuator override)  ``ardupilot`` / ``px4`` (stock)
+==========  ====================================  ==========================================
+altitude    ``actuator``: collective override       ``thrust``: SET_ATTITUDE_TARGET, attitude
+                                                    held level, collective thrust (ArduPilot:
+                                                    GUID_OPTIONS bit 3 set for the test)
+roll/pitch  ``actuator``: differential override     ``rate``: body-rate setpoints; the relay
+                                                    sees the autopilot's closed rate loop
+x / y       ``attitude``: tilt setpoint             ``attitude``: tilt setpoint
+==========  ====================================  ==========================================
+
+The relay's unit follows the injection: normalised command (``actuator``, ``thrust``), rad/s of
+body rate (``rate``) or rad of tilt (``attitude``). Each loop is paired with the classifier whose
+key-process set describes what that relay sees (:attr:`LoopPlan.classifier_kind`): ``soiptd``
+for the open-loop attitude and altitude dynamics (paper eqs. siso_attitude, siso_altitude),
+``rate`` for the closed rate loop times an integrator, ``lateral`` for the position behind the
+closed attitude loop (eq. siso_outer in cascade). The relay settings (``beta``, peak
+confirmation, hold-off, bias compensation, the peak band's fraction of the amplitude) and the
+relay grid rate are the classifier's manifest's, so that the identification's simulation of the
+class model sees the same relay (:func:`experiment_config`).
+
+Relay amplitudes ``h``: flight configurations use 0.04-0.1 (attitude command), 0.07-0.1
+(collective), 0.1-0.2 rad (tilt); on ArduCopter SITL a 0.5 rad/s body-rate relay gave a steady
+oscillation and 1.0 rad/s did not settle (acceleration-limited input shaping).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from dynest.companion.errors import ConfigError
+
+__all__ = [
+    "SEQUENCE",
+    "INJECTIONS",
+    "DEFAULT_H",
+    "LoopPlan",
+    "flight_plan",
+    "classifier_for",
+    "experiment_config",
+]
+
+#: the order of the paper: altitude, then attitude, then the outer (lateral) loops
+SEQUENCE = ("altitude", "roll", "pitch", "x", "y")
+INJECTIONS = ("actuator", "thrust", "rate", "attitude")
+#: relay amplitude per (loop, injection), in the injection's unit (module docstring)
+DEFAULT_H: dict[tuple[str, str], float] = {
+    ("altitude", "actuator"): 0.1, ("altitude", "thrust"): 0.1,
+    ("roll", "actuator"): 0.1, ("pitch", "actuator"): 0.1,
+    ("roll", "rate"): 0.5, ("pitch", "rate"): 0.5,
+    ("x", "attitude"): 0.1, ("y", "attitude"): 0.1,
+}
+_CLASSIFIER_KIND = {"actuator": "soiptd", "thrust": "soiptd", "rate": "rate",
+                    "attitude": "lateral"}
+#: which injection each loop gets on an autopilot that takes actuator overrides, or not
+_BY_OVERRIDE = {
+    True: {"altitude": "actuator", "roll": "actuator", "pitch": "actuator",
+           "x": "attitude", "y": "attitude"},
+    False: {"altitude": "thrust", "roll": "rate", "pitch": "rate",
+            "x": "attitude", "y": "attitude"},
+}
+
+
+@dataclass(frozen=True, slots=True)
+class LoopPlan:
+    """One loop of the flight plan."""
+
+    loop: str
+    injection: str  # one of INJECTIONS
+    h: float  # relay amplitude in the injection's unit
+
+    def __post_init__(self) -> None:
+        if self.loop not in SEQUENCE:
+            raise ConfigError(f"loop must be one of {SEQUENCE}, got {self.loop!r}")
+        if self.injection not in INJECTIONS:
+            raise ConfigError(f"injection must be one of {INJECTIONS}, got {self.injection!r}")
+        if (self.loop, self.injection) not in DEFAULT_H:
+            raise ConfigError(f"loop {self.loop!r} cannot be injected as {self.injection!r}")
+        if not (self.h > 0 and self.h < float("inf")):
+            raise ConfigError(f"relay amplitude h must be finite and > 0, got {self.h!r}")
+
+    @property
+    def classifier_kind(self) -> str:
+        """The key-process set that describes what this relay sees (module docstring)."""
+        return _CLASSIFIER_KIND[self.injection]
+
+
+def flight_plan(actuator_override: bool, loops: tuple[str, ...] | list[str] = SEQUENCE,
+                h: dict[str, float] | None = None) -> tuple[LoopPlan, ...]:
+    """The plan for an autopilot that takes actuator overrides (the loopback simulator) or not
+    (stock ArduPilot / PX4): ``loops`` kept in :data:`SEQUENCE` order; ``h`` overrides relay
+    amplitudes per loop."""
+    bad = [lp for lp in loops if lp not in SEQUENCE]
+    if bad:
+        raise ConfigError(f"unknown loop(s) {bad}; loops: {list(SEQUENCE)}")
+    inj = _BY_OVERRIDE[bool(actuator_override)]
+    amp = h or {}
+    return tuple(LoopPlan(lp, inj[lp], float(amp.get(lp, DEFAULT_H[(lp, inj[lp])])))
+                 for lp in SEQUENCE if lp in loops)
+
+
+_classifiers: dict[str, Any] = {}
+
+
+def classifier_for(kind: str):
+    """The shipped classifier of a key-process set kind (``soiptd``, ``lateral``, ``rate``),
+    loaded once. A kind not shipped raises ``ConfigError`` naming it."""
+    if kind not in _classifiers:
+        from dynest.identification.classifier import Classifier
+
+        if kind == "soiptd":
+            _classifiers[kind] = Classifier.load()
+        elif kind == "lateral":
+            from dynest.identification.lateral import lateral_classifier
+
+            _classifiers[kind] = lateral_classifier()
+        elif kind == "rate":
+            try:
+                from dynest.identification.rate_loop import rate_classifier  # type: ignore
+            except ImportError as exc:
+                raise ConfigError("no rate-loop classifier is shipped in this build: roll / "
+                                  "pitch through body-rate setpoints cannot be classified") from exc
+            _classifiers[kind] = rate_classifier()
+        else:
+            raise ConfigError(f"unknown classifier kind {kind!r}")
+    return _classifiers[kind]
+
+
+def experiment_config(plan: LoopPlan, classifier=None, **kw):
+    """The :class:`~dynest.identification.experiment.ExperimentConfig` of one loop, matched to
+    its classifier's manifest (beta, relay settings, grid rate, steady-cycle settings);
+    ``kw`` overrides experiment fields."""
+    from dynest.identification.experiment import ExperimentConfig
+
+    clf = classifier if classifier is not None else classifier_for(plan.classifier_kind)
+    relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(plan.h), peak_noise_band=0.0)
+    return ExperimentConfig.for_loop(plan.loop, relay, injection=plan.injection,
+                                     rate_hz=clf.sample_rate_hz, cycles=clf.feature_config,
+                                     peak_band_fraction=clf.peak_band_fraction, **kw)

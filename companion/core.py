@@ -47,7 +47,8 @@ from dynest.companion.profiles import (
     profile_for,
 )
 from dynest.companion.publish import OdometryBuilder, OdometryState
-from dynest.companion.samples import make_command_sample
+from dynest.companion.identify_session import IdentificationSession
+from dynest.companion.samples import TargetSample, make_command_sample
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
 from dynest.filters.estimator import DynamicEstimator, Estimate
@@ -66,7 +67,7 @@ _ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "HEARTBEAT", "HIGHRES_IMU", "SCALED_IMU", "RAW_IMU", "ATTITUDE_QUATERNION", "ATTITUDE",
     "SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE",
     "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
-    "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN")}
+    "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "COMMAND_LONG", "ATTITUDE_TARGET")}
 _RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
 _FIX_MAX_AHEAD_US = 200_000  # a fix stamped later than the FC's newest time by more
 _FIX_MAX_AGE_US = 2_000_000  # or older than this is on another clock
@@ -181,6 +182,10 @@ class ServiceCore:
         self._rx_counts_at_status: Counter[str] = Counter()
         self._fc_t_at_status: int | None = None
         self.rates_hz: dict[str, float] = {}
+        # in-flight identification (created with the FC session: it needs the profile)
+        self.ident: IdentificationSession | None = None
+        self.journal: Any = None  # the parameter-restore journal (None: in memory)
+        self._queued: Outgoing = []  # produced outside handle / poll (operator requests)
 
     # -- model -------------------------------------------------------------------------
     def _try_load_model(self, startup: bool = False) -> None:
@@ -218,6 +223,7 @@ class ServiceCore:
             _ID["PARAM_VALUE"]: self._param_value, _ID["STATUSTEXT"]: self._statustext,
             _ID["SYSTEM_TIME"]: self._system_time, _ID["LOCAL_POSITION_NED"]: self._local_pos,
             _ID["GPS_GLOBAL_ORIGIN"]: self._gps_origin,
+            _ID["ATTITUDE_TARGET"]: self._attitude_target,
         }
 
     def handle(self, msg: Any, now: float | None = None) -> Outgoing:
@@ -225,7 +231,10 @@ class ServiceCore:
         if now is None:
             now = self.clock()
         try:
-            return self._handle(msg, now) or []
+            out = self._handle(msg, now) or []
+            if self._queued:
+                out, self._queued = self._queued + out, []
+            return out
         except Exception as exc:  # noqa: BLE001 - input from the link must not kill us
             self.counters["handler_error"] += 1
             key = f"handler_error_{type(exc).__name__}"
@@ -243,6 +252,8 @@ class ServiceCore:
             self.counters["own_echo"] += 1
             return None
         mid = msg.get_msgId()
+        if mid == _ID["COMMAND_LONG"]:
+            return self._command_long(msg, now)
         fc = self.fc
         if fc is None:
             if mid == _ID["HEARTBEAT"]:
@@ -252,6 +263,9 @@ class ServiceCore:
         self.rx_counts[msg.get_type()] += 1
         if src_sys == fc.system_id and src_comp == fc.component_id:
             self._last_msg_s = now
+            ident = self.ident
+            if ident is not None:
+                ident.on_fc_message(now)
             if not self.connected:
                 return self._reconnected(now)
             if mid == _ID["HEARTBEAT"]:
@@ -259,6 +273,8 @@ class ServiceCore:
                 if self._hb_missing:
                     self._hb_missing = False
                     log.info("flight controller heartbeat back")
+                if ident is not None:
+                    return self._fc_out(ident.on_heartbeat(now, msg.base_mode, msg.custom_mode))
                 return None
             h = self._handlers.get(mid)
             return h(msg, now) if h is not None else None
@@ -321,8 +337,12 @@ class ServiceCore:
             self._last_ts_out = now
             out.append(("fc", M.MAVLink_timesync_message(0, self.timesync.request(now))))
         out.extend(self._origin(now))
+        if self.ident is not None:
+            out.extend(self._fc_out(self.ident.poll(now)))
         if self.model is None and now - self._model_checked >= 5.0:
             self._try_load_model()
+        if self._queued:
+            out, self._queued = self._queued + out, []
         return out
 
     # -- flight controller session -----------------------------------------------------
@@ -346,6 +366,10 @@ class ServiceCore:
                  "vehicle type %d: profile %s", self.fc.system_id, self.fc.component_id,
                  m.autopilot, m.type, profile.name)
         self.builder = OdometryBuilder(profile)
+        self.ident = IdentificationSession(
+            self.s.identification, profile, self.fc.system_id, self.fc.component_id,
+            position_stale_s=self.s.position.stale_timeout_s, journal=self.journal,
+            write_results=self._write_results, fc_time_us=lambda: self.fc_clock.t_us)
         self.decoder = EdgeDecoder(
             profile, OutputMap.uniform(self.s.pwm_min_us, self.s.pwm_max_us),
             self.s.position, self.fc_clock, self.timesync)
@@ -385,6 +409,9 @@ class ServiceCore:
         self._origin_tries = 0
         self._origin_sent = -math.inf
         self.origin_confirmed = False
+        if self.ident is not None:
+            # parameters a crashed or cut-off test left changed (the journal) go back first
+            self._queued.extend(self._fc_out(self.ident.restore_pending(now)))
         return self.poll(now)
 
     def _stream_requests(self) -> list[StreamRequest]:
@@ -494,6 +521,9 @@ class ServiceCore:
             self._reboot()
             return self._start_session(now)
         self.imu_rate.add(s.t_us)
+        ident = self.ident
+        if ident is not None and ident.state == "experiment":
+            self._queued.extend(self._fc_out(ident.on_sample(now, s)))
         if not self.ready:
             self.ready = True
             log.info("flight controller streams flowing")
@@ -569,8 +599,13 @@ class ServiceCore:
             s = dec.attitude_quaternion(m)
         else:
             s = dec.attitude(m)
-        if s is not None and self.estimator is not None:
+        if s is None:
+            return None
+        if self.estimator is not None:
             self.estimator.push_attitude(s)
+        if self.ident is not None:
+            return self._fc_out(self.ident.on_sample(now, s))
+        return None
 
     def _actuators(self, m: Any, now: float) -> None:
         dec = self.decoder
@@ -578,10 +613,18 @@ class ServiceCore:
             return
         s = (dec.servo_output_raw(m) if m.get_msgId() == _ID["SERVO_OUTPUT_RAW"]
              else dec.actuator_output_status(m))
-        if s is None or self.estimator is None:
-            return
+        if s is None:
+            return None
+        ident = self.ident
+        if self.estimator is None and (ident is None or ident.state != "experiment"):
+            return None
         t, r, p, y = unmix(s.outputs)
-        self.estimator.push_command(make_command_sample(s.t_us, t, r, p, y))
+        c = make_command_sample(s.t_us, t, r, p, y)
+        if self.estimator is not None:
+            self.estimator.push_command(c)
+        if ident is not None and ident.state == "experiment":
+            return self._fc_out(ident.on_sample(now, c))
+        return None
 
     def _position(self, m: Any, src_sys: int, src_comp: int) -> None:
         ps = self.s.position
@@ -621,6 +664,8 @@ class ServiceCore:
         if self.estimator is not None:
             self.estimator.push_position(s)
             self._est_has_fix = True
+        if self.ident is not None:
+            self._queued.extend(self._fc_out(self.ident.on_sample(self.clock(), s)))
 
     def _fix_time_plausible(self, t_us: int, fc_now_us: int) -> bool:
         """A fix stamped far from the FC's clock (a source that does not stamp on it, or the
@@ -652,15 +697,123 @@ class ServiceCore:
             return None
         return [("fc", M.MAVLink_timesync_message(tc1, int(m.ts1)))]
 
-    def _command_ack(self, m: Any, now: float) -> None:
+    def _command_ack(self, m: Any, now: float) -> Outgoing | None:
         if self.streams is not None:
             self.streams.on_ack(m.command, m.result, now)
+        if self.ident is not None:
+            return self._fc_out(self.ident.on_command_ack(now, int(m.command), int(m.result)))
+        return None
 
-    def _param_value(self, m: Any, now: float) -> None:
+    def _param_value(self, m: Any, now: float) -> Outgoing | None:
         name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
         name = name.rstrip("\x00")
         if self.params is not None:
             self.params.on_param_value(name, float(m.param_value), int(m.param_type))
+        if self.ident is not None and self.fc is not None:
+            v = decode_param_value(self.fc.profile, float(m.param_value), int(m.param_type))
+            return self._fc_out(self.ident.on_param_value(now, name, v, int(m.param_type)))
+        return None
+
+    def _attitude_target(self, m: Any, now: float) -> Outgoing | None:
+        ident = self.ident
+        if ident is None or ident.state != "experiment":
+            return None
+        thrust = float(m.thrust)
+        if not math.isfinite(thrust):
+            self.counters["attitude_target_bad"] += 1
+            return None
+        return self._fc_out(ident.on_sample(now, TargetSample(int(m.time_boot_ms) * 1000,
+                                                              thrust)))
+
+    # -- identification ----------------------------------------------------------------
+    @staticmethod
+    def _fc_out(msgs: list[Any]) -> Outgoing:
+        return [("fc", m) for m in msgs]
+
+    def _command_long(self, m: Any, now: float) -> Outgoing | None:
+        """MAV_CMD_DO_AUTOTUNE_ENABLE to this component: param1 1 starts the in-flight
+        identification, 0 aborts it; answered with COMMAND_ACK (and the reason as
+        STATUSTEXT)."""
+        ls = self.s.link
+        if m.target_component != ls.component_id or m.target_system not in (0, ls.system_id):
+            return None
+        cmd = int(m.command)
+        ack = M.MAV_RESULT_UNSUPPORTED
+        reason = ""
+        if cmd == M.MAV_CMD_DO_AUTOTUNE_ENABLE:
+            src = f"MAVLink {m.get_srcSystem()}/{m.get_srcComponent()}"
+            if m.param1 >= 0.5:
+                ok, reason = self.request_identification(src, now)
+                ack = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED
+            else:
+                ok, reason = self.abort_identification(src, now)
+                ack = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED
+        out: Outgoing = [("fc", M.MAVLink_command_ack_message(
+            cmd, ack, 0, 0, m.get_srcSystem(), m.get_srcComponent()))]
+        if reason and ack != M.MAV_RESULT_ACCEPTED:
+            out.append(("fc", M.MAVLink_statustext_message(
+                M.MAV_SEVERITY_WARNING, f"dynest: {reason}"[:50].encode(), 0, 0)))
+        return out
+
+    def request_identification(self, source: str = "operator",
+                               now: float | None = None) -> tuple[bool, str]:
+        """Start the in-flight identification (``dynest ctl identify``, MAVLink)."""
+        if self.ident is None or not self.connected:
+            return False, "refused: no flight controller connected"
+        ok, reason = self.ident.request(self.clock() if now is None else now, source)
+        self._queued.extend(self._fc_out(self.ident._flush()))  # noqa: SLF001
+        return ok, reason
+
+    def abort_identification(self, source: str = "operator",
+                             now: float | None = None) -> tuple[bool, str]:
+        if self.ident is None:
+            return False, "no identification running"
+        ok, reason = self.ident.abort(self.clock() if now is None else now,
+                                      f"operator abort ({source})")
+        self._queued.extend(self._fc_out(self.ident._flush()))  # noqa: SLF001
+        return ok, reason
+
+    def identification_status(self) -> dict[str, Any]:
+        if self.ident is None:
+            return {"state": "unavailable", "reason": "no flight controller connected"}
+        return self.ident.status()
+
+    def shutdown(self, now: float | None = None) -> Outgoing:
+        """The service stops: an identification in progress is aborted (its hold and
+        parameter restores are what this returns)."""
+        if self.ident is None:
+            return []
+        out = self._fc_out(self.ident.shutdown(self.clock() if now is None else now))
+        return out
+
+    def _write_results(self, outcomes: list, status: dict[str, Any]) -> str:
+        """The identified loops, with the stored model for the others, to the parameters
+        file (the previous file kept); the filters restart on the new model."""
+        from dynest.identification.parameters import save_parameters
+
+        fields_ = {o.loop: o.model for o in outcomes if o.ok}
+        prev = self.model
+        missing = [lp for lp in ("roll", "pitch", "altitude", "x", "y") if lp not in fields_]
+        if missing and prev is None:
+            raise ConfigError(f"loops {missing} not identified and no stored parameters to "
+                              "take them from: parameters file not written")
+        base = prev if prev is not None else None
+        kw = {lp: fields_.get(lp, getattr(base, lp, None)) for lp in
+              ("roll", "pitch", "altitude", "x", "y")}
+        model = VehicleModel(**kw, hover_command=getattr(base, "hover_command", None),
+                             airframe_mode=getattr(base, "airframe_mode", None),
+                             imu_noise=getattr(base, "imu_noise", None), source="identified",
+                             notes=f"identified in flight: {sorted(fields_)}"
+                             + (f"; from the previous file: {missing}" if missing else ""))
+        path = self._model_path
+        if path.exists():
+            path.with_name(path.name + ".prev").write_bytes(path.read_bytes())
+        save_parameters(model, path)
+        self.model = model
+        self.model_error = None
+        self._drop_estimator()
+        log.info("identified parameters written to %s; filters restart on them", path)
+        return str(path)
 
     def _statustext(self, m: Any, now: float) -> None:
         text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")

@@ -25,11 +25,22 @@ odometry            ODOMETRY, frame LOCAL_FRD, child BODY_FRD (ArduPilot drops a
 EKF origin          no                      yes (SET_GPS_GLOBAL_      no
                                             ORIGIN, no-GPS set-up)
 INT32 PARAM_VALUE   value as float          value as float           bytes of the int32
+identification      actuator override       GUIDED; thrust = climb   OFFBOARD (setpoints
+(relay injection)   (SET_ACTUATOR_CONTROL_  rate (0.5 holds) unless  streamed >= 1 s before
+                    TARGET) in GUIDED       GUID_OPTIONS bit 3;      the switch); thrust is
+                                            GUID_TIMEOUT shortened   always the collective
+hand back           GUIDED position hold    GUIDED position hold     AUTO.LOITER (hold)
 ==================  ======================  =======================  ========================
+
+Custom modes: ArduCopter numbers its modes (GUIDED 4, LOITER 5, BRAKE 17, GUIDED_NOGPS 20);
+PX4's ``custom_mode`` packs main mode in bits 16-23 and sub mode in bits 24-31
+(``px4_custom_mode.h``: POSCTL 3, AUTO 4 with LOITER sub mode 3, OFFBOARD 6), and
+MAV_CMD_DO_SET_MODE takes them as param2 / param3.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from collections.abc import Mapping
@@ -37,7 +48,22 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-__all__ = ["AutopilotProfile", "OutputMap", "PROFILES", "profile_for", "decode_param_value"]
+__all__ = ["AutopilotProfile", "OutputMap", "PROFILES", "profile_for", "decode_param_value",
+           "px4_custom_mode"]
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's HEARTBEAT ``custom_mode`` (main mode bits 16-23, sub mode bits 24-31)."""
+    return ((int(main) & 0xFF) << 16) | ((int(sub) & 0xFF) << 24)
+
+
+_AP_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
+             9: "LAND", 16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS"}
+_PX4_MODES = {px4_custom_mode(1): "MANUAL", px4_custom_mode(2): "ALTCTL",
+              px4_custom_mode(3): "POSCTL", px4_custom_mode(4, 3): "AUTO.LOITER",
+              px4_custom_mode(4, 4): "AUTO.MISSION", px4_custom_mode(4, 5): "AUTO.RTL",
+              px4_custom_mode(4, 6): "AUTO.LAND", px4_custom_mode(5): "ACRO",
+              px4_custom_mode(6): "OFFBOARD", px4_custom_mode(7): "STABILIZED"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +114,27 @@ class AutopilotProfile:
     needs_origin: bool = False
     param_int_bytewise: bool = False  # PX4 packs INT32 parameters bytewise in the float
     pwm_parameters: tuple[str, ...] = ()  # read at connect; output_map() interprets them
+    # -- identification (relay injection, module docstring)
+    actuator_override: bool = True  # takes SET_ACTUATOR_CONTROL_TARGET (the loopback sim)
+    control_mode: int = 4  # custom mode of the external-control mode (GUIDED)
+    hold_mode: int | None = None  # hand back to this mode; None: stay, hold the position
+    setpoint_prestream_s: float = 0.0  # PX4: stream setpoints this long before the switch
+    # thrust field when the autopilot is to hold the height: None = leave it out
+    # (type_mask THROTTLE_IGNORE), 0.5 = ArduCopter's "zero climb rate", "required" = PX4
+    hold_thrust: float | str | None = None
+    guided_timeout_param: str | None = None  # shortened for the test, restored after
+    thrust_as_thrust_param: str | None = None  # bit 3 set for the altitude test (ArduPilot)
+    mode_names: Mapping[int, str] = dataclasses.field(default_factory=lambda: dict(_AP_MODES))
+
+    def mode_name(self, custom_mode: int) -> str:
+        return self.mode_names.get(int(custom_mode), f"mode {int(custom_mode)}")
+
+    def set_mode_params(self, custom_mode: int) -> tuple[float, float, float]:
+        """MAV_CMD_DO_SET_MODE param1..3 for a custom mode (PX4: main and sub mode)."""
+        base = float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        if self.name == "px4":
+            return base, float((custom_mode >> 16) & 0xFF), float((custom_mode >> 24) & 0xFF)
+        return base, float(custom_mode), 0.0
 
     def output_map(
         self, params: Mapping[str, float], default_min: float, default_max: float
@@ -155,13 +202,22 @@ _PX4_PWM = tuple(f"PWM_MAIN_FUNC{n}" for n in range(1, 9)) + tuple(
 
 PROFILES: Mapping[str, AutopilotProfile] = {
     "loopback": AutopilotProfile("loopback"),
-    "ardupilot": AutopilotProfile("ardupilot", needs_origin=True, pwm_parameters=_AP_PWM),
+    "ardupilot": AutopilotProfile(
+        "ardupilot", needs_origin=True, pwm_parameters=_AP_PWM, actuator_override=False,
+        hold_thrust=0.5, guided_timeout_param="GUID_TIMEOUT",
+        thrust_as_thrust_param="GUID_OPTIONS"),
     "px4": AutopilotProfile(
         "px4",
         actuator_messages=("ACTUATOR_OUTPUT_STATUS", "SERVO_OUTPUT_RAW"),
         raw_imu_scaled=False,
         param_int_bytewise=True,
         pwm_parameters=_PX4_PWM,
+        actuator_override=False,
+        control_mode=px4_custom_mode(6),
+        hold_mode=px4_custom_mode(4, 3),
+        setpoint_prestream_s=1.0,
+        hold_thrust="required",
+        mode_names=_PX4_MODES,
     ),
 }
 

@@ -38,6 +38,8 @@ __all__ = [
     "OriginSettings",
     "PublishSettings",
     "RecordSettings",
+    "RelayAmplitudes",
+    "IdentificationSettings",
     "ServiceSettings",
     "load_service_config",
     "PROFILE_NAMES",
@@ -253,6 +255,82 @@ class RecordSettings:
 
 
 @dataclass(frozen=True, slots=True)
+class RelayAmplitudes:
+    """Relay amplitude h per loop (None: the flight plan's default for the injection:
+    ``dynest.identification.plan.DEFAULT_H``)."""
+
+    altitude: float | None = None
+    roll: float | None = None
+    pitch: float | None = None
+    x: float | None = None
+    y: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("altitude", "roll", "pitch", "x", "y"):
+            v = getattr(self, name)
+            if v is not None:
+                _positive(name, v)
+
+    def overrides(self) -> dict[str, float]:
+        return {k: v for k in ("altitude", "roll", "pitch", "x", "y")
+                if (v := getattr(self, k)) is not None}
+
+
+_LOOP_NAMES = ("altitude", "roll", "pitch", "x", "y")
+
+
+@dataclass(frozen=True, slots=True)
+class IdentificationSettings:
+    """``service.identification``: the in-flight identification (companion/README.md).
+
+    Started only on an operator's request (MAV_CMD_DO_AUTOTUNE_ENABLE to the service's
+    component, or ``dynest ctl identify``), and only armed, hovering (speed below
+    ``max_speed_m_s``, height up above ``min_height_m`` in the position source's frame) with
+    a healthy position source. Every injected setpoint stays inside the envelope below."""
+
+    enabled: bool = True
+    loops: tuple[str, ...] = _LOOP_NAMES  # run in the paper's order whatever the order here
+    relay_h: RelayAmplitudes = field(default_factory=RelayAmplitudes)
+    min_height_m: float = 0.5
+    max_speed_m_s: float = 0.3
+    settle_s: float = 1.5  # position hold before each loop
+    hold_after_s: float = 1.5  # position hold after each release
+    max_flight_s: float = 120.0  # trigger to the last release, at most
+    max_loop_s: float = 30.0  # one loop's experiment (settle + excitation)
+    max_tilt_deg: float = 25.0
+    max_altitude_excursion_m: float = 0.5
+    max_lateral_excursion_m: float = 1.5
+    link_timeout_s: float = 0.5  # no message from the autopilot for this long: abort
+    heartbeat_timeout_s: float = 2.5  # (heartbeats come at 1 Hz)
+    stream_timeout_s: float = 0.1  # attitude / position silent for this long: abort
+    guided_timeout_s: float = 0.4  # ArduPilot GUID_TIMEOUT during the test (restored after)
+    refresh_s: float = 0.1  # setpoints re-sent at least this often
+    command_timeout_s: float = 2.0  # mode switch / parameter set not confirmed: abort
+
+    def __post_init__(self) -> None:
+        if not self.loops or any(lp not in _LOOP_NAMES for lp in self.loops):
+            raise ValueError(f"loops must be a non-empty subset of {list(_LOOP_NAMES)}, got "
+                             f"{list(self.loops)}")
+        if len(set(self.loops)) != len(self.loops):
+            raise ValueError(f"loops has duplicates: {list(self.loops)}")
+        for name in ("max_speed_m_s", "max_flight_s", "max_loop_s", "max_tilt_deg",
+                     "max_altitude_excursion_m", "max_lateral_excursion_m", "link_timeout_s",
+                     "heartbeat_timeout_s", "stream_timeout_s", "refresh_s",
+                     "command_timeout_s"):
+            _positive(name, getattr(self, name))
+        for name in ("min_height_m", "settle_s", "hold_after_s"):
+            _nonneg(name, getattr(self, name))
+        if not 0.1 <= self.guided_timeout_s <= 3.0:
+            raise ValueError(f"guided_timeout_s must be in [0.1, 3] s, got "
+                             f"{self.guided_timeout_s!r}")
+        if self.max_tilt_deg >= 60.0:
+            raise ValueError(f"max_tilt_deg must be < 60, got {self.max_tilt_deg!r}")
+        if self.refresh_s > 0.4:
+            raise ValueError(f"refresh_s must be <= 0.4 s (autopilot setpoint timeouts), got "
+                             f"{self.refresh_s!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class ServiceSettings:
     """The ``service:`` section (see the module docstring)."""
 
@@ -268,6 +346,7 @@ class ServiceSettings:
     position: PositionSettings = field(default_factory=PositionSettings)
     publish: PublishSettings = field(default_factory=PublishSettings)
     record: RecordSettings = field(default_factory=RecordSettings)
+    identification: IdentificationSettings = field(default_factory=IdentificationSettings)
     parameters_file: str = "parameters.yaml"
     status_interval_s: float = 10.0
 

@@ -420,6 +420,11 @@ class MrftExperiment:
         return self.phase in (Phase.SETTLE, Phase.EXCITE)
 
     @property
+    def excursions(self) -> dict[str, float]:
+        """Largest tilt (rad), altitude and lateral excursion (m) so far (live)."""
+        return self._max
+
+    @property
     def setpoint(self) -> Setpoint:
         """The current command (what the last sample returned)."""
         return self._out

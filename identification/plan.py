@@ -50,6 +50,8 @@ __all__ = [
     "flight_plan",
     "classifier_for",
     "experiment_config",
+    "LoopOutcome",
+    "identify_record",
 ]
 
 #: the order of the paper: altitude, then attitude, then the outer (lateral) loops
@@ -149,3 +151,67 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
     return ExperimentConfig.for_loop(plan.loop, relay, injection=plan.injection,
                                      rate_hz=clf.sample_rate_hz, cycles=clf.feature_config,
                                      peak_band_fraction=clf.peak_band_fraction, **kw)
+
+
+@dataclass(frozen=True)
+class LoopOutcome:
+    """One loop's result: the model for the parameters file (paper's conventions:
+    :mod:`dynest.identification.parameters`), or why there is none."""
+
+    loop: str
+    injection: str
+    ok: bool
+    reason: str = ""
+    model: Any = None  # SoiptdModel (roll, pitch, altitude) | FoiptdModel (x, y)
+    identified: Any = None  # IdentifiedLoop | IdentifiedLateral: class, controller, provenance
+    cycles: int = 0
+    excite_s: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able: what the status and the parameters file's provenance carry."""
+        out: dict[str, Any] = {"loop": self.loop, "injection": self.injection, "ok": self.ok,
+                               "cycles": self.cycles, "excite_s": round(self.excite_s, 3)}
+        if self.reason:
+            out["reason"] = self.reason
+        if self.model is not None:
+            out["model"] = {k: float(getattr(self.model, k)) for k in self.model.__slots__}
+        pv = getattr(self.identified, "provenance", None)
+        if pv is not None:
+            out.update(class_index=int(pv.class_index), agreement=float(pv.agreement),
+                       cycles_used=int(pv.cycles_used), period_s=float(pv.period_s),
+                       amplitude=float(pv.amplitude))
+        return out
+
+
+def identify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
+    """Identify one loop's recorded experiment with the classifier its relay was matched to
+    (never raises on the data: a refusal is an outcome with the reason)."""
+    from dynest.companion.errors import InputError
+    from dynest.identification.classifier import IdentificationError
+    from dynest.identification.parameters import SoiptdModel
+
+    base = {"loop": plan.loop, "injection": plan.injection,
+            "cycles": int(getattr(record, "cycles", 0)),
+            "excite_s": float(getattr(record, "excite_s", 0.0))}
+    try:
+        clf = classifier if classifier is not None else classifier_for(plan.classifier_kind)
+        y, u, sign = record.window()
+        if plan.classifier_kind == "lateral":
+            from dynest.identification.lateral import identify_lateral_loop
+
+            ident = identify_lateral_loop(record.loop_sign * y, u, record.dt_s, record.relay,
+                                          gain_sign=record.loop_sign, sign=sign,
+                                          classifier=clf)
+            return LoopOutcome(ok=True, model=ident.model, identified=ident, **base)
+        if plan.classifier_kind == "rate":
+            raise IdentificationError(
+                "the open-loop model behind the closed rate loop is not recovered yet "
+                "(roll / pitch through body-rate setpoints)")
+        from dynest.identification.identify import identify_loop
+
+        ident = identify_loop(y, u, record.dt_s, record.relay, sign=sign, classifier=clf)
+        m = ident.model
+        model = SoiptdModel(record.loop_sign * m.K, m.T_prop_s, m.T_drag_s, m.tau_s)
+        return LoopOutcome(ok=True, model=model, identified=ident, **base)
+    except (IdentificationError, InputError, ConfigError, ValueError) as exc:
+        return LoopOutcome(ok=False, reason=str(exc), **base)

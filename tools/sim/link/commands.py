@@ -29,7 +29,7 @@ ArduCopter, outside GUIDED they are ignored silently):
   (position, velocity, acceleration) are all-or-nothing; FORCE_SET is unsupported;
   yaw / yaw rate optional.
 - SET_ACTUATOR_CONTROL_TARGET: group 0 (roll, pitch, yaw, thrust in controls[0..3]); NaN
-  leaves that channel to the FC.
+  leaves that channel to the FC (all four NaN: the override is cleared).
 - ODOMETRY (frame LOCAL_FRD or LOCAL_NED, child BODY_FRD: velocity rotated into NED with the
   message's quaternion, or child LOCAL_NED/LOCAL_FRD: NED velocity) and
   VISION_POSITION_ESTIMATE (+ the latest VISION_SPEED_ESTIMATE within 100 ms) feed
@@ -438,8 +438,7 @@ class InputHandler:
         for c in controls:
             if math.isinf(c):
                 return self._invalid()
-        if all(c != c for c in controls):
-            return self._invalid()  # all NaN: nothing to apply
+        # all NaN: every channel back to the FC (how a companion clears its override)
         w = self.world
         return self._setpoint(
             "SET_ACTUATOR_CONTROL_TARGET", lambda: w.set_actuator_controls(controls), None

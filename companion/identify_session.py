@@ -1,0 +1,768 @@
+"""The in-flight identification as the service runs it: trigger, sequence, safety, results.
+
+:class:`IdentificationSession` is pure logic on the service's clock (``now``, seconds of a
+monotonic clock, for protocol timeouts) and the autopilot's sample stamps (for the
+experiment); :class:`~dynest.companion.core.ServiceCore` feeds it and sends what it returns.
+
+Life cycle (STATUSTEXT ``dynest: ...`` at every transition)::
+
+    idle ──request (armed, hovering, position healthy)──> preparing: read the autopilot
+      parameters the test changes, note them in the journal, set the test values
+      (ArduPilot: GUID_TIMEOUT shortened) ──confirmed──> entering: the external-control
+      mode (PX4: setpoints streamed for setpoint_prestream_s first) ──heartbeat shows it──>
+    loop k (altitude, roll, pitch, x, y: identification.plan):
+      settle: position hold at the start point for settle_s (ArduPilot altitude:
+        GUID_OPTIONS bit 3 set first, cleared after) ──> experiment (MrftExperiment: its
+        own settle, then the relay) ──release──> hold where the Release says for
+        hold_after_s while the record is identified (a job: ``take_jobs`` / ``job_done``,
+        so the daemon runs it off its event loop) ──> loop k + 1
+    ──last loop──> finishing: parameters restored, the profile's holding mode commanded,
+      results written (``write_results``) ──> done
+    any ──abort──> the hold sent at once (the override cleared first), parameters restored,
+      holding mode commanded unless someone else changed the mode ──> aborted
+
+**Abort conditions** (checked on every sample and every poll): the experiment's envelope
+(tilt, altitude and lateral excursion, duration, sample gaps, non-finite data), the whole
+test's ``max_flight_s``, a mode change or a disarm seen in the heartbeat, no message from the
+autopilot for ``link_timeout_s`` or no heartbeat for ``heartbeat_timeout_s``, attitude older
+than ``stream_timeout_s`` or position older than the position source's stale timeout, an
+operator request (:meth:`abort`), service shutdown, a mode switch or parameter write the
+autopilot does not confirm within ``command_timeout_s``, a setpoint the autopilot cannot take.
+Injection stops on the sample or poll that sees the condition: nothing relay-driven goes out
+after it.
+
+**Parameters** the test changes are written to the journal (``journal.record``) before the
+PARAM_SET goes out and marked restored when the autopilot echoes the original value
+(``journal.restored``); a journal left with entries by a crash is restored at the next
+connection (:meth:`restore_pending`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from dynest.companion.injection import InjectionError, Injector
+from dynest.companion.profiles import AutopilotProfile
+from dynest.companion.samples import (
+    AttitudeSample,
+    CommandSample,
+    ImuSample,
+    PositionSample,
+    TargetSample,
+)
+from dynest.companion.settings import IdentificationSettings
+from dynest.filters.quat import euler_from_quat
+from dynest.identification.experiment import (
+    Hold,
+    HoldTarget,
+    MrftExperiment,
+    Release,
+    SafetyEnvelope,
+)
+from dynest.identification.plan import (
+    LoopOutcome,
+    LoopPlan,
+    experiment_config,
+    flight_plan,
+    identify_record,
+)
+
+__all__ = ["IdentificationSession", "MemoryJournal", "Job", "STATES"]
+
+log = logging.getLogger("dynest.identify")
+
+STATES = ("idle", "preparing", "entering", "settle", "experiment", "hold", "finishing",
+          "done", "aborted")
+_THRUST_AS_THRUST_BIT = 8  # ArduCopter GUID_OPTIONS bit 3
+_PARAM_TRIES = 4
+_SETTLE_WAIT_S = 10.0  # after settle_s, the vehicle must be quiet within this
+
+
+_SAFETY_WORDS = ("envelope", "non-finite", "backwards", "gap", "missing", "mode change",
+                 "not a unit quaternion", "bad timestamp")
+
+
+def _is_safety(reason: str) -> bool:
+    """An experiment abort that ends the whole test (envelope breach, untrustworthy data),
+    as opposed to a loop that did not oscillate steadily (the next loop still runs)."""
+    r = reason.lower()
+    return any(w in r for w in _SAFETY_WORDS)
+
+
+class MemoryJournal:
+    """The journal interface in memory (tests; a daemon without a state directory)."""
+
+    def __init__(self) -> None:
+        self.entries: dict[tuple[int, str], tuple[float, int]] = {}
+
+    def record(self, system_id: int, name: str, original_value: float,
+               param_type: int) -> None:
+        self.entries.setdefault((int(system_id), name), (float(original_value),
+                                                         int(param_type)))
+
+    def restored(self, name: str, system_id: int | None = None) -> None:
+        for key in [k for k in self.entries if k[1] == name
+                    and (system_id is None or k[0] == system_id)]:
+            del self.entries[key]
+
+    def pending(self) -> list[tuple[int, str, float, int]]:
+        return [(s, n, v, t) for (s, n), (v, t) in self.entries.items()]
+
+
+@dataclass
+class Job:
+    """Work to run off the event loop (identification of a record): ``fn()`` -> result,
+    handed back with :meth:`IdentificationSession.job_done`."""
+
+    id: int
+    loop: str
+    fn: Callable[[], Any]
+
+
+@dataclass
+class _ParamOp:
+    name: str
+    value: float
+    param_type: int
+    restore: bool  # restoring an original (journal entry cleared on confirmation)
+    sent: float = -math.inf
+    tries: int = 0
+
+
+@dataclass
+class _Tracker:
+    """Freshness and the last values of the streams (companion time of arrival)."""
+
+    att: AttitudeSample | None = None
+    att_s: float = -math.inf
+    pos: PositionSample | None = None
+    pos_s: float = -math.inf
+    pos_hist: deque = field(default_factory=lambda: deque(maxlen=400))  # (t_us, pos)
+    yaw: float = 0.0
+    tilt: float = 0.0
+
+    def speed_m_s(self, window_us: int = 500_000) -> float | None:
+        h = self.pos_hist
+        if len(h) < 2:
+            return None
+        t1, p1 = h[-1]
+        old = next(((t, p) for t, p in reversed(h) if t1 - t >= window_us), None)
+        if old is None:
+            return None
+        return math.dist(old[1], p1) / ((t1 - old[0]) * 1e-6)
+
+    def interval_s(self) -> float | None:
+        h = self.pos_hist
+        if len(h) < 5:
+            return None
+        return (h[-1][0] - h[0][0]) * 1e-6 / (len(h) - 1)
+
+
+class IdentificationSession:
+    """See the module docstring. ``send`` results are lists of MAVLink messages for the
+    autopilot link."""
+
+    def __init__(self, settings: IdentificationSettings, profile: AutopilotProfile,
+                 target_system: int, target_component: int, *,
+                 position_stale_s: float = 0.5,
+                 journal: Any = None,
+                 write_results: Callable[[list[LoopOutcome], dict[str, Any]], str] | None = None,
+                 identify: Callable[[LoopPlan, Any], LoopOutcome] = identify_record,
+                 fc_time_us: Callable[[], int | None] = lambda: None) -> None:
+        self.s = settings
+        self.profile = profile
+        self.ts, self.tc = int(target_system), int(target_component)
+        self.position_stale_s = float(position_stale_s)
+        self.journal = journal if journal is not None else MemoryJournal()
+        self.write_results = write_results
+        self.identify = identify
+        self.fc_time_us = fc_time_us
+        self.inj = Injector(profile, target_system, target_component, refresh_s=settings.refresh_s)
+        self.plan: tuple[LoopPlan, ...] = flight_plan(profile.actuator_override,
+                                                      settings.loops, settings.relay_h.overrides())
+        self.state = "idle"
+        self.reason = ""
+        self.source = ""
+        self.trk = _Tracker()
+        self.armed: bool | None = None
+        self.custom_mode: int | None = None
+        self._last_hb_s = -math.inf
+        self._last_fc_s = -math.inf
+        self._k = -1  # current loop index
+        self._exp: MrftExperiment | None = None
+        self._state_s = -math.inf  # when the state was entered
+        self._start_s = -math.inf
+        self._start_hold: HoldTarget | None = None
+        self._hold: HoldTarget | None = None
+        self._ops: deque[_ParamOp] = deque()
+        self._originals: dict[str, tuple[float, int]] = {}
+        self._reads: dict[str, float] = {}  # name -> sent time of the PARAM_REQUEST_READ
+        self._mode_sent = -math.inf
+        self._mode_tries = 0
+        self._jobs: list[Job] = []
+        self._job_ids = 0
+        self._waiting_job: int | None = None
+        self.outcomes: list[LoopOutcome] = []
+        self.records: dict[str, Any] = {}
+        self.result_file = ""
+        self.max_tilt_rad = 0.0
+        self.max_altitude_excursion_m = 0.0
+        self.events: deque[tuple[float, str]] = deque(maxlen=500)  # (now, STATUSTEXT sent)
+        self._params_set = False  # the test values were queued (preparing)
+        self._aborting = False
+        self._recovering = False
+        self._out: list[Any] = []
+        self._in_control = False
+        self._handback_mode_sent = False
+        self.abort_s: float | None = None  # when the last abort was decided
+        self.last_injection_s: float | None = None  # when relay output last went out
+
+    # ------------------------------------------------------------------ operator
+    @property
+    def active(self) -> bool:
+        return self.state not in ("idle", "done", "aborted")
+
+    def request(self, now: float, source: str = "operator") -> tuple[bool, str]:
+        """Start if the preconditions hold; ``(accepted, reason)``."""
+        if not self.s.enabled:
+            return False, "identification is disabled (service.identification.enabled)"
+        if self.active:
+            return False, f"identification already running ({self._where()})"
+        why = self._preconditions(now)
+        if why:
+            return False, why
+        self.source = source
+        self.outcomes = []
+        self.records = {}
+        self.result_file = ""
+        self.reason = ""
+        self.max_tilt_rad = self.max_altitude_excursion_m = 0.0
+        self.abort_s = self.last_injection_s = None
+        self._start_s = now
+        p = self.trk.pos
+        assert p is not None
+        self._start_hold = HoldTarget(tuple(float(c) for c in p.pos_ned_m), self.trk.yaw)
+        self._hold = self._start_hold
+        self._k = -1
+        self._handback_mode_sent = False
+        loops = ", ".join(lp.loop for lp in self.plan)
+        self._say(now, f"identification started ({source}): {loops}", M.MAV_SEVERITY_NOTICE)
+        self._to(now, "preparing")
+        self._prepare(now)
+        return True, f"identification started: {loops}"
+
+    def abort(self, now: float, reason: str = "operator abort") -> tuple[bool, str]:
+        if not self.active:
+            return False, "no identification running"
+        self._abort(now, reason or "operator abort")
+        return True, f"aborted: {reason}"
+
+    def _preconditions(self, now: float) -> str:
+        t = self.trk
+        if self.armed is not True:
+            return "refused: the vehicle is not armed"
+        if now - self._last_hb_s > self.s.heartbeat_timeout_s:
+            return "refused: no heartbeat from the autopilot"
+        if t.att is None or now - t.att_s > self.s.stream_timeout_s:
+            return "refused: no fresh attitude from the autopilot"
+        if t.pos is None or now - t.pos_s > self.position_stale_s:
+            return "refused: the position source is not healthy (no fresh fix)"
+        height = -t.pos.pos_ned_m[2]
+        if height < self.s.min_height_m:
+            return (f"refused: not hovering: height {height:.2f} m below "
+                    f"min_height_m {self.s.min_height_m:g} m")
+        v = t.speed_m_s()
+        if v is None:
+            return "refused: not enough position fixes yet to see the vehicle hover"
+        if v > self.s.max_speed_m_s:
+            return (f"refused: not hovering: speed {v:.2f} m/s above max_speed_m_s "
+                    f"{self.s.max_speed_m_s:g}")
+        tilt = max(abs(a) for a in euler_from_quat(t.att.q_ned_from_body)[:2])
+        if math.degrees(tilt) > 0.5 * self.s.max_tilt_deg:
+            return f"refused: not hovering: tilt {math.degrees(tilt):.1f} deg"
+        return ""
+
+    # ------------------------------------------------------------------ inputs
+    def on_heartbeat(self, now: float, base_mode: int, custom_mode: int) -> list[Any]:
+        self._last_hb_s = now
+        self._last_fc_s = now
+        self.armed = bool(base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        prev, self.custom_mode = self.custom_mode, int(custom_mode)
+        if not self.active:
+            return []
+        if not self.armed:
+            self._abort(now, "the vehicle was disarmed", command_mode=False)
+        elif self._in_control and self.custom_mode != self.profile.control_mode:
+            self._abort(now, f"mode changed to {self.profile.mode_name(self.custom_mode)} "
+                        "(not by dynest): control left to it", command_mode=False)
+        elif (self.state == "entering" and self.custom_mode == self.profile.control_mode
+              and prev is not None):
+            self._in_control = True
+            self._say(now, f"in {self.profile.mode_name(self.custom_mode)}")
+            self._next_loop(now)
+        return self._flush()
+
+    def on_fc_message(self, now: float) -> None:
+        """Any message from the autopilot (link liveness)."""
+        self._last_fc_s = now
+
+    def on_param_value(self, now: float, name: str, value: float, param_type: int) -> list[Any]:
+        if name in self._reads:
+            del self._reads[name]
+            self._originals[name] = (float(value), int(param_type))
+        op = self._ops[0] if self._ops else None
+        if op is not None and op.name == name and math.isclose(value, op.value, rel_tol=1e-6,
+                                                                 abs_tol=1e-6):
+            self._ops.popleft()
+            if op.restore:
+                self.journal.restored(name, self.ts)
+            if name == self.profile.thrust_as_thrust_param:
+                self.inj.thrust_as_thrust = bool(int(op.value) & _THRUST_AS_THRUST_BIT)
+            self._advance(now)
+        return self._flush()
+
+    def on_command_ack(self, now: float, command: int, result: int) -> list[Any]:
+        if command == M.MAV_CMD_DO_SET_MODE and self.active and result not in (
+                M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_IN_PROGRESS) and self.state == "entering":
+            self._abort(now, f"the autopilot refused the mode switch (result {result})",
+                        command_mode=False)
+        return self._flush()
+
+    def on_sample(self, now: float, s: Any) -> list[Any]:
+        """A decoded sample (attitude, position, command, IMU, target)."""
+        t = self.trk
+        if isinstance(s, AttitudeSample):
+            t.att, t.att_s = s, now
+            roll, pitch, t.yaw = euler_from_quat(s.q_ned_from_body)
+            t.tilt = max(abs(roll), abs(pitch))
+            if self.active and t.tilt > math.radians(self.s.max_tilt_deg) and self._in_control:
+                # the envelope holds between the experiments too (hold, settle)
+                self._abort(now, f"tilt {math.degrees(t.tilt):.1f} deg beyond the envelope "
+                            f"{self.s.max_tilt_deg:g} deg")
+                return self._flush()
+        elif isinstance(s, PositionSample):
+            t.pos, t.pos_s = s, now
+            t.pos_hist.append((s.t_us, tuple(float(c) for c in s.pos_ned_m)))
+        if not self.active:
+            return []
+        exp = self._exp
+        if self.state == "experiment" and exp is not None and isinstance(
+                s, AttitudeSample | PositionSample | CommandSample | ImuSample | TargetSample):
+            sp = exp.step(s)
+            self._track_excursions(exp)
+            if isinstance(sp, Release):
+                self._released(now, sp)
+            elif isinstance(sp, Hold):  # the experiment's own settle: the autopilot holds
+                self._inject(now, self._hold, relay=False)
+            else:
+                self._inject(now, sp)
+        return self._flush()
+
+    # ------------------------------------------------------------------ periodic
+    def poll(self, now: float) -> list[Any]:
+        if not self.active:
+            return self._flush()
+        s = self.s
+        why = ""
+        if now - self._last_fc_s > s.link_timeout_s:
+            why = f"link lost: no message from the autopilot for {now - self._last_fc_s:.2f} s"
+        elif now - self._last_hb_s > s.heartbeat_timeout_s:
+            why = f"no heartbeat from the autopilot for {now - self._last_hb_s:.1f} s"
+        elif now - self._start_s > s.max_flight_s:
+            why = f"max_flight_s {s.max_flight_s:g} s exceeded"
+        elif self.state in ("settle", "experiment", "hold"):
+            if now - self.trk.att_s > s.stream_timeout_s:
+                why = f"attitude stream stale ({now - self.trk.att_s:.2f} s)"
+            elif now - self.trk.pos_s > self.position_stale_s:
+                why = f"position source stale ({now - self.trk.pos_s:.2f} s)"
+        if why:
+            self._abort(now, why, command_mode=not why.startswith(("link lost", "no heartbeat")))
+            return self._flush()
+        self._advance(now)
+        return self._flush()
+
+    def shutdown(self, now: float) -> list[Any]:
+        """The service stops: abort and return what must still go out."""
+        if self.active:
+            self._abort(now, "service shutdown")
+        return self._flush()
+
+    # ------------------------------------------------------------------ jobs
+    def take_jobs(self) -> list[Job]:
+        jobs, self._jobs = self._jobs, []
+        return jobs
+
+    def job_done(self, now: float, job_id: int, result: Any) -> list[Any]:
+        if job_id != self._waiting_job:
+            return self._flush()
+        self._waiting_job = None
+        if isinstance(result, BaseException):
+            plan = self.plan[self._k]
+            result = LoopOutcome(plan.loop, plan.injection, False,
+                                 reason=f"identification failed: {result!r}")
+        self.outcomes.append(result)
+        if result.ok:
+            self._say(now, f"{result.loop}: identified")
+        else:
+            self._say(now, f"{result.loop}: not identified: {result.reason}"[:200],
+                      M.MAV_SEVERITY_WARNING)
+        self._advance(now)
+        return self._flush()
+
+    # ------------------------------------------------------------------ the machine
+    def _to(self, now: float, state: str) -> None:
+        self.state = state
+        self._state_s = now
+
+    def _where(self) -> str:
+        if 0 <= self._k < len(self.plan) and self.state in ("settle", "experiment", "hold"):
+            return f"{self.plan[self._k].loop}: {self.state}"
+        return self.state
+
+    def _prepare(self, now: float) -> None:
+        """Read the originals of what the test changes, then set the test values."""
+        p = self.profile
+        for name in (p.guided_timeout_param, p.thrust_as_thrust_param):
+            if name:
+                self._reads[name] = -math.inf
+        self._advance(now)
+
+    def _advance(self, now: float) -> None:
+        """Protocol steps of the current state (retries, timeouts, transitions)."""
+        s = self.s
+        st = self.state
+        if st == "preparing":
+            if self._reads:
+                for name, sent in list(self._reads.items()):
+                    if now - sent >= 0.5:
+                        if sent > -math.inf and now - self._state_s > s.command_timeout_s:
+                            self._abort(now, f"the autopilot does not answer for parameter "
+                                        f"{name}", command_mode=False)
+                            return
+                        self._reads[name] = now
+                        self._out.append(M.MAVLink_param_request_read_message(
+                            self.ts, self.tc, name.encode(), -1))
+                return
+            if not self._params_set:
+                self._params_set = True
+                if self.profile.guided_timeout_param:
+                    self._set_param(self.profile.guided_timeout_param, s.guided_timeout_s)
+            if self._ops_pending(now):
+                return
+            self._params_set = False
+            self._to(now, "entering")
+            self._mode_tries = 0
+            self._mode_sent = -math.inf
+            self.inj.reset()
+        if self.state == "entering":
+            if self.custom_mode == self.profile.control_mode and self.profile.setpoint_prestream_s \
+                    == 0.0 and self._mode_sent == -math.inf:
+                self._in_control = True  # already there (a GCS put it in GUIDED)
+                self._next_loop(now)
+                return
+            pre = self.profile.setpoint_prestream_s
+            if pre > 0.0 or self._mode_sent > -math.inf:
+                self._inject(now, self._hold, relay=False)
+            if now - self._state_s < pre:
+                return
+            if self._mode_sent == -math.inf or now - self._mode_sent > 1.0:
+                if self._mode_tries * 1.0 > s.command_timeout_s:
+                    self._abort(now, "the autopilot did not enter "
+                                f"{self.profile.mode_name(self.profile.control_mode)}",
+                                command_mode=False)
+                    return
+                self._mode_tries += 1
+                self._mode_sent = now
+                self._out.append(self.inj.set_mode(self.profile.control_mode))
+            return
+        if self.state == "settle":
+            self._inject(now, self._hold, relay=False)
+            if self._ops_pending(now):
+                return
+            if now - self._state_s >= s.settle_s:
+                v = self.trk.speed_m_s()
+                quiet = (v is not None and v <= s.max_speed_m_s
+                         and self.trk.tilt <= 0.5 * math.radians(s.max_tilt_deg))
+                if quiet:
+                    self._start_experiment(now)
+                elif now - self._state_s > s.settle_s + _SETTLE_WAIT_S:
+                    self._abort(now, f"the vehicle did not settle within "
+                                f"{s.settle_s + _SETTLE_WAIT_S:g} s (speed "
+                                f"{v if v is not None else float('nan'):.2f} m/s, tilt "
+                                f"{math.degrees(self.trk.tilt):.1f} deg)")
+            return
+        if self.state == "experiment":
+            return  # driven by the samples; the poll's checks above guard it
+        if self.state == "hold":
+            self._inject(now, self._hold, relay=False)
+            if self._ops_pending(now):
+                return
+            if self._waiting_job is None and now - self._state_s >= s.hold_after_s:
+                self._next_loop(now)
+            return
+        if self.state == "finishing":
+            if self._in_control:
+                self._inject(now, self._hold, relay=False)
+            if self._ops_pending(now, aborting=True):
+                return
+            self._finish(now)
+
+    def _ops_pending(self, now: float, aborting: bool = False) -> bool:
+        """Send / retry the queued parameter writes; True while some are unconfirmed."""
+        if not self._ops:
+            return False
+        op = self._ops[0]
+        if now - op.sent >= self.s.command_timeout_s / _PARAM_TRIES:
+            if op.tries >= _PARAM_TRIES:
+                self._ops.popleft()
+                msg = (f"parameter {op.name} not confirmed by the autopilot after "
+                       f"{op.tries} tries")
+                if op.restore or aborting:
+                    # left in the journal: restored at the next connection
+                    self._say(now, msg + ": restore it by hand or let dynest retry at the "
+                              "next connection", M.MAV_SEVERITY_ERROR)
+                    return bool(self._ops)
+                self._abort(now, msg)
+                return True
+            op.tries += 1
+            op.sent = now
+            self._out.append(M.MAVLink_param_set_message(
+                self.ts, self.tc, op.name.encode(), float(op.value), op.param_type))
+        return True
+
+    def _set_param(self, name: str, value: float) -> None:
+        orig = self._originals.get(name)
+        ptype = orig[1] if orig else M.MAV_PARAM_TYPE_REAL32
+        if orig is not None:
+            self.journal.record(self.ts, name, orig[0], ptype)
+        self._ops.append(_ParamOp(name, float(value), ptype, restore=False))
+
+    def _restore_params(self) -> None:
+        """Queue the originals of everything the journal holds for this autopilot."""
+        self._ops.clear()
+        for sys_id, name, value, ptype in self.journal.pending():
+            if sys_id == self.ts:
+                self._ops.append(_ParamOp(name, value, ptype, restore=True))
+
+    def restore_pending(self, now: float) -> list[Any]:
+        """At connection: restore what a crashed run left in the journal."""
+        if self.active:
+            return []
+        pend = [p for p in self.journal.pending() if p[0] == self.ts]
+        if not pend:
+            return []
+        self._say(now, "restoring autopilot parameters left by an interrupted test: "
+                  + ", ".join(p[1] for p in pend), M.MAV_SEVERITY_WARNING)
+        self._restore_params()
+        self._to(now, "finishing")
+        self._in_control = False
+        self._start_s = now
+        self._recovering = True
+        self._aborting = False
+        self._advance(now)
+        return self._flush()
+
+    def _next_loop(self, now: float) -> None:
+        self._k += 1
+        self._exp = None
+        if self._k >= len(self.plan):
+            self._say(now, "all loops done: handing control back")
+            self._to(now, "finishing")
+            self._restore_params()
+            self._advance(now)
+            return
+        plan = self.plan[self._k]
+        self._to(now, "settle")
+        self._hold = self._start_hold
+        self.inj.reset()
+        p = self.profile
+        # ArduPilot: thrust is the collective only with GUID_OPTIONS bit 3 (altitude test)
+        if p.thrust_as_thrust_param and p.thrust_as_thrust_param in self._originals:
+            orig = int(self._originals[p.thrust_as_thrust_param][0])
+            want = (orig | _THRUST_AS_THRUST_BIT) if plan.injection == "thrust" else (
+                orig & ~_THRUST_AS_THRUST_BIT)
+            current = (orig | _THRUST_AS_THRUST_BIT) if self.inj.thrust_as_thrust else (
+                orig & ~_THRUST_AS_THRUST_BIT)
+            if want != current:
+                if want == orig:
+                    self._ops.append(_ParamOp(p.thrust_as_thrust_param, float(want),
+                                              self._originals[p.thrust_as_thrust_param][1],
+                                              restore=True))
+                else:
+                    self._set_param(p.thrust_as_thrust_param, float(want))
+        self._say(now, f"{plan.loop}: settle ({plan.injection}, h {plan.h:g})")
+        self._advance(now)
+
+    def _envelope(self, plan: LoopPlan) -> SafetyEnvelope:
+        s = self.s
+        gap = 0.05
+        if plan.loop in ("altitude", "x", "y"):
+            iv = self.trk.interval_s()
+            gap = max(0.05, 3.5 * iv) if iv else self.position_stale_s
+        lim = {"actuator": 0.15, "thrust": 0.15, "rate": 1.0, "attitude": 0.2}[plan.injection]
+        return SafetyEnvelope(max_angle_rad=math.radians(s.max_tilt_deg),
+                              max_altitude_excursion_m=s.max_altitude_excursion_m,
+                              max_lateral_excursion_m=s.max_lateral_excursion_m,
+                              max_duration_s=s.max_loop_s, max_relay_amplitude=max(lim, plan.h),
+                              max_sample_gap_s=min(gap, self.position_stale_s))
+
+    def _start_experiment(self, now: float) -> None:
+        plan = self.plan[self._k]
+        try:
+            cfg = experiment_config(plan, envelope=self._envelope(plan))
+        except Exception as exc:  # noqa: BLE001 - a missing classifier is a loop failure
+            self.outcomes.append(LoopOutcome(plan.loop, plan.injection, False,
+                                             reason=f"cannot run: {exc}"))
+            self._say(now, f"{plan.loop}: cannot run: {exc}"[:200], M.MAV_SEVERITY_WARNING)
+            self._to(now, "hold")
+            return
+        self._exp = MrftExperiment(cfg)
+        self._to(now, "experiment")
+        self._say(now, f"{plan.loop}: excite")
+
+    def _released(self, now: float, rel: Release) -> None:
+        plan = self.plan[self._k]
+        exp = self._exp
+        assert exp is not None
+        fc_ms = self._fc_ms()
+        if rel.clear_override:
+            self._out.extend(self.inj.clear_override(fc_ms))
+        self._hold = rel.hold or self._hold
+        self.inj.reset()
+        self._inject(now, self._hold, relay=False)
+        try:
+            rec = exp.record()
+        except Exception:  # noqa: BLE001 - nothing recorded (aborted while settling)
+            rec = None
+        self.records[plan.loop] = rec
+        self._to(now, "hold")
+        if rel.reason:
+            self.outcomes.append(LoopOutcome(plan.loop, plan.injection, False,
+                                             reason=f"aborted: {rel.reason}",
+                                             cycles=rec.cycles if rec else 0))
+            self._say(now, f"{plan.loop}: released, aborted: {rel.reason}"[:200],
+                      M.MAV_SEVERITY_WARNING)
+            if _is_safety(rel.reason):
+                # the vehicle left its safe state, or the data cannot be trusted: the whole
+                # test ends (the other loops' results are kept)
+                self._abort(now, f"{plan.loop}: {rel.reason}", already_released=True)
+            return
+        self._say(now, f"{plan.loop}: released after {rec.cycles} cycles, identifying")
+        self._job_ids += 1
+        self._waiting_job = self._job_ids
+        self._jobs.append(Job(self._job_ids, plan.loop,
+                              lambda p=plan, r=rec: self.identify(p, r)))
+
+    def _abort(self, now: float, reason: str, *, command_mode: bool = True,
+               already_released: bool = False) -> None:
+        if not self.active:
+            return
+        self.abort_s = now
+        self.reason = reason
+        exp = self._exp
+        if exp is not None and not already_released and exp.active:
+            rel = exp.abort(reason)
+            if rel.clear_override:
+                self._out.extend(self.inj.clear_override(self._fc_ms()))
+            self._hold = rel.hold or self._hold
+            try:
+                self.records[self.plan[self._k].loop] = exp.record()
+            except Exception:  # noqa: BLE001
+                pass
+        self._exp = None
+        self._waiting_job = None
+        self._say(now, f"ABORT: {reason}"[:200], M.MAV_SEVERITY_WARNING)
+        if command_mode and self._in_control:
+            self.inj.reset()
+            self._inject(now, self._hold, relay=False)
+        else:
+            self._in_control = False
+        self._aborting = True
+        self._to(now, "finishing")
+        self._restore_params()
+        self._advance(now)
+
+    def _finish(self, now: float) -> None:
+        p = self.profile
+        if self._in_control and p.hold_mode is not None and not self._handback_mode_sent:
+            self._handback_mode_sent = True
+            self._out.append(self.inj.set_mode(p.hold_mode))
+            self._say(now, f"handing back: {p.mode_name(p.hold_mode)}")
+        elif self._in_control:
+            self._say(now, f"handing back: {p.mode_name(p.control_mode)} holding position")
+        self._in_control = False
+        recovering, self._recovering = self._recovering, False
+        aborted, self._aborting = self._aborting, False
+        if recovering:
+            self._to(now, "idle")
+            return
+        if self.write_results is not None and any(o.ok for o in self.outcomes):
+            try:
+                self.result_file = self.write_results(self.outcomes, self.status())
+            except Exception as exc:  # noqa: BLE001 - reported, the vehicle is safe
+                self._say(now, f"results not written: {exc}"[:200], M.MAV_SEVERITY_ERROR)
+        ok = sum(o.ok for o in self.outcomes)
+        self._to(now, "aborted" if aborted else "done")
+        self._say(now, f"identification {'aborted' if aborted else 'done'}: {ok} of "
+                  f"{len(self.plan)} loops identified"
+                  + (f", parameters in {self.result_file}" if self.result_file else ""),
+                  M.MAV_SEVERITY_WARNING if aborted else M.MAV_SEVERITY_NOTICE)
+
+    # ------------------------------------------------------------------ output
+    def _fc_ms(self) -> int:
+        t = self.fc_time_us()
+        return int(t // 1000) & 0xFFFFFFFF if t is not None else 0
+
+    def _inject(self, now: float, sp: Any, relay: bool = True) -> None:
+        if sp is None:
+            return
+        try:
+            msgs = self.inj.setpoint(sp, now, self._fc_ms())
+        except InjectionError as exc:
+            self._abort(now, f"setpoint refused by the profile: {exc}")
+            return
+        if msgs and relay:
+            self.last_injection_s = now
+        self._out.extend(msgs)
+
+    def _track_excursions(self, exp: MrftExperiment) -> None:
+        m = exp.excursions
+        self.max_tilt_rad = max(self.max_tilt_rad, m["tilt_rad"])
+        self.max_altitude_excursion_m = max(self.max_altitude_excursion_m, m["altitude_m"])
+
+    def _say(self, now: float, text: str, severity: int = M.MAV_SEVERITY_INFO) -> None:
+        full = f"dynest: {text}"
+        self.events.append((now, full))
+        log.log(logging.WARNING if severity <= M.MAV_SEVERITY_WARNING else logging.INFO, "%s",
+                full)
+        # STATUSTEXT carries 50 characters; longer texts go as chunks (MAVLink 2 id/seq)
+        chunks = [full[i:i + 50] for i in range(0, len(full), 50)] or [""]
+        msg_id = (len(self.events) % 65535) + 1 if len(chunks) > 1 else 0
+        for seq, c in enumerate(chunks):
+            self._out.append(M.MAVLink_statustext_message(severity, c.encode(), msg_id, seq))
+
+    def _flush(self) -> list[Any]:
+        out, self._out = self._out, []
+        return out
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "state": self.state,
+            "where": self._where(),
+            "reason": self.reason,
+            "source": self.source,
+            "loops": [p.loop for p in self.plan],
+            "injections": {p.loop: p.injection for p in self.plan},
+            "outcomes": [o.summary() for o in self.outcomes],
+            "result_file": self.result_file,
+            "max_tilt_deg": round(math.degrees(self.max_tilt_rad), 2),
+            "max_altitude_excursion_m": round(self.max_altitude_excursion_m, 3),
+            "pending_restores": [p[1] for p in self.journal.pending() if p[0] == self.ts],
+        }

@@ -350,6 +350,13 @@ class IdentificationSession:
         elif isinstance(s, PositionSample):
             t.pos, t.pos_s = s, now
             t.pos_hist.append((s.t_us, tuple(float(c) for c in s.pos_ned_m)))
+        elif (isinstance(s, CommandSample) and self._in_control and self.active
+              and s.thrust <= 0.0):
+            # every motor output at or below its minimum: disarmed (the heartbeat that
+            # says so comes up to a second later)
+            self._abort(now, "motor outputs at zero: the vehicle was disarmed",
+                        command_mode=False)
+            return self._flush()
         if not self.active:
             return []
         exp = self._exp
@@ -580,7 +587,8 @@ class IdentificationSession:
             return
         plan = self.plan[self._k]
         self._to(now, "settle")
-        self._hold = self._start_hold
+        # hold where the last release left the vehicle: a jump back to the start point
+        # would be a position step the autopilot brakes into hard
         self.inj.reset()
         p = self.profile
         # ArduPilot: thrust is the collective only with GUID_OPTIONS bit 3 (altitude test)

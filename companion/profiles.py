@@ -29,7 +29,8 @@ identification      actuator override       GUIDED; thrust = climb   OFFBOARD (s
 (relay injection)   (SET_ACTUATOR_CONTROL_  rate (0.5 holds) unless  streamed >= 1 s before
                     TARGET) in GUIDED       GUID_OPTIONS bit 3;      the switch); thrust is
                                             GUID_TIMEOUT shortened   always the collective
-hand back           GUIDED position hold    GUIDED position hold     AUTO.LOITER (hold)
+hand back           LOITER (the sim's is a  GUIDED position hold     AUTO.LOITER (hold)
+                    pure position hold)
 ==================  ======================  =======================  ========================
 
 Custom modes: ArduCopter numbers its modes (GUIDED 4, LOITER 5, BRAKE 17, GUIDED_NOGPS 20);
@@ -201,7 +202,9 @@ _PX4_PWM = tuple(f"PWM_MAIN_FUNC{n}" for n in range(1, 9)) + tuple(
     f"PWM_MAIN_{k}{n}" for n in range(1, 9) for k in ("MIN", "MAX"))
 
 PROFILES: Mapping[str, AutopilotProfile] = {
-    "loopback": AutopilotProfile("loopback"),
+    # the simulator's LOITER is a plain position hold (no pilot throttle to fall to); its
+    # GUIDED times setpoints out into a failsafe, so the hand-back commands LOITER
+    "loopback": AutopilotProfile("loopback", hold_mode=5),
     "ardupilot": AutopilotProfile(
         "ardupilot", needs_origin=True, pwm_parameters=_AP_PWM, actuator_override=False,
         hold_thrust=0.5, guided_timeout_param="GUID_TIMEOUT",

@@ -65,6 +65,7 @@ class CoreLoop:
         self.keep = keep
         self.sent_count = 0
         self.to_vehicle: list[Any] = []  # every message the service sent to the FC
+        self.sent_at: list[float] = []  # the service's clock when each of them was sent
         self.accel_out: list[Any] = []
         self._next_poll = 0.0
 
@@ -93,6 +94,7 @@ class CoreLoop:
             self.sent_count += 1
             if self.keep:
                 self.to_vehicle.append(msg)
+                self.sent_at.append(self._offset_s + self.world.t_us * 1e-6)
             replies, _ = self.vlink.receive(msg.pack(self.enc))
             self.deliver(replies)
 
@@ -104,6 +106,15 @@ class CoreLoop:
             if self.world.t_us * 1e-6 >= self._next_poll:
                 self._next_poll = self.world.t_us * 1e-6 + 0.1
                 self.send(self.core.poll())
+                self.run_jobs()
+
+    def run_jobs(self) -> None:
+        """The identification's jobs, inline (the daemon runs them off its event loop)."""
+        ident = self.core.ident
+        if ident is None:
+            return
+        for job in ident.take_jobs():
+            self.send(self.core._fc_out(ident.job_done(self.now(), job.id, job.fn())))
 
     def sent(self, name: str) -> list[Any]:
         return [m for m in self.to_vehicle if m.get_type() == name]

@@ -230,7 +230,7 @@ def test_px4_offboard_needs_a_setpoint_stream_then_fails_safe():
             ack = await h.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, 6)  # OFFBOARD, no stream
             assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
             for _ in range(5):  # 10 Hz of setpoints before switching
-                h.send(_att(h, 0.0, tm=1 | 2 | 4 | 64))
+                h.send(_att(h, 0.5, tm=1 | 2 | 4))  # PX4: the collective always given
                 await h.run(0.1)
             reason = kinds(h, "setpoint_refused")[-1].detail["reason"]
             assert reason.startswith("not in OFFBOARD")

@@ -24,7 +24,9 @@ ArduCopter, outside GUIDED they are ignored silently):
 
 - SET_ATTITUDE_TARGET: type_mask bits 1/2/4 ignore body roll/pitch/yaw rate, 64 ignores
   thrust, 128 ignores the attitude. With the attitude ignored all three rates are required
-  (ArduCopter); with an attitude, given rates are feed-forward (ignored axes 0).
+  (ArduCopter); with an attitude, given rates are feed-forward (ignored axes 0). Thrust
+  ignored: the loopback's FC holds the height; ArduCopter stops (a position hold, the
+  message dropped); PX4 refuses it (``Personality.throttle_ignore``).
 - SET_POSITION_TARGET_LOCAL_NED: MAV_FRAME_LOCAL_NED only; POSITION_TARGET_TYPEMASK groups
   (position, velocity, acceleration) are all-or-nothing; FORCE_SET is unsupported;
   yaw / yaw rate optional.
@@ -374,6 +376,18 @@ class InputHandler:
                 return self._invalid()
             rates = vals
         thrust = None
+        rule = self.pers.throttle_ignore if self.pers is not None else "accept"
+        if tm & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE and rule != "accept":
+            if rule == "hold":  # ArduCopter: "The throttle input is not defined" -> stop
+                w = self.world
+                est = w.position_estimate
+                pos = est[0] if est is not None else None
+                return self._setpoint("SET_ATTITUDE_TARGET", lambda: (
+                    w.set_position_target(pos, None, None, None, None) if pos is not None
+                    else None), tm) + self._refuse_setpoint(
+                        "SET_ATTITUDE_TARGET", "thrust ignored: position hold (ArduCopter)")
+            return self._refuse_setpoint("SET_ATTITUDE_TARGET",
+                                         f"thrust ignored: not accepted ({self.pers.name})")
         if not tm & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
             thrust = float(m.thrust)
             if not _FINITE(thrust):

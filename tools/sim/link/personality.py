@@ -456,6 +456,11 @@ class Personality:
     guided_name: str  # the mode setpoints need, for refusal texts
     flight_sw_version: int
     capabilities: int = 0  # extra AUTOPILOT_VERSION capability bits (parameter encoding)
+    # SET_ATTITUDE_TARGET with THROTTLE_IGNORE: "accept" (the FC holds the height: the
+    # loopback), "hold" (ArduCopter, GCS_MAVLink_Copter.cpp: mode_guided.init(true), a
+    # position hold, and the message is dropped), "refuse" (PX4: not verified; the product
+    # must always send the collective there, so the simulator refuses the message)
+    throttle_ignore: str = "accept"
     reboot_command: bool = True  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN reboots the FC
     param_names: tuple[str, ...] = field(init=False)
 
@@ -578,6 +583,7 @@ PERSONALITIES: Mapping[str, Personality] = {
         actuator_control=False,
         offboard_entry_rate_hz=None,
         guided_name="GUIDED / GUIDED_NOGPS",
+        throttle_ignore="hold",
         flight_sw_version=_AP_VERSION,
         capabilities=M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
     ),
@@ -601,6 +607,7 @@ PERSONALITIES: Mapping[str, Personality] = {
         thrust=_thrust_loopback,
         actuator_control=False,
         offboard_entry_rate_hz=2.0,
+        throttle_ignore="refuse",
         guided_name="OFFBOARD",
         flight_sw_version=_PX4_VERSION,
         capabilities=M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,

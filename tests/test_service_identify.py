@@ -1,0 +1,376 @@
+"""In-flight identification inside the service (companion/identify_session.py), end to end
+in lockstep with the simulated vehicle (CoreLoop: real MAVLink packets, simulated clock).
+
+Calm air (wind off) so that the attitude loops identify in a few seconds; the wind cases are
+the bench's (``dynest bench identify-flight``). Every abort test checks the same hand-back:
+no relay setpoint after the abort decision, the hold (or the override cleared) sent in the
+same tick, the autopilot parameters the test changed restored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from dynest.companion.identify_session import IdentificationSession, MemoryJournal
+from dynest.companion.profiles import PROFILES
+from dynest.companion.samples import AttitudeSample, PositionSample
+from dynest.companion.settings import IdentificationSettings
+from dynest.identification.parameters import load_parameters
+from dynest.tools.sim.fc.modes import FlightMode
+
+from _service_harness import CoreLoop, sim_config
+
+RELAY = ("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET")
+
+
+def _loop(tmp_path, personality: str = "loopback", loops=("roll",), drop=(), **ident):
+    cfg = sim_config(calm=True)
+    cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink,
+                                                               personality=personality))
+    svc = {"profile": personality, "parameters_file": str(tmp_path / "parameters.yaml"),
+           "identification": {"loops": list(loops), **ident}}
+    loop = CoreLoop(cfg, svc)
+    if drop:
+        deliver = loop.deliver
+
+        def filtered(pkts, _d=deliver):
+            out = []
+            for pkt in pkts:
+                msgs = loop._parse(pkt)
+                if not any(m.get_type() in loop.dropped for m in msgs):
+                    out.append(pkt)
+            _d(out)
+
+        loop.dropped = set()
+        loop.deliver = filtered
+    loop.run(3.0)
+    return loop
+
+
+def _start(loop) -> None:
+    ok, reason = loop.core.request_identification("test")
+    assert ok, reason
+    loop.send(loop.core.poll())
+
+
+def _run_until(loop, pred, limit_s: float = 40.0) -> None:
+    t_end = loop.now() + limit_s
+    while not pred() and loop.now() < t_end:
+        loop.run(0.01)
+    assert pred(), f"condition not reached in {limit_s} s: {loop.core.ident.status()}"
+
+
+def _is_relay(m) -> bool:
+    if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+        return any(c == c for c in m.controls[:4])  # all NaN is the clear, not a relay level
+    return m.get_type() == "SET_ATTITUDE_TARGET"
+
+
+def _assert_handed_back(loop, *, hold: bool = True) -> None:
+    """Nothing relay-driven after the abort; the hold in the same tick."""
+    ident = loop.core.ident
+    t_abort = ident.abort_s
+    assert t_abort is not None
+    after = [(t, m) for t, m in zip(loop.sent_at, loop.to_vehicle, strict=True) if t >= t_abort]
+    assert not [m for t, m in after if t > t_abort and _is_relay(m)], "relay output after abort"
+    same = [m.get_type() for t, m in after if t == t_abort]
+    if hold:
+        assert "SET_POSITION_TARGET_LOCAL_NED" in same, same
+    assert not ident.journal.pending() or not hold
+
+
+def _excite(loop) -> None:
+    _run_until(loop, lambda: loop.core.ident.state == "experiment"
+               and loop.core.ident._exp.phase.value == "excite")  # noqa: SLF001
+
+
+# ---------------------------------------------------------------------- unit: the trigger
+def _session(**kw) -> IdentificationSession:
+    return IdentificationSession(IdentificationSettings(**kw), PROFILES["loopback"], 1, 1)
+
+
+def _feed_hover(s: IdentificationSession, now: float, height: float = 1.5, v: float = 0.0):
+    for k in range(60):
+        t = now + k * 0.01
+        s.on_sample(t, AttitudeSample(int(t * 1e6), (1.0, 0.0, 0.0, 0.0)))
+        s.on_sample(t, PositionSample(int(t * 1e6), (v * k * 0.01, 0.0, -height)))
+    return now + 0.6
+
+
+def test_request_is_refused_with_the_reason_unless_armed_hovering_and_positioned():
+    s = _session()
+    assert s.request(0.0)[1] == "refused: the vehicle is not armed"
+    s.on_heartbeat(0.0, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    ok, why = s.request(0.0)
+    assert not ok and "attitude" in why
+    now = _feed_hover(s, 0.0, height=0.2)
+    s.on_heartbeat(now, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    ok, why = s.request(now)
+    assert not ok and "height 0.20 m" in why
+    now = _feed_hover(s, now, v=1.0)
+    s.on_heartbeat(now, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    ok, why = s.request(now)
+    assert not ok and "speed 1.00 m/s" in why
+    now = _feed_hover(s, now)
+    s.on_heartbeat(now, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    s.on_sample(now + 1.0, AttitudeSample(int((now + 1.0) * 1e6), (1.0, 0.0, 0.0, 0.0)))
+    s.on_heartbeat(now + 1.0, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    ok, why = s.request(now + 1.0)
+    assert not ok and "position source" in why  # a second without a fix
+    now = _feed_hover(s, now + 1.0)
+    s.on_heartbeat(now, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    ok, why = s.request(now)
+    assert ok, why
+    assert s.request(now)[0] is False  # one at a time
+    assert s.abort(now)[0] and s.state in ("aborted", "finishing")
+    assert not _session(enabled=False).request(0.0)[0]
+
+
+def test_settings_are_validated():
+    from dynest.companion.errors import ConfigError
+    from dynest.companion.settings import service_from_mapping
+
+    for bad in ({"loops": ["yaw"]}, {"loops": []}, {"loops": ["x", "x"]},
+                {"max_tilt_deg": 80}, {"guided_timeout_s": 5}, {"refresh_s": 1.0},
+                {"relay_h": {"roll": -1}}, {"max_speed_m_s": 0}):
+        with pytest.raises(ConfigError):
+            service_from_mapping({"identification": bad})
+
+
+# ---------------------------------------------------------------------- MAVLink trigger
+def test_mavlink_command_starts_and_aborts_with_acks(tmp_path):
+    loop = _loop(tmp_path)
+    core = loop.core
+    ls = core.s.link
+    cmd = M.MAVLink_command_long_message(ls.system_id, ls.component_id,
+                                         M.MAV_CMD_DO_AUTOTUNE_ENABLE, 0, 1, 0, 0, 0, 0, 0, 0)
+    cmd._header = M.MAVLink_header(cmd.id, srcSystem=255, srcComponent=190)
+    out = core.handle(cmd, loop.now())
+    acks = [m for d, m in out if m.get_type() == "COMMAND_ACK"]
+    assert acks and acks[0].result == M.MAV_RESULT_ACCEPTED
+    assert acks[0].target_system == 255 and acks[0].target_component == 190
+    loop.send(out)
+    out = core.handle(cmd, loop.now())  # already running: denied with the reason
+    assert [m.result for d, m in out if m.get_type() == "COMMAND_ACK"] == [M.MAV_RESULT_DENIED]
+    assert any(m.get_type() == "STATUSTEXT" for d, m in out)
+    stop = M.MAVLink_command_long_message(ls.system_id, ls.component_id,
+                                          M.MAV_CMD_DO_AUTOTUNE_ENABLE, 0, 0, 0, 0, 0, 0, 0, 0)
+    stop._header = M.MAVLink_header(stop.id, srcSystem=255, srcComponent=190)
+    out = core.handle(stop, loop.now())
+    assert [m.result for d, m in out if m.get_type() == "COMMAND_ACK"] == [M.MAV_RESULT_ACCEPTED]
+    loop.send(out)
+    assert core.ident.state in ("aborted", "finishing")
+    other = M.MAVLink_command_long_message(ls.system_id, 1, M.MAV_CMD_DO_AUTOTUNE_ENABLE, 0,
+                                           1, 0, 0, 0, 0, 0, 0)
+    other._header = M.MAVLink_header(other.id, srcSystem=255, srcComponent=190)
+    assert core.handle(other, loop.now()) == []  # for the autopilot, not us
+
+
+# ---------------------------------------------------------------------- a full run
+def test_loopback_identifies_roll_and_pitch_and_estimates_on_the_result(tmp_path):
+    loop = _loop(tmp_path, loops=("roll", "pitch"))
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "done", 60.0)
+    st = loop.core.identification_status()
+    assert [o["ok"] for o in st["outcomes"]] == [True, True], st
+    assert st["max_tilt_deg"] < 10
+    texts = [t for _, t in loop.core.ident.events]
+    for word in ("roll: settle", "roll: excite", "roll: released", "roll: identified",
+                 "pitch: identified", "identification done: 2 of 2"):
+        assert any(word in t for t in texts), (word, texts)
+    sent = [m for m in loop.to_vehicle if m.get_type() == "STATUSTEXT"]
+    assert any(b"dynest: roll: excite" in bytes(m.text, "utf8") if isinstance(m.text, str)
+               else b"dynest: roll: excite" in m.text for m in sent)
+    model = load_parameters(tmp_path / "parameters.yaml")
+    assert model.source == "identified"
+    assert model.roll.K == pytest.approx(st["outcomes"][0]["model"]["K"])
+    # the filters restart on the identified model and publish again
+    n = loop.core.published["ODOMETRY"]
+    loop.run(1.0)
+    assert loop.core.estimator is not None and loop.core.published["ODOMETRY"] > n
+    assert loop.world.mode == FlightMode.LOITER  # handed back: the loopback's hold mode
+    assert not loop.vlink.events.of_kind("failsafe")  # commanded, not a setpoint timeout
+
+
+# ---------------------------------------------------------------------- aborts
+def test_operator_abort_mid_excitation_clears_the_override_and_holds(tmp_path):
+    loop = _loop(tmp_path)
+    _start(loop)
+    _excite(loop)
+    loop.run(0.3)
+    ok, _ = loop.core.abort_identification("test")
+    assert ok
+    loop.send(loop.core.poll())
+    clear = [m for m in loop.to_vehicle if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"
+             and all(c != c for c in m.controls[:4])]
+    assert clear
+    loop.run(1.0)
+    _assert_handed_back(loop)
+    assert loop.core.ident.state == "aborted"
+    assert "operator abort" in loop.core.ident.reason
+    assert not any(v == v for v in loop.world.fc._ovr)  # noqa: SLF001 - override cleared
+
+
+def test_tilt_beyond_the_envelope_aborts_on_the_sample(tmp_path):
+    loop = _loop(tmp_path, max_tilt_deg=1.0)
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "aborted", 30.0)
+    assert "tilt" in loop.core.ident.reason
+    _assert_handed_back(loop)
+
+
+def test_mode_change_by_someone_else_aborts_without_fighting_it(tmp_path):
+    loop = _loop(tmp_path)
+    _start(loop)
+    _excite(loop)
+    t_change = loop.now()
+    loop.world.set_mode(FlightMode.LOITER)
+    _run_until(loop, lambda: loop.core.ident.state == "aborted", 3.0)
+    ident = loop.core.ident
+    assert "mode changed to LOITER" in ident.reason
+    assert ident.abort_s - t_change <= 1.1  # seen at the next heartbeat (1 Hz)
+    _assert_handed_back(loop, hold=False)
+    after = [m for t, m in zip(loop.sent_at, loop.to_vehicle, strict=True)
+             if t >= ident.abort_s and m.get_type() == "COMMAND_LONG"]
+    assert not after  # the pilot's mode is left alone
+    assert loop.world.mode == FlightMode.LOITER
+
+
+def test_disarm_aborts(tmp_path):
+    loop = _loop(tmp_path)
+    _start(loop)
+    _excite(loop)
+    loop.world.disarm(force=True)
+    _run_until(loop, lambda: loop.core.ident.state == "aborted", 3.0)
+    assert "disarmed" in loop.core.ident.reason
+    _assert_handed_back(loop, hold=False)
+
+
+def test_link_loss_aborts_within_the_link_timeout(tmp_path):
+    loop = _loop(tmp_path)
+    _start(loop)
+    _excite(loop)
+    t_cut = loop.now()
+    loop.silence(1.0)
+    ident = loop.core.ident
+    # the attitude stream's staleness (stream_timeout_s 0.1 s, seen at the 10 Hz poll)
+    # comes before the link timeout (0.5 s)
+    assert ident.state == "aborted"
+    assert "attitude stream stale" in ident.reason or "link lost" in ident.reason
+    assert ident.abort_s - t_cut <= ident.s.stream_timeout_s + 0.11
+    assert not [m for t, m in zip(loop.sent_at, loop.to_vehicle, strict=True)
+                if t > ident.abort_s and _is_relay(m)]
+
+
+def test_stale_position_aborts(tmp_path):
+    loop = _loop(tmp_path, loops=("x",), drop=True)
+    _start(loop)
+    _excite(loop)
+    loop.dropped.add("ATT_POS_MOCAP")
+    _run_until(loop, lambda: loop.core.ident.state == "aborted", 3.0)
+    assert "position" in loop.core.ident.reason
+    _assert_handed_back(loop)
+
+
+def test_service_shutdown_aborts_and_hands_back(tmp_path):
+    loop = _loop(tmp_path)
+    _start(loop)
+    _excite(loop)
+    loop.send(loop.core.shutdown(loop.now()))
+    assert loop.core.ident.state == "aborted" and "shutdown" in loop.core.ident.reason
+    _assert_handed_back(loop)
+
+
+# ---------------------------------------------------------------------- profiles
+def test_ardupilot_sets_and_restores_guided_parameters(tmp_path):
+    loop = _loop(tmp_path, "ardupilot", loops=("altitude", "x"))
+    _start(loop)
+    sets = lambda: [(m.param_id, m.param_value) for m in loop.sent("PARAM_SET")]  # noqa: E731
+    _run_until(loop, lambda: loop.core.ident.state == "settle")
+    assert ("GUID_TIMEOUT", pytest.approx(0.4)) in sets()
+    assert ("GUID_OPTIONS", 8.0) in sets()  # altitude: thrust as thrust
+    _run_until(loop, lambda: loop.core.ident.state == "experiment")
+    assert loop.core.ident.inj.thrust_as_thrust
+    n = len(loop.sent("SET_ATTITUDE_TARGET"))
+    _run_until(loop, lambda: len(loop.sent("SET_ATTITUDE_TARGET")) > n + 5)
+    # x: GUID_OPTIONS back to its original before the attitude relay (thrust = climb rate)
+    _run_until(loop, lambda: loop.core.ident._k == 1  # noqa: SLF001
+               and loop.core.ident.state == "experiment", 40.0)
+    assert sets()[-1] == ("GUID_OPTIONS", 0.0)
+    assert not loop.core.ident.inj.thrust_as_thrust
+    assert loop.vlink.params.get("GUID_OPTIONS") == 0
+    loop.run(0.5)
+    loop.core.abort_identification("test")
+    loop.send(loop.core.poll())
+    _run_until(loop, lambda: not loop.core.ident.active, 5.0)
+    _assert_handed_back(loop)
+    assert sets()[-1] == ("GUID_TIMEOUT", pytest.approx(3.0))
+    assert loop.core.ident.journal.pending() == []
+    assert loop.vlink.params.get("GUID_TIMEOUT") == pytest.approx(3.0)
+    # every attitude setpoint carried a thrust (ArduCopter stops on one without): the
+    # collective during the altitude relay, 0.5 (zero climb rate) during x
+    thr = [m.thrust for m in loop.sent("SET_ATTITUDE_TARGET")]
+    assert all(not m.type_mask & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+               for m in loop.sent("SET_ATTITUDE_TARGET"))
+    assert thr[-1] == 0.5 and min(thr) < 0.5
+
+
+def test_a_crash_mid_test_is_restored_at_the_next_connection(tmp_path):
+    journal = MemoryJournal()
+    loop = _loop(tmp_path, "ardupilot", loops=("x",))
+    loop.core.journal = journal
+    loop.core.ident.journal = journal
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "settle")
+    assert [e[1] for e in journal.pending()] == ["GUID_TIMEOUT"]
+    assert loop.vlink.params.get("GUID_TIMEOUT") == pytest.approx(0.4)
+    # the service dies here; a new one starts with the same journal
+    from dynest.companion.core import ServiceCore
+
+    core2 = ServiceCore(loop.core.s, loop.core.filters, model=loop.core.model,
+                        load_model=False, clock=loop.now)
+    core2.journal = journal
+    loop.core = core2
+    loop.run(3.0)
+    assert journal.pending() == []
+    assert loop.vlink.params.get("GUID_TIMEOUT") == pytest.approx(3.0)
+    assert any("interrupted test" in t for _, t in core2.ident.events)
+
+
+def test_px4_streams_setpoints_before_offboard_and_hands_back_to_hold(tmp_path):
+    loop = _loop(tmp_path, "px4", loops=("altitude",))
+    _start(loop)
+    t0 = loop.now()
+    _run_until(loop, lambda: loop.core.ident.state == "settle")
+    modes = [(t, m) for t, m in zip(loop.sent_at, loop.to_vehicle, strict=True)
+             if m.get_type() == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE]
+    t_mode = modes[0][0]
+    assert modes[0][1].param2 == 6  # OFFBOARD main mode
+    before = [t for t, m in zip(loop.sent_at, loop.to_vehicle, strict=True)
+              if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and t0 <= t < t_mode]
+    assert t_mode - t0 >= 1.0 and len(before) >= 5  # >= 2 Hz for a second
+    _excite(loop)
+    loop.run(0.5)
+    thr = [m.thrust for m in loop.sent("SET_ATTITUDE_TARGET")]
+    assert thr and all(0.0 < v < 1.0 for v in thr)  # the collective relay
+    loop.core.abort_identification("test")
+    loop.send(loop.core.poll())
+    _run_until(loop, lambda: not loop.core.ident.active, 5.0)
+    _assert_handed_back(loop)
+    last = [m for m in loop.sent("COMMAND_LONG") if m.command == M.MAV_CMD_DO_SET_MODE][-1]
+    assert (last.param2, last.param3) == (4, 3)  # AUTO.LOITER
+    loop.run(0.5)
+    assert loop.world.mode == FlightMode.BRAKE  # the simulated PX4's AUTO.LOITER
+
+
+def test_px4_refuses_a_setpoint_without_thrust_before_sending_it(tmp_path):
+    loop = _loop(tmp_path, "px4", loops=("x",))
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "aborted", 30.0)
+    assert "collective thrust" in loop.core.ident.reason
+    assert not loop.sent("SET_ATTITUDE_TARGET")
+    assert math.isfinite(loop.world.t_us)

@@ -121,6 +121,7 @@ __all__ = [
     "RateSetpoint",
     "AttitudeSetpoint",
     "HoldTarget",
+    "AltitudeHold",
     "Hold",
     "Release",
     "Setpoint",
@@ -173,6 +174,43 @@ class SafetyEnvelope:
 
 
 @dataclass(frozen=True, slots=True)
+class AltitudeHold:
+    """The service's own altitude hold while roll / pitch / x / y are injected through
+    setpoints that must carry a collective thrust (PX4 attitude or rate setpoints; an
+    ArduPilot thrust-as-thrust test): the identified altitude loop's PD (derivative on the
+    measurement) around the hover collective learned in the settle phase, plus a slow
+    integral on that hover collective::
+
+        thrust = (hover + i + kc (z_up_ref - z_up) - kc td v_up) * c0 / c,
+        di/dt  = kc (z_up_ref - z_up) / ti_s
+
+    ``c = cos(roll) cos(pitch)`` (``c0`` at the start): the vertical share of the thrust kept
+    as the vehicle tilts. ``|i + PD| <= max_correction``. ``kc`` (collective per m) and
+    ``td_s`` come from :meth:`from_controller` (``IdentifiedLoop.controller`` of the altitude
+    loop, the class's optimal PD)."""
+
+    kc: float  # normalised collective per m of height error
+    td_s: float
+    ti_s: float = 4.0  # integral time of the hover-collective correction
+    max_correction: float = 0.15  # |collective - hover| at most
+    min_cos: float = 0.7  # the tilt compensation stops here
+
+    def __post_init__(self) -> None:
+        for name in ("kc", "ti_s", "max_correction", "min_cos"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"altitude_hold.{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.td_s) and self.td_s >= 0):
+            raise ConfigError(f"altitude_hold.td_s must be finite and >= 0, got {self.td_s!r}")
+
+    @classmethod
+    def from_controller(cls, controller, **kw) -> AltitudeHold:
+        """From the altitude loop's PD (:class:`~dynest.identification.identify.PdController`,
+        ``kc`` in collective per m, ``td_s``), e.g. ``IdentifiedLoop.controller``."""
+        return cls(kc=float(controller.kc), td_s=float(controller.td_s), **kw)
+
+
+@dataclass(frozen=True, slots=True)
 class ExperimentConfig:
     """One loop's experiment; :meth:`for_loop` gives per-loop defaults."""
 
@@ -199,6 +237,20 @@ class ExperimentConfig:
     # first-order low-pass of the loop's output before the relay (0 = off); it becomes part
     # of the identified loop (about tc more delay), see the module docstring
     output_lpf_tc_s: float = 0.0
+    # roll / pitch: bound the drift along the relay axis (no position loop there while the
+    # relay drives it): a slow PD on the position moves the relay's reference angle, at most
+    # drift_hold_max_rad; its bandwidth (~sqrt(kp) rad/s) is far below the oscillation's, so
+    # the identification sees a slow drift of the reference only. kp = 0: off
+    drift_hold_kp: float = 0.5  # (m/s^2) per m
+    drift_hold_kd: float = 1.0  # (m/s^2) per m/s
+    drift_hold_max_rad: float = 0.1
+    drift_hold_tc_s: float = 0.5  # low-pass of the reference shift (keeps position noise out)
+    # the service holds the altitude (thrust of Rate/AttitudeSetpoint) where the autopilot
+    # does not: None = thrust None (the autopilot holds the height)
+    altitude_hold: AltitudeHold | None = None
+    # the release's hold: where the vehicle stops from its velocity at release, assuming
+    # the autopilot's position P loop (about 1 / s on ArduPilot and PX4): pos + v * this
+    release_stop_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.loop not in LOOPS:
@@ -226,10 +278,18 @@ class ExperimentConfig:
             raise ConfigError("experiment: 0 <= peak_band_fraction < 1, band_noise_factor >= 0")
         if not 0 <= self.max_bias_compensation <= 1:
             raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
-        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s"):
+        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s",
+                     "drift_hold_kp", "drift_hold_kd", "drift_hold_max_rad", "release_stop_s",
+                     "drift_hold_tc_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"experiment.{name} must be finite and >= 0, got {v!r}")
+        if self.altitude_hold is not None:
+            if not isinstance(self.altitude_hold, AltitudeHold):
+                raise ConfigError("experiment.altitude_hold must be an AltitudeHold or None")
+            if self.injection not in ("rate", "attitude"):
+                raise ConfigError(f"experiment.altitude_hold needs a rate or attitude "
+                                  f"injection (the setpoint's thrust), not {self.injection!r}")
         if not (math.isfinite(self.velocity_tc_s) and self.velocity_tc_s > 0):
             raise ConfigError(f"experiment.velocity_tc_s must be > 0, got {self.velocity_tc_s!r}")
 
@@ -282,10 +342,16 @@ class AttitudeSetpoint:
 
 @dataclass(frozen=True, slots=True)
 class HoldTarget:
-    """Where to hold after a release: the position (world NED) and heading at the release."""
+    """Where to hold after a release (world NED) and the heading: the position where the
+    vehicle stops from its velocity at the release (``release_pos_ned_m +
+    vel_ned_m_s * release_stop_s``, horizontal only), so that the autopilot's position loop
+    starts with the velocity the vehicle has instead of braking it towards the release
+    point."""
 
     pos_ned_m: tuple[float, float, float]
     yaw_rad: float
+    vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # at the release
+    release_pos_ned_m: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -329,7 +395,9 @@ class ExperimentRecord:
     steady_cycle: int | None  # cycles recorded up to the first steady one
     excite_s: float
     settle_s: float
-    max_excursion: dict[str, float]  # tilt (rad), altitude (m), lateral (m) over the run
+    # tilt (rad), altitude (m), lateral (m) over the run; reference_offset_rad: the largest
+    # shift of the relay's reference angle by the drift hold (roll / pitch)
+    max_excursion: dict[str, float]
     window_start: int = 0  # sample index: identification window (see :meth:`window`)
     injection: str = "actuator"
     # raw streams during the excitation, at their own stamps (module docstring):
@@ -413,6 +481,16 @@ class MrftExperiment:
         self._cycles_seen = 0
         self._steady_at: int | None = None
         self._max = {"tilt_rad": 0.0, "altitude_m": 0.0, "lateral_m": 0.0}
+        # drift hold (roll / pitch): offset of the relay's reference angle, rad
+        self._ref_off = 0.0
+        self._drift_t: int | None = None
+        self._max_ref_off = 0.0
+        # altitude hold (config.altitude_hold): hover collective, integral, tilt at start
+        self._coll: list[tuple[int, float]] = []  # (t_us, motor collective) in settle
+        self._hover = _NAN
+        self._alt_i = 0.0
+        self._alt_t: int | None = None
+        self._c0 = 1.0
 
     # ------------------------------------------------------------------ operator / caller
     @property
@@ -534,6 +612,8 @@ class MrftExperiment:
             if dxy > env.max_lateral_excursion_m:
                 return self._abort(f"lateral excursion {dxy:.2f} m beyond the envelope "
                                    f"{env.max_lateral_excursion_m:g} m")
+            if self.phase == Phase.EXCITE:
+                self._update_holds(int(s.t_us))
         if self.loop == "altitude":
             return self._on_output(int(s.t_us), -p[2])
         if self.loop in LATERAL_LOOPS:
@@ -546,13 +626,62 @@ class MrftExperiment:
                 self._cmd_series.append((float(s.t_us), float(s.thrust), float(s.roll),
                                          float(s.pitch)))
             return self._out
-        if self.phase != Phase.SETTLE or self.loop in LATERAL_LOOPS:
+        if self.phase != Phase.SETTLE:
+            return self._out
+        if self.config.altitude_hold is not None and _finite(s.thrust):
+            self._coll.append((int(s.t_us), float(s.thrust)))
+        if self.loop in LATERAL_LOOPS:
             return self._out
         v = {"roll": s.roll, "pitch": s.pitch, "altitude": s.thrust}[self.loop]
         if not _finite(v):
             return self._abort("non-finite command sample")
         self._cmd.append((int(s.t_us), float(v)))
         return self._out
+
+    def _update_holds(self, t_us: int) -> None:
+        """Per position sample while excited: the relay axis' drift hold (roll / pitch) and
+        the altitude hold's integral."""
+        c = self.config
+        p, p0 = self._pos, self._start_pos
+        assert p is not None and p0 is not None
+        if self.loop in ATTITUDE_LOOPS and c.drift_hold_kp > 0:
+            # +roll accelerates +y (east), +pitch accelerates -x (north)
+            i, s = (1, 1.0) if self.loop == "roll" else (0, -1.0)
+            acc = c.drift_hold_kp * (p0[i] - p[i]) - c.drift_hold_kd * self._vel[i]
+            lim = c.drift_hold_max_rad
+            off = s * acc / _G
+            off = lim if off > lim else (-lim if off < -lim else off)
+            if self._drift_t is not None and t_us > self._drift_t:
+                dt = (t_us - self._drift_t) * 1e-6
+                a = 1.0 - math.exp(-dt / c.drift_hold_tc_s) if c.drift_hold_tc_s > 0 else 1.0
+                self._ref_off += a * (off - self._ref_off)
+            self._drift_t = t_us
+            self._max_ref_off = max(self._max_ref_off, abs(self._ref_off))
+        hold = c.altitude_hold
+        if hold is not None:
+            if self._alt_t is not None and t_us > self._alt_t:
+                e = p[2] - p0[2]  # height error up = (-z_ref) - (-z) = z - z_ref (NED)
+                i = self._alt_i + hold.kc * e * (t_us - self._alt_t) * 1e-6 / hold.ti_s
+                m = hold.max_correction
+                self._alt_i = m if i > m else (-m if i < -m else i)
+            self._alt_t = t_us
+
+    def _hold_thrust(self) -> float | None:
+        """The altitude hold's collective (:class:`AltitudeHold`), None without one."""
+        hold = self.config.altitude_hold
+        if hold is None:
+            return None
+        p, p0 = self._pos, self._start_pos
+        corr = self._alt_i
+        if p is not None and p0 is not None:
+            # height up error and vertical velocity up (NED z down)
+            corr += hold.kc * (p[2] - p0[2]) + hold.kc * hold.td_s * self._vel[2]
+        m = hold.max_correction
+        corr = m if corr > m else (-m if corr < -m else corr)
+        cos_now = 1.0
+        if self._att is not None:
+            cos_now = max(hold.min_cos, math.cos(self._att[0]) * math.cos(self._att[1]))
+        return min(1.0, max(0.0, (self._hover + corr) * self._c0 / cos_now))
 
     def _check_stale(self, t_us: int) -> Setpoint:
         """The streams the loop needs must stay fresh while the relay runs."""
@@ -639,6 +768,19 @@ class MrftExperiment:
             else:
                 trim = 0.0
         self.trim = trim
+        if c.altitude_hold is not None:
+            tt = [v for t, v in self._target_thrust if t >= t_lo] or [
+                v for _, v in self._target_thrust]
+            if not tt:  # no ATTITUDE_TARGET thrust: the motor collective
+                tt = [v for t, v in self._coll if t >= t_lo] or [v for _, v in self._coll]
+            if not tt:
+                self._abort("altitude hold: no thrust target or command samples to learn "
+                            "the hover collective in the settle phase")
+                return
+            self._hover = float(np.mean(tt))
+            if self._pos is None:
+                self._abort("altitude hold: no position samples")
+                return
         # attitude: the mean angle over the quiet window (the lean the autopilot holds, so
         # the relay does not start the vehicle drifting); position: the last sample
         self.reference = float(np.mean(ys)) if self.loop in ATTITUDE_LOOPS else y
@@ -657,6 +799,7 @@ class MrftExperiment:
         self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
         self._relay = MrftBatch(self._relay_cfg, 1, self.dt_s)
         self._start_pos = self._pos if self._pos is not None else None
+        self._c0 = max(0.7, math.cos(roll) * math.cos(pitch))
         self._t0 = t_us
         self._k = 0
         self.phase = Phase.EXCITE
@@ -670,7 +813,7 @@ class MrftExperiment:
         u = 0.0
         ticks = 0
         while self._t0 + self._k * self._dt_us <= t_us + 1e-6:
-            yr = y - self.reference
+            yr = y - self.reference - self._ref_off  # the drift hold moves the reference
             u = float(relay.step(e_sign * -yr)[0])
             # the bias compensation integrates the duty cycle: a disturbance larger than the
             # relay (a gust) would wind it past h and the relay could no longer reverse
@@ -761,7 +904,8 @@ class MrftExperiment:
         v = self.trim + self.loop_sign * u
         inj = self.injection
         if inj == "rate":
-            return RateSetpoint((v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0))
+            return RateSetpoint((v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0),
+                                self._hold_thrust())
         if inj == "thrust":
             return AttitudeSetpoint(quat_from_euler(*self._hold_angles), min(1.0, max(0.0, v)))
         if self.loop == "roll":
@@ -789,13 +933,15 @@ class MrftExperiment:
         else:
             roll = v
             pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
-        return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), None)
+        return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), self._hold_thrust())
 
     def _release(self, reason: str) -> Release:
         hold = None
         if self._pos is not None:
             yaw = self._att[2] if self._att is not None else 0.0
-            hold = HoldTarget(self._pos, float(yaw))
+            p, v, ts = self._pos, self._vel, self.config.release_stop_s
+            stop = (p[0] + v[0] * ts, p[1] + v[1] * ts, p[2])  # height: where it is
+            hold = HoldTarget(stop, float(yaw), (float(v[0]), float(v[1]), float(v[2])), p)
         # an override was sent once the excitation produced its first output
         return Release(reason, clear_override=self.injection == "actuator" and bool(self._u),
                        hold=hold)
@@ -821,7 +967,8 @@ class MrftExperiment:
             dt_s=self.dt_s, relay=self._relay_cfg, loop_sign=self.loop_sign, trim=self.trim,
             reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
             steady_cycle=self._steady_at, excite_s=n * self.dt_s,
-            settle_s=(self._t0 - t_first) * 1e-6, max_excursion=dict(self._max),
+            settle_s=(self._t0 - t_first) * 1e-6,
+            max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off),
             window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0,
             injection=self.injection,
             output_series=np.asarray(self._out_series, dtype=float).reshape(-1, 2),

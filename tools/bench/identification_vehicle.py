@@ -73,6 +73,7 @@ LOOPS = ("roll", "pitch", "altitude", "x", "y")
 DEFAULT_H = {p.loop: p.h for p in flight_plan(actuator_override=True)}
 HOVER_BEFORE_S = 3.0  # simulated hover after boot before GUIDED (start transients)
 SIM_LIMIT_S = 40.0  # simulated seconds per loop at most (the envelope's duration aborts first)
+RELEASE_WATCH_S = 4.0  # simulated seconds watched after the release (the hand-back's tilt)
 
 _clf_cache: dict[str, Any] = {}
 
@@ -116,19 +117,29 @@ class LoopRun:
     sim_seconds: float  # from GUIDED to the release
     wall_seconds: float
     world: Any
+    # over RELEASE_WATCH_S after the release (the autopilot's GUIDED position hold at the
+    # Release's hold): largest tilt (rad), horizontal distance from the release point (m)
+    release_tilt_max_rad: float = 0.0
+    release_travel_m: float = 0.0
 
 
 def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
              config=None, hover_s: float = HOVER_BEFORE_S,
-             sim_limit_s: float = SIM_LIMIT_S, world_config=None) -> LoopRun:
+             sim_limit_s: float = SIM_LIMIT_S, world_config=None,
+             release_watch_s: float = RELEASE_WATCH_S, hold_at_release: bool = False) -> LoopRun:
     """Hover ``preset``, switch to GUIDED, run the experiment of ``loop`` until done or
-    aborted (product-side samples only; see the module docstring)."""
+    aborted (product-side samples only; see the module docstring), then do what the
+    Release says (clear the override, GUIDED position hold at its ``hold``) and watch
+    ``release_watch_s`` of the hand-back (largest tilt). ``hold_at_release``: hold at the
+    release point instead of the Release's hold (the former hand-back, for comparison)."""
     from dynest.companion.errors import InputError
     from dynest.companion.samples import AttitudeSample, CommandSample, PositionSample
+    from dynest.filters.quat import euler_from_quat
     from dynest.identification.experiment import (
         ActuatorSetpoint,
         AttitudeSetpoint,
         MrftExperiment,
+        RateSetpoint,
         Release,
     )
     from dynest.tools.sim.fc.modes import FlightMode
@@ -153,6 +164,8 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
             world.set_actuator_controls(sp.as_controls())
         elif isinstance(sp, AttitudeSetpoint):
             world.set_attitude_target(sp.q_ned_from_body, None, sp.thrust)
+        elif isinstance(sp, RateSetpoint):
+            world.set_attitude_target(None, sp.body_rates_frd_rad_s, sp.thrust)
 
     while exp.active and world.t_us < limit_us:
         world.step()
@@ -174,17 +187,37 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
         apply(out)
     if exp.active:
         exp.abort(f"simulation limit {sim_limit_s:g} s reached")
-    # hand control back: clear the override, hold the position where we are
-    world.set_actuator_controls((math.nan,) * 4)
+    t_release = world.t_us
+    # hand control back as the Release says: clear the override, hold at its hold
+    rel = exp.setpoint
+    assert isinstance(rel, Release)
+    if rel.clear_override:
+        world.set_actuator_controls((math.nan,) * 4)
+    if world.mode == guided:
+        if rel.hold is not None:
+            hold = rel.hold.release_pos_ned_m if hold_at_release else rel.hold.pos_ned_m
+            world.set_position_target(hold or rel.hold.pos_ned_m, None, None,
+                                      rel.hold.yaw_rad, None)
+        else:  # no position known: the FC's own hold where it is
+            est = world.position_estimate
+            if est is not None:
+                world.set_position_target(est[0], None, None, None, None)
     est = world.position_estimate
-    if est is not None and world.mode == guided:
-        world.set_position_target(est[0], None, None, None, None)
+    p_rel = est[0] if est is not None else None
+    tilt_max = travel = 0.0
+    for _ in range(int(round(release_watch_s / world.dt_s))):
+        world.step()
+        r, p, _ = euler_from_quat(world.attitude.q_ned_from_body)
+        tilt_max = max(tilt_max, abs(r), abs(p))
+        est = world.position_estimate
+        if est is not None and p_rel is not None:
+            travel = max(travel, math.hypot(est[0][0] - p_rel[0], est[0][1] - p_rel[1]))
     try:
         rec = exp.record()
     except InputError:  # nothing recorded (aborted in the settle phase)
         rec = None
-    return LoopRun(rec, exp.phase.value, exp.reason, (world.t_us - t0) * 1e-6,
-                   time.perf_counter() - t_wall, world)
+    return LoopRun(rec, exp.phase.value, exp.reason, (t_release - t0) * 1e-6,
+                   time.perf_counter() - t_wall, world, tilt_max, travel)
 
 
 def identify_record(record, classifier=None, config=None):
@@ -346,6 +379,8 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
                 "trim": rec.trim if rec else None,
                 "max_excursion": rec.max_excursion if rec else None,
                 "peak_band": rec.relay.peak_noise_band if rec else None,
+                "release_tilt_max_deg": math.degrees(run.release_tilt_max_rad),
+                "release_travel_m": run.release_travel_m,
                 "tau_note": tau_note,
             }
             if rec is not None and run.phase == "done":
@@ -438,6 +473,8 @@ def format_report(result: dict[str, Any]) -> str:
         if ex:
             head += (f"  max tilt {math.degrees(ex['tilt_rad']):.1f} deg, alt "
                      f"{ex['altitude_m']:.2f} m, lat {ex['lateral_m']:.2f} m")
+        if row.get("release_tilt_max_deg") is not None:
+            head += f"  after release: tilt {row['release_tilt_max_deg']:.1f} deg"
         lines.append(head)
         keys = list(t)
         lines.append("    true        " + "  ".join(f"{k} {_g(t[k])}" for k in keys))

@@ -407,3 +407,133 @@ def test_flight_plan_orders_loops_and_pairs_injections():
     clf = default_classifier()
     assert cfg.relay.beta == clf.beta and cfg.relay.h == 0.07
     assert cfg.rate_hz == clf.sample_rate_hz and cfg.injection == "actuator"
+
+
+# ---------------------------------------------------------------------------- safety in wind
+def test_release_hold_is_where_the_vehicle_stops_not_where_it_was():
+    # moving east at 1 m/s at the release: the hold is 1 m/s * release_stop_s further east,
+    # so the autopilot's position loop starts with the vehicle's velocity (no hard brake)
+    exp = MrftExperiment(_config("roll", release_stop_s=0.8))
+    t = 0
+    while exp.phase == Phase.SETTLE or t < 1_500_000:
+        exp.step(_att(t))
+        if t % 10_000 == 0:
+            exp.step(PositionSample(t, (0.5, 1.0 * t * 1e-6, -2.0)))
+        t += 1000
+    rel = exp.abort("operator")
+    p0 = rel.hold.release_pos_ned_m
+    assert rel.hold.vel_ned_m_s[1] == pytest.approx(1.0, rel=0.02)
+    assert rel.hold.pos_ned_m[1] == pytest.approx(p0[1] + 0.8 * rel.hold.vel_ned_m_s[1])
+    assert rel.hold.pos_ned_m[0] == pytest.approx(0.5) and rel.hold.pos_ned_m[2] == -2.0
+
+
+def _rate_config(loop: str = "roll", **kw) -> ExperimentConfig:
+    clf = default_classifier()
+    relay = dataclasses.replace(clf.relay, beta=clf.beta, h=0.5, peak_noise_band=0.0)
+    return ExperimentConfig.for_loop(loop, relay, injection="rate", rate_hz=clf.sample_rate_hz,
+                                     cycles=clf.feature_config, **kw)
+
+
+def test_altitude_hold_fills_the_thrust_of_rate_and_attitude_setpoints():
+    from dynest.identification.experiment import AltitudeHold, RateSetpoint
+
+    hold = AltitudeHold(kc=0.2, td_s=0.5, ti_s=2.0)
+    exp = MrftExperiment(_rate_config(altitude_hold=hold))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        exp.step(CommandSample(t, 0.45, 0.0, 0.0, 0.0))  # the hover collective, learned
+        exp.step(PositionSample(t, (0.0, 0.0, -2.0)))
+        exp.step(_att(t))
+        t += 1000
+    out = exp.step(_att(t))
+    assert isinstance(out, RateSetpoint) and out.thrust == pytest.approx(0.45)
+    # 10 cm low (NED z -1.9 > -2.0): the PD adds kc * 0.1, the integral grows on top
+    exp.step(PositionSample(t, (0.0, 0.0, -1.9)))
+    t += 1000
+    out = exp.step(_att(t))
+    first = out.thrust - 0.45
+    assert first > 0.02 - 1e-9  # kc * 0.1, plus the derivative of the step (sinking)
+    for _ in range(500):
+        exp.step(PositionSample(t, (0.0, 0.0, -1.9)))
+        t += 1000
+        out = exp.step(_att(t))
+    # settled velocity: PD = kc * 0.1; integral 0.5 s * kc * 0.1 / ti
+    assert out.thrust == pytest.approx(0.45 + 0.02 + 0.5 * 0.02 / 2.0, abs=2e-3)
+    # too high: less thrust than hover
+    for _ in range(200):
+        exp.step(PositionSample(t, (0.0, 0.0, -2.3)))
+        t += 1000
+        out = exp.step(_att(t))
+    assert out.thrust < 0.45
+    # without a hold the autopilot keeps the height: no thrust
+    exp2 = MrftExperiment(_rate_config())
+    t = 0
+    while exp2.phase == Phase.SETTLE:
+        exp2.step(_att(t))
+        t += 1000
+    assert exp2.setpoint.thrust is None
+    with pytest.raises(ConfigError, match="altitude_hold"):
+        _config("altitude", altitude_hold=hold)
+    with pytest.raises(ConfigError, match="kc"):
+        AltitudeHold(kc=0.0, td_s=0.1)
+
+
+def test_altitude_hold_without_a_hover_collective_aborts():
+    from dynest.identification.experiment import AltitudeHold
+
+    exp = MrftExperiment(_rate_config(altitude_hold=AltitudeHold(kc=0.2, td_s=0.5)))
+    t = 0
+    while exp.active and t < 2_000_000:
+        exp.step(PositionSample(t, (0.0, 0.0, -2.0)))
+        exp.step(_att(t))
+        t += 1000
+    assert exp.phase == Phase.ABORTED and "hover collective" in exp.reason
+
+
+def _run_roll_in_wind(exp: MrftExperiment, wind_acc: float, t_max_s: float = 8.0):
+    """Roll SOIPTD at 1 kHz plus the lateral motion it drives (east: y'' = g roll - y' / T +
+    a wind acceleration); attitude samples at 1 kHz, positions at 100 Hz. Returns the
+    largest east drift from the start of the excitation."""
+    sim = DiscreteBatch(SoiptdBatch.of(*ROLL), 1e-3)
+    y = vy = 0.0
+    t_us, u, drift, y0 = 0, 0.0, 0.0, None
+    for k in range(int(t_max_s * 1000)):
+        roll = float(sim.output()[0])
+        out = exp.step(_att(t_us, roll))
+        if k % 10 == 0:
+            out = exp.step(PositionSample(t_us, (0.0, y, -2.0)))
+        if isinstance(out, Release):
+            break
+        relay = isinstance(out, ActuatorSetpoint)
+        u = out.roll - exp.trim if relay else 0.0
+        if exp.phase == Phase.EXCITE:
+            y0 = y if y0 is None else y0
+            drift = max(drift, abs(y - y0))
+            vy += (9.80665 * roll - vy / 1.16 + wind_acc) * 1e-3
+        else:  # the autopilot holds the position while settling
+            vy = 0.0
+        y += vy * 1e-3
+        sim.advance(u)
+        t_us += 1000
+    return drift
+
+
+def test_drift_hold_bounds_the_relay_axis_drift_and_keeps_the_identification():
+    # a steady crosswind of 0.5 m/s^2 along the roll axis' motion: without a position loop
+    # on that axis the vehicle drifts; the drift hold leans the relay's reference into it
+    free = MrftExperiment(_config("roll", h=0.05, drift_hold_kp=0.0, cycles_after_steady=8))
+    held = MrftExperiment(_config("roll", h=0.05, cycles_after_steady=8))
+    d_free = _run_roll_in_wind(free, 0.5)
+    d_held = _run_roll_in_wind(held, 0.5)
+    assert free.phase == held.phase == Phase.DONE
+    assert d_held < 0.7 * d_free  # measured: 0.54 m vs 0.89 m
+    assert 0 < held.record().max_excursion["reference_offset_rad"] <= 0.1
+    clf = default_classifier()
+    ids = []
+    for exp in (free, held):
+        rec = exp.record()
+        y, u, s = rec.window()
+        ids.append(identify_loop(y, u, rec.dt_s, rec.relay, sign=s, classifier=clf))
+    a, b = (i.provenance.class_index for i in ids)
+    assert clf.agree(a, b)  # the same class or a near-equivalent one
+    assert ids[1].model.K == pytest.approx(ids[0].model.K, rel=0.1)

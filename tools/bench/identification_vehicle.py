@@ -16,8 +16,10 @@ it, fed only what the product would receive (:mod:`dynest.companion.samples`):
 Setpoints go to the FC as the link would deliver them: an
 :class:`~dynest.identification.experiment.ActuatorSetpoint` to ``set_actuator_controls``
 (SET_ACTUATOR_CONTROL_TARGET group 0), an
-:class:`~dynest.identification.experiment.AttitudeSetpoint` to ``set_attitude_target``; a
-release clears the override and re-sends a position hold at the FC's estimate.
+:class:`~dynest.identification.experiment.AttitudeSetpoint` or ``RateSetpoint`` to
+``set_attitude_target``; at the release the bench does what the ``Release`` says (clear the
+override, GUIDED position hold at its ``hold``: where the vehicle stops) and watches
+``RELEASE_WATCH_S`` of the hand-back: ``release_tilt_max_deg``, ``release_travel_m``.
 
 Identification: :func:`~dynest.identification.identify.identify_loop` with the shipped SOIPTD
 classifier (its manifest's beta, sample rate, relay settings; relay amplitude ``h`` per loop

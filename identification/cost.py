@@ -11,6 +11,18 @@ normalised gains ``(kc_n, td_n)``. Applying class ``j``'s controller to process 
 ``Q*`` as the best of the two known controllers keeps ``J >= 1`` even where the optimiser
 of ``C_i`` stopped short of the true optimum (it never helps by more than that optimiser's
 tolerance). The paper's percentage is ``100 (J - 1)``; key-process sets ask ``J <= 1.10``.
+
+That normalised ``J`` compares *shapes*: it is blind to the gain and the time scale (each
+process is put at unit gain and frequency first, so ``J(2K, K) = 1``). It belongs to the
+key-process sets. Judging an identified model against the true process needs the
+**honest** ``J`` (:func:`honest_cost`): the identified model's optimal PD *in physical
+units* (its own gain and time scale) applied to the true process::
+
+    J_honest(identified, true) = Q(C*_identified, G_true) / Q*(G_true)
+
+(the paper's relative sensitivity, Sec. IV-B, with ``C*_identified`` the identified model's
+optimal controller), ``Q*(G_true) = min(Q(C*_true, G_true), Q(C*_identified, G_true))``
+as above; ``inf`` when the identified controller destabilises the true process.
 """
 
 from __future__ import annotations
@@ -21,7 +33,8 @@ from numpy.typing import NDArray
 from dynest.identification.closed_loop import step_ise
 from dynest.identification.tuning import OptimalPd, TuningConfig, horizon, normalise
 
-__all__ = ["directed_cost", "joint_cost", "joint_cost_matrix", "take"]
+__all__ = ["directed_cost", "joint_cost", "joint_cost_matrix", "take", "physical_to_normalised",
+           "honest_cost"]
 
 
 def directed_cost(process, own: OptimalPd, kc_n: NDArray, td_n: NDArray,
@@ -55,4 +68,34 @@ def joint_cost_matrix(process, pd: OptimalPd,
     d = d.reshape(p, p)
     out = np.maximum(d, d.T)
     np.fill_diagonal(out, 1.0)
+    return out
+
+
+def physical_to_normalised(kc: NDArray, td_s: NDArray, process,
+                           config: TuningConfig = TuningConfig()  # noqa: B008
+                           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A physical PD ``(Kc, Td)`` in the units of ``process`` normalised at its own
+    distinguishing MRFT (``G_n(s) = G(s W_d) / |G(jW_d)|``): ``kc_n = Kc |G(jW_d)|``,
+    ``td_n = Td W_d``, so the loop ``C G`` is unchanged."""
+    _, w_d, mag_d = normalise(process, config.beta_distinguishing)
+    return np.asarray(kc, dtype=float) * mag_d, np.asarray(td_s, dtype=float) * w_d
+
+
+def honest_cost(identified_pd: OptimalPd, true_process, true_pd: OptimalPd,
+                config: TuningConfig = TuningConfig()  # noqa: B008
+                ) -> NDArray[np.float64]:
+    """``J(identified[k], true[k])`` with the identified models' optimal PDs in physical
+    units (``identified_pd.kc``, ``td_s``) applied to the true processes (module
+    docstring); elementwise, ``>= 1``, ``inf`` where the loop is unstable.
+
+    The ISE ratio does not depend on the time unit, so it is computed on the true process
+    normalised at its MRFT (the horizon and sample time of its own optimal PD)."""
+    kc_n, td_n = physical_to_normalised(identified_pd.kc, identified_pd.td_s, true_process,
+                                        config)
+    ok = np.isfinite(kc_n) & np.isfinite(td_n) & (kc_n > 0) & (td_n >= 0)
+    out = np.full(len(true_process), np.inf)
+    if np.any(ok):
+        idx = np.nonzero(ok)[0]
+        out[idx] = directed_cost(true_process.take(idx), take(true_pd, idx), kc_n[idx],
+                                 td_n[idx], config)
     return out

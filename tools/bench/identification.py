@@ -44,7 +44,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["TARGETS", "bench_identification", "format_report"]
+__all__ = ["TARGETS", "bench_identification", "format_report", "j_both_vs_true",
+           "j_identified_vs_true"]
 
 TARGETS = {  # issue 4, "Benchmark"
     "j_within_1_10_fraction_min": 0.95,
@@ -150,6 +151,21 @@ def j_identified_vs_true(ident, true, beta: float) -> np.ndarray:
                       tun)
 
 
+def j_both_vs_true(ident, true, beta: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(J honest, J normalised)`` of ``ident[k]`` against ``true[k]`` (SOIPTD batches):
+    the honest one applies the identified model's optimal PD *in physical units* (its own
+    gain and time scale) to the true process (:func:`~dynest.identification.cost.honest_cost`;
+    ``J(2K, K) > 1``), the normalised one compares shapes only
+    (:func:`~dynest.identification.cost.joint_cost`; ``J(2K, K) = 1``)."""
+    from dynest.identification.cost import honest_cost, joint_cost
+    from dynest.identification.keyset import shape_optimal_pd, sorted_optimal_pd
+    from dynest.identification.tuning import TuningConfig
+
+    tun = TuningConfig(beta_distinguishing=beta)
+    pd_i, pd_t = shape_optimal_pd(ident, tun), sorted_optimal_pd(true, tun)
+    return honest_cost(pd_i, true, pd_t, tun), joint_cost(ident, pd_i, true, pd_t, tun)
+
+
 def j_summary(j_identified: np.ndarray, n: int, j_max: float) -> dict[str, Any]:
     """The J figures of a bench: ``j_identified`` over the identified runs of ``n`` (a
     refusal counts as a failure); mean / max over the finite J, an infinite J (the identified
@@ -230,11 +246,12 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
     refused = [i for i in range(n) if "refused" in records[i]]
     true = SoiptdBatch.of(gain, unit.T1, unit.T2, unit.tau)
     j = np.full(n, np.inf)
+    j_norm = np.full(n, np.inf)
     if ok:
         say(f"identification bench: J(identified, true) for {len(ok)} loops ...")
         ident = SoiptdBatch.of(*(np.array([records[i]["model"][k] for i in ok])
                                  for k in range(4)))
-        j[ok] = j_identified_vs_true(ident, true.take(ok), clf.beta)
+        j[ok], j_norm[ok] = j_both_vs_true(ident, true.take(ok), clf.beta)
     j_ok = j[ok]
 
     def rel(col: int, truth: np.ndarray) -> np.ndarray:
@@ -275,6 +292,7 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
         "refusal_examples": [{"index": i, "reason": records[i]["refused"]}
                              for i in refused[:10]],
         **j_summary(j_ok, n, clf.j_max),
+        "J_normalised": j_summary(j_norm[ok], n, clf.j_max),
         "j_finite_fraction_of_identified": float(np.mean(np.isfinite(j_ok))) if ok else None,
         "errors": {
             "K": _stats(rel(0, gain)),
@@ -323,8 +341,11 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
             "classifier": clf.source,
         },
         "notes": [
-            "J(identified, true) is computed directly between the identified model and the "
-            "true process, each with its own optimal PD (joint_cost)",
+            "J(identified, true) is honest: the identified model's optimal PD in physical "
+            "units (its own gain and time scale) applied to the true process, over the true "
+            "process's own optimal PD (cost.honest_cost); J_normalised: the key-set cost "
+            "on processes normalised to unit gain and frequency (joint_cost, blind to gain "
+            "and time scale)",
             "seconds_to_steady = cycles_to_steady x measured period; seconds_identified = "
             "first sample to the end of the last cycle used",
             "inference_ms: the run's network inference per cycle (incl. validation), median"
@@ -365,8 +386,13 @@ def _j_error_lines(r: dict[str, Any]) -> list[str]:
     lines = [
         f"J identified         mean {_f(r['j_mean'], '.4f')}, median {_f(r['j_median'], '.4f')}, "
         f"p90 {_f(r['j_p90'], '.4f')}, max {_f(r['j_max'], '.4f')}",
-        "relative errors      |median|   |p90|    |max|    signed median",
     ]
+    jn = r.get("J_normalised")
+    if jn:
+        lines.append(f"J normalised         mean {_f(jn['j_mean'], '.4f')}, median "
+                     f"{_f(jn['j_median'], '.4f')}, max {_f(jn['j_max'], '.4f')} (shape only, "
+                     "blind to gain and time scale)")
+    lines.append("relative errors      |median|   |p90|    |max|    signed median")
     for name, s in r["errors"].items():
         lines.append(f"  {name:<18} {_f(s['median_abs'], '8.4f')} {_f(s['p90_abs'], '8.4f')} "
                      f"{_f(s['max_abs'], '8.4f')} {_f(s['median_signed'], '+8.4f')}")

@@ -49,7 +49,7 @@ from dynest.tools.bench.identification import (
     PERIODS,
     _f,
     _j_error_lines,
-    j_identified_vs_true,
+    j_both_vs_true,
     _simulate,
     _stats,
     j_summary,
@@ -114,11 +114,12 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
     k_true = gain_sign * gain
     true = SoiptdBatch.of(gain, unit.T1, unit.T2, unit.tau)
     j = np.full(n, np.inf)
+    j_norm = np.full(n, np.inf)
     if ok:
         say(f"lateral bench: J(identified, true) for {len(ok)} loops ...")
         m = np.array([records[i]["model"] for i in ok])
         ident = SoiptdBatch.of(np.abs(m[:, 0]), m[:, 1], m[:, 2], m[:, 3])
-        j[ok] = j_identified_vs_true(ident, true.take(ok), clf.beta)
+        j[ok], j_norm[ok] = j_both_vs_true(ident, true.take(ok), clf.beta)
     j_ok = j[ok]
 
     def rel(col: int, truth: np.ndarray) -> np.ndarray:
@@ -154,6 +155,7 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
         "refusal_examples": [{"index": i, "reason": records[i]["refused"]}
                              for i in refused[:10]],
         **j_summary(j_ok, n, clf.j_max),
+        "J_normalised": j_summary(j_norm[ok], n, clf.j_max),
         "gain_sign_correct_fraction": float(np.mean(sign_ok)) if ok else None,
         "errors": {
             "K": _stats(rel(0, k_true)),
@@ -292,10 +294,10 @@ def _vehicle_run(preset: str, axis: str, clf, h: float, periods: float) -> dict[
     m, p = out.model, out.provenance
     ident = SoiptdBatch.of(out.cascade.K, out.cascade.T_prop_s, out.cascade.T_drag_s,
                            out.cascade.tau_s)
-    j = float(j_identified_vs_true(ident, ref, clf.beta)[0])
+    j, j_norm = (float(v[0]) for v in j_both_vs_true(ident, ref, clf.beta))
     return rec | {
         "identified": {"K": m.K, "T_s": m.T_s, "T_i_s": out.inner_lag_s, "tau_s": m.tau_s},
-        "class": p.class_index, "j_vs_reference": j,
+        "class": p.class_index, "j_vs_reference": j, "j_vs_reference_normalised": j_norm,
         "errors": {"K": m.K / lump.K - 1, "T": m.T_s / lump.T_s - 1,
                    "T_i": out.inner_lag_s / t_i - 1,
                    "K_over_T": (m.K / m.T_s) / (lump.K / lump.T_s) - 1},

@@ -60,11 +60,11 @@ from dynest.companion.profiles import OutputMap
 from dynest.filters.mixer import unmix
 from dynest.identification.plan import LoopPlan, flight_plan
 from dynest.identification.plan import experiment_config as plan_experiment_config
-from dynest.tools.bench.identification import _finite_or_none, j_identified_vs_true
+from dynest.tools.bench.identification import _finite_or_none, j_both_vs_true
 
 _SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the simulated vehicle's PWM range
 
-__all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record",
+__all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record", "refine_record",
            "identify_lateral_record", "bench_vehicle_identification", "format_report"]
 
 PRESETS = ("small_1kg", "heavy_4kg")
@@ -258,16 +258,42 @@ def _identified_row(ident, loop: str, loop_sign: int) -> dict[str, float]:
             "tau_s": float(m.tau_s)}
 
 
-def _j_pairs(pairs: list[tuple[tuple, tuple]], beta: float) -> list[float]:
-    """``J(identified, true)`` for (identified, true) SOIPTD parameter tuples, each with its
-    own optimal PD (as ``dynest bench identification``)."""
+def _j_pairs(pairs: list[tuple[tuple, tuple]], beta: float) -> list[tuple[float, float]]:
+    """``(J honest, J normalised)`` of (identified, true) SOIPTD parameter tuples
+    (:func:`~dynest.tools.bench.identification.j_both_vs_true`)."""
     from dynest.identification.processes import SoiptdBatch
 
     if not pairs:
         return []
     ident = SoiptdBatch.of(*(np.array([p[0][k] for p in pairs]) for k in range(4)))
     true = SoiptdBatch.of(*(np.array([p[1][k] for p in pairs]) for k in range(4)))
-    return [float(v) for v in j_identified_vs_true(ident, true, beta)]
+    honest, norm = j_both_vs_true(ident, true, beta)
+    return [(float(a), float(b)) for a, b in zip(honest, norm, strict=True)]
+
+
+def refine_record(record, ident):
+    """The refined model of a roll / pitch / altitude run
+    (:func:`dynest.identification.refine.refine_loop`, started from the class model)."""
+    from dynest.identification.refine import refine_loop
+
+    return refine_loop(record, ident.model)
+
+
+def _refined_fields(ref, loop: str, true: dict[str, float]) -> tuple[dict, tuple]:
+    """Row fields of a refinement and its ``(refined, true)`` SOIPTD pair for J."""
+    m = ref.model
+    ir = {"K": float(m.K), "T_prop_s": float(m.T_prop_s), "T_drag_s": float(m.T_drag_s),
+          "tau_s": float(m.tau_s)}
+    errors = {k: _rel(ir[k], true[k]) for k in true}
+    errors["K_over_T_drag"] = _rel(ir["K"] / ir["T_drag_s"], true["K"] / true["T_drag_s"])
+    fields = {"refined": ir, "refined_rel_errors": errors,
+              "refined_observed": dict(ref.observed),
+              "refined_std_errors": {k: (v if math.isfinite(v) else None)
+                                     for k, v in ref.std_errors.items()},
+              "refined_harmonics": list(ref.harmonics), "refined_cycles": ref.cycles,
+              "refined_residual_rms": ref.residual_rms, "J_refined": None}
+    pair = (tuple(ir.values()), (true["K"], true["T_prop_s"], true["T_drag_s"], true["tau_s"]))
+    return fields, pair
 
 
 def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tuple | None]:
@@ -359,7 +385,16 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
                     fields, pair = _identified(ident, rec, loop, row["true"])
                     row.update(fields)
                     if pair is not None:
-                        j_pairs.append((row, pair))
+                        j_pairs.append(((row, "J"), pair))
+                    if loop not in ("x", "y"):
+                        try:
+                            ref = refine_record(rec, ident)
+                        except (InputError, ValueError) as exc:
+                            row["refine_error"] = str(exc)
+                        else:
+                            rfields, rpair = _refined_fields(ref, loop, row["true"])
+                            row.update(rfields)
+                            j_pairs.append(((row, "J_refined"), rpair))
             rows.append(row)
             if progress:
                 what = row["abort_reason"] or row["refusal_reason"] or "identified"
@@ -369,9 +404,11 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
     if progress and j_pairs:
         print(f"vehicle identification: J for {len(j_pairs)} loop(s) ...", file=sys.stderr,
               flush=True)
-    for (where, _), j in zip(j_pairs, _j_pairs([p for _, p in j_pairs], clf.beta), strict=True):
-        where["J"] = j if math.isfinite(j) else None
-        where["J_infinite"] = not math.isfinite(j)
+    for ((where, key), _), (j, jn) in zip(j_pairs, _j_pairs([p for _, p in j_pairs], clf.beta),
+                                          strict=True):
+        where[key] = j if math.isfinite(j) else None
+        where[key + "_infinite"] = not math.isfinite(j)
+        where[key + "_normalised"] = jn if math.isfinite(jn) else None
     n_ident = sum(r["identified"] is not None for r in rows)
     js = [r["J"] for r in rows if r["J"] is not None]
     off = ["wind (--calm)"] if calm else []
@@ -397,8 +434,15 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
             + " (wind mean + gusts, battery sag, motor mismatch, IMU vibration and noise, "
             "blade flapping, gyroscopic, actuator delay, sensor latency); product-side "
             "samples only",
-            "J(identified, true): each model with its own optimal PD; x / y: the identified "
-            "SOIPTD vs the true FOIPTD K, T with the identified inner pole and delay",
+            "J(identified, true) honest: the identified model's optimal PD in physical units "
+            "applied to the true process over the true process's own (cost.honest_cost); "
+            "J_normalised: the key-set cost on unit-gain, unit-frequency processes (blind to "
+            "gain and time scale); x / y: the identified SOIPTD vs the true FOIPTD K, T with "
+            "the identified inner pole and delay",
+            "refined (roll / pitch / altitude): identification.refine on the record's steady "
+            "window, relay output on the grid -> output series; a parameter with a relative "
+            "standard error above 10 % is refined_observed False and keeps the class value; "
+            "J_refined: honest J of the refined model",
             "K and T_drag separately are not pinned by a J-equivalent class shape; "
             "K / T_drag (and J) are",
             "x / y: the FOIPTD's tau is the position latency only; the identified delay "
@@ -445,7 +489,17 @@ def format_report(result: dict[str, Any]) -> str:
             lines.append("    identified  " + "  ".join(f"{k} {_g(i.get(k))}" for k in i))
             lines.append("    rel error   " + "  ".join(f"{k} {_pct(v)}" for k, v in e.items())
                          + f"   J {_g(row.get('J'), '.3f')}"
-                         + (" (inf)" if row.get("J_infinite") else ""))
+                         + (" (inf)" if row.get("J_infinite") else "")
+                         + f" (normalised {_g(row.get('J_normalised'), '.3f')})")
+        if row.get("refined") is not None:
+            ro, re_ = row["refined_observed"], row["refined_rel_errors"]
+            lines.append("    refined     " + "  ".join(
+                f"{k} {_g(v)}{'' if ro.get(k, True) else ' (not observed)'}"
+                for k, v in row["refined"].items()))
+            lines.append("    rel error   " + "  ".join(f"{k} {_pct(v)}" for k, v in re_.items())
+                         + f"   J {_g(row.get('J_refined'), '.3f')}")
+        if row.get("refine_error"):
+            lines.append(f"    refinement failed: {row['refine_error']}")
         if row["abort_reason"]:
             lines.append(f"    aborted: {row['abort_reason']}")
         if row["refusal_reason"]:

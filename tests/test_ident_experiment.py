@@ -309,10 +309,10 @@ def test_closed_loop_roll_on_the_simulated_vehicle():
     # controller's performance (J); K and T_drag apart only as well as the class shape fits
     assert out.model.K / out.model.T_drag_s == pytest.approx(true.K / true.T_drag_s, rel=0.3)
     m = out.model
-    (j,) = _j_pairs([((m.K, m.T_prop_s, m.T_drag_s, m.tau_s),
-                      (true.K, true.T_prop_s, true.T_drag_s, true.tau_s))],
-                    default_classifier().beta)
-    assert j < 1.2
+    ((j, j_norm),) = _j_pairs([((m.K, m.T_prop_s, m.T_drag_s, m.tau_s),
+                                (true.K, true.T_prop_s, true.T_drag_s, true.tau_s))],
+                              default_classifier().beta)
+    assert j_norm < 1.2 and j < 1.2  # the honest J sees the gain and time scale too
 
 
 # ---------------------------------------------------------------- injections (plan)

@@ -4,12 +4,19 @@
 arrival order and answers every sample with what to command *now*::
 
     SETTLE  -> Hold()              the autopilot flies; trim learned, wait for a quiet start
-    EXCITE  -> ActuatorSetpoint    roll / pitch / altitude: relay on the differential
-                                   command or the collective, NaN axes left to the autopilot
-                                   (SET_ACTUATOR_CONTROL_TARGET group 0)
-            -> AttitudeSetpoint    x / y: relay on the tilt angle, the autopilot holds the
-                                   altitude (SET_ATTITUDE_TARGET, thrust None)
-    DONE / ABORTED -> Release(reason)  stop injecting and hand control back at once
+    EXCITE  -> ActuatorSetpoint    injection "actuator" (roll / pitch / altitude): relay on the
+                                   differential command or the collective, NaN axes left to
+                                   the autopilot (SET_ACTUATOR_CONTROL_TARGET group 0)
+            -> RateSetpoint        injection "rate" (roll / pitch): relay on the body rate of
+                                   the axis, the others zero (SET_ATTITUDE_TARGET, attitude
+                                   ignored); the relay sees the autopilot's closed rate loop
+            -> AttitudeSetpoint    injection "thrust" (altitude): attitude held, relay on the
+                                   collective thrust; injection "attitude" (x / y): relay on
+                                   the tilt angle, thrust None (the autopilot holds height)
+    DONE / ABORTED -> Release      stop injecting and hand control back at once; it says what
+                                   to send (clear the override, hold the position it names)
+
+:mod:`dynest.identification.plan` pairs each loop with its injection and relay.
 
 No I/O and no wall clock: time is the samples' ``t_us`` (measurement time).
 
@@ -19,7 +26,9 @@ from the attitude estimate; positive right wing down / nose up), the height up
 the lumped model's ``K`` is defined in (paper eqs. siso_attitude, siso_altitude,
 siso_outer): the normalised differential command of the unit-factor quad-X mixer
 (``m_i = T + ROLL_i u_roll + ...``, as the autopilot's mixer applies an actuator override),
-the normalised collective, or the tilt angle (rad). What is applied is ``trim + s u`` with
+the normalised collective, the body rate (rad/s, injection "rate": the angle is then the
+integral of the closed rate loop's output) or the tilt angle (rad). What is applied is
+``trim + s u`` with
 ``s = sign(K)`` of the loop (``x``: nose up accelerates backwards, ``K < 0``, so ``s = -1``),
 so that the relay always sees a positive-gain process (the ``identification.processes``
 convention); the recorded ``y`` is the output minus the reference: the output at the start of the
@@ -30,7 +39,16 @@ was holding, so that the relay does not set the vehicle drifting).
 command of that axis (:class:`CommandSample`, from the motor outputs: differential command
 or hover collective) for roll / pitch / altitude, the mean tilt angle for x / y (the lean
 that holds the vehicle against the wind). Roll / pitch fall back to 0 when no command
-sample arrived; altitude then aborts (the hover collective is not known).
+sample arrived; altitude then aborts (the hover collective is not known). Injection "rate"
+has trim 0 (zero body rate holds the attitude). Injection "thrust" takes the autopilot's own
+collective setpoint (:class:`TargetSample`, ATTITUDE_TARGET's thrust: the unit
+SET_ATTITUDE_TARGET's thrust is in) when it streams it, else the motor collective.
+
+**Raw series.** Besides the relay grid, the record keeps what the streams delivered during
+the excitation at their own stamps (:attr:`ExperimentRecord.output_series`,
+``command_series``, ``gyro_series``): the refinement of the model fits the open-loop
+response from them (on a stock autopilot the relay drives a setpoint, and the mixer command
+the model is defined in is only seen in the motor outputs).
 
 **Fixed-rate relay.** The relay runs on a fixed grid at ``rate_hz`` (the classifier's
 training rate), anchored at the first sample of the excitation: a sample stamped ``t``
@@ -81,7 +99,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dynest.companion.errors import ConfigError, InputError
-from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
+from dynest.companion.samples import (
+    AttitudeSample,
+    CommandSample,
+    ImuSample,
+    PositionSample,
+    TargetSample,
+)
 from dynest.filters.quat import euler_from_quat, quat_from_euler
 from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
 from dynest.identification.relay import MrftBatch, MrftConfig
@@ -92,8 +116,12 @@ __all__ = [
     "Phase",
     "SafetyEnvelope",
     "ExperimentConfig",
+    "INJECTIONS",
     "ActuatorSetpoint",
+    "RateSetpoint",
     "AttitudeSetpoint",
+    "HoldTarget",
+    "AltitudeHold",
     "Hold",
     "Release",
     "Setpoint",
@@ -106,6 +134,11 @@ __all__ = [
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
 ATTITUDE_LOOPS = ("roll", "pitch")
 LATERAL_LOOPS = ("x", "y")
+INJECTIONS = ("actuator", "thrust", "rate", "attitude")
+#: the injections each loop can take (the first is the default)
+_LOOP_INJECTIONS = {"roll": ("actuator", "rate"), "pitch": ("actuator", "rate"),
+                    "altitude": ("actuator", "thrust"), "x": ("attitude",),
+                    "y": ("attitude",)}
 #: sign of the lumped gain K of each loop (x: nose up accelerates backwards)
 LOOP_SIGN = {"roll": 1, "pitch": 1, "altitude": 1, "x": -1, "y": 1}
 _NAN = float("nan")
@@ -141,12 +174,50 @@ class SafetyEnvelope:
 
 
 @dataclass(frozen=True, slots=True)
+class AltitudeHold:
+    """The service's own altitude hold while roll / pitch / x / y are injected through
+    setpoints that must carry a collective thrust (PX4 attitude or rate setpoints; an
+    ArduPilot thrust-as-thrust test): the identified altitude loop's PD (derivative on the
+    measurement) around the hover collective learned in the settle phase, plus a slow
+    integral on that hover collective::
+
+        thrust = (hover + i + kc (z_up_ref - z_up) - kc td v_up) * c0 / c,
+        di/dt  = kc (z_up_ref - z_up) / ti_s
+
+    ``c = cos(roll) cos(pitch)`` (``c0`` at the start): the vertical share of the thrust kept
+    as the vehicle tilts. ``|i + PD| <= max_correction``. ``kc`` (collective per m) and
+    ``td_s`` come from :meth:`from_controller` (``IdentifiedLoop.controller`` of the altitude
+    loop, the class's optimal PD)."""
+
+    kc: float  # normalised collective per m of height error
+    td_s: float
+    ti_s: float = 4.0  # integral time of the hover-collective correction
+    max_correction: float = 0.15  # |collective - hover| at most
+    min_cos: float = 0.7  # the tilt compensation stops here
+
+    def __post_init__(self) -> None:
+        for name in ("kc", "ti_s", "max_correction", "min_cos"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"altitude_hold.{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.td_s) and self.td_s >= 0):
+            raise ConfigError(f"altitude_hold.td_s must be finite and >= 0, got {self.td_s!r}")
+
+    @classmethod
+    def from_controller(cls, controller, **kw) -> AltitudeHold:
+        """From the altitude loop's PD (:class:`~dynest.identification.identify.PdController`,
+        ``kc`` in collective per m, ``td_s``), e.g. ``IdentifiedLoop.controller``."""
+        return cls(kc=float(controller.kc), td_s=float(controller.td_s), **kw)
+
+
+@dataclass(frozen=True, slots=True)
 class ExperimentConfig:
     """One loop's experiment; :meth:`for_loop` gives per-loop defaults."""
 
     loop: str
     relay: MrftConfig
     envelope: SafetyEnvelope = field(default_factory=SafetyEnvelope)
+    injection: str = ""  # "" = the loop's default (actuator; attitude for x / y)
     trim: float | None = None  # None: learned in the settle phase (module docstring)
     rate_hz: float = 1000.0  # relay grid = the classifier's sample rate
     cycles: CycleConfig = field(default_factory=CycleConfig)  # steadiness (the manifest's)
@@ -166,10 +237,30 @@ class ExperimentConfig:
     # first-order low-pass of the loop's output before the relay (0 = off); it becomes part
     # of the identified loop (about tc more delay), see the module docstring
     output_lpf_tc_s: float = 0.0
+    # roll / pitch: bound the drift along the relay axis (no position loop there while the
+    # relay drives it): a slow PD on the position moves the relay's reference angle, at most
+    # drift_hold_max_rad; its bandwidth (~sqrt(kp) rad/s) is far below the oscillation's, so
+    # the identification sees a slow drift of the reference only. kp = 0: off
+    drift_hold_kp: float = 0.5  # (m/s^2) per m
+    drift_hold_kd: float = 1.0  # (m/s^2) per m/s
+    drift_hold_max_rad: float = 0.1
+    drift_hold_tc_s: float = 0.5  # low-pass of the reference shift (keeps position noise out)
+    # the service holds the altitude (thrust of Rate/AttitudeSetpoint) where the autopilot
+    # does not: None = thrust None (the autopilot holds the height)
+    altitude_hold: AltitudeHold | None = None
+    # the release's hold: where the vehicle stops from its velocity at release, assuming
+    # the autopilot's position P loop (about 1 / s on ArduPilot and PX4): pos + v * this
+    release_stop_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.loop not in LOOPS:
             raise ConfigError(f"experiment.loop must be one of {LOOPS}, got {self.loop!r}")
+        allowed = _LOOP_INJECTIONS[self.loop]
+        if self.injection == "":
+            object.__setattr__(self, "injection", allowed[0])
+        elif self.injection not in allowed:
+            raise ConfigError(f"experiment.injection for {self.loop} must be one of {allowed}, "
+                              f"got {self.injection!r}")
         if not isinstance(self.relay, MrftConfig):
             raise ConfigError("experiment.relay must be an MrftConfig")
         if self.relay.h > self.envelope.max_relay_amplitude:
@@ -187,10 +278,18 @@ class ExperimentConfig:
             raise ConfigError("experiment: 0 <= peak_band_fraction < 1, band_noise_factor >= 0")
         if not 0 <= self.max_bias_compensation <= 1:
             raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
-        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s"):
+        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s",
+                     "drift_hold_kp", "drift_hold_kd", "drift_hold_max_rad", "release_stop_s",
+                     "drift_hold_tc_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"experiment.{name} must be finite and >= 0, got {v!r}")
+        if self.altitude_hold is not None:
+            if not isinstance(self.altitude_hold, AltitudeHold):
+                raise ConfigError("experiment.altitude_hold must be an AltitudeHold or None")
+            if self.injection not in ("rate", "attitude"):
+                raise ConfigError(f"experiment.altitude_hold needs a rate or attitude "
+                                  f"injection (the setpoint's thrust), not {self.injection!r}")
         if not (math.isfinite(self.velocity_tc_s) and self.velocity_tc_s > 0):
             raise ConfigError(f"experiment.velocity_tc_s must be > 0, got {self.velocity_tc_s!r}")
 
@@ -198,12 +297,14 @@ class ExperimentConfig:
     def for_loop(cls, loop: str, relay: MrftConfig, **kw) -> ExperimentConfig:
         """Defaults per loop: the quiet band (peak-to-peak over the quiet window) is 0.03 rad
         for attitude, 0.05 m for altitude, 0.1 m for lateral; relay amplitude limit 0.15
-        (command) or 0.2 rad (tilt)."""
+        (command), 0.2 rad (tilt) or 1.0 rad/s (body rate)."""
         quiet = {"roll": 0.03, "pitch": 0.03, "altitude": 0.05, "x": 0.1, "y": 0.1}
         if loop in quiet:
             kw.setdefault("quiet_band", quiet[loop])
         if "envelope" not in kw and loop in LATERAL_LOOPS:
             kw["envelope"] = SafetyEnvelope(max_relay_amplitude=0.2)
+        elif "envelope" not in kw and kw.get("injection") == "rate":
+            kw["envelope"] = SafetyEnvelope(max_relay_amplitude=1.0)
         return cls(loop=loop, relay=relay, **kw)
 
 
@@ -223,11 +324,34 @@ class ActuatorSetpoint:
 
 
 @dataclass(frozen=True, slots=True)
+class RateSetpoint:
+    """Body-rate target (SET_ATTITUDE_TARGET, attitude ignored, all three rates given);
+    ``thrust=None``: the autopilot holds height."""
+
+    body_rates_frd_rad_s: tuple[float, float, float]
+    thrust: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class AttitudeSetpoint:
     """Attitude target (SET_ATTITUDE_TARGET); ``thrust=None``: the autopilot holds height."""
 
     q_ned_from_body: tuple[float, float, float, float]
     thrust: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class HoldTarget:
+    """Where to hold after a release (world NED) and the heading: the position where the
+    vehicle stops from its velocity at the release (``release_pos_ned_m +
+    vel_ned_m_s * release_stop_s``, horizontal only), so that the autopilot's position loop
+    starts with the velocity the vehicle has instead of braking it towards the release
+    point."""
+
+    pos_ned_m: tuple[float, float, float]
+    yaw_rad: float
+    vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # at the release
+    release_pos_ned_m: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,12 +361,18 @@ class Hold:
 
 @dataclass(frozen=True, slots=True)
 class Release:
-    """Stop injecting and hand control back now; ``reason`` is '' when done."""
+    """Stop injecting and hand control back now; ``reason`` is '' when done.
+
+    What the caller must send, so that no caller improvises it: ``clear_override`` (an
+    actuator override was injected: send one with every channel NaN), then a position hold
+    at ``hold`` (None: no position is known, level the attitude and hold the height)."""
 
     reason: str = ""
+    clear_override: bool = False
+    hold: HoldTarget | None = None
 
 
-Setpoint = ActuatorSetpoint | AttitudeSetpoint | Hold | Release
+Setpoint = ActuatorSetpoint | RateSetpoint | AttitudeSetpoint | Hold | Release
 
 
 @dataclass(frozen=True)
@@ -265,8 +395,17 @@ class ExperimentRecord:
     steady_cycle: int | None  # cycles recorded up to the first steady one
     excite_s: float
     settle_s: float
-    max_excursion: dict[str, float]  # tilt (rad), altitude (m), lateral (m) over the run
+    # tilt (rad), altitude (m), lateral (m) over the run; reference_offset_rad: the largest
+    # shift of the relay's reference angle by the drift hold (roll / pitch)
+    max_excursion: dict[str, float]
     window_start: int = 0  # sample index: identification window (see :meth:`window`)
+    injection: str = "actuator"
+    # raw streams during the excitation, at their own stamps (module docstring):
+    # (t_us, output - reference); (t_us, thrust, roll, pitch) unmixed motor outputs;
+    # (t_us, p, q, r) body rates of the IMU
+    output_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    command_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
+    gyro_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
 
     def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
         """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
@@ -289,6 +428,7 @@ class MrftExperiment:
         self.config = config
         c = config
         self.loop = c.loop
+        self.injection = c.injection
         self.loop_sign = LOOP_SIGN[c.loop]
         self.dt_s = 1.0 / c.rate_hz
         self._dt_us = 1e6 / c.rate_hz
@@ -317,6 +457,11 @@ class MrftExperiment:
         # settle statistics
         self._win: list[tuple[int, float]] = []  # (t_us, y) over the quiet window
         self._cmd: list[tuple[int, float]] = []  # (t_us, autopilot command of the axis)
+        self._target_thrust: list[tuple[int, float]] = []  # (t_us, ATTITUDE_TARGET thrust)
+        # raw series during the excitation (ExperimentRecord.output_series ...)
+        self._out_series: list[tuple[float, float]] = []
+        self._cmd_series: list[tuple[float, float, float, float]] = []
+        self._gyro_series: list[tuple[float, float, float, float]] = []
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
         self._relay: MrftBatch | None = None
@@ -336,11 +481,26 @@ class MrftExperiment:
         self._cycles_seen = 0
         self._steady_at: int | None = None
         self._max = {"tilt_rad": 0.0, "altitude_m": 0.0, "lateral_m": 0.0}
+        # drift hold (roll / pitch): offset of the relay's reference angle, rad
+        self._ref_off = 0.0
+        self._drift_t: int | None = None
+        self._max_ref_off = 0.0
+        # altitude hold (config.altitude_hold): hover collective, integral, tilt at start
+        self._coll: list[tuple[int, float]] = []  # (t_us, motor collective) in settle
+        self._hover = _NAN
+        self._alt_i = 0.0
+        self._alt_t: int | None = None
+        self._c0 = 1.0
 
     # ------------------------------------------------------------------ operator / caller
     @property
     def active(self) -> bool:
         return self.phase in (Phase.SETTLE, Phase.EXCITE)
+
+    @property
+    def excursions(self) -> dict[str, float]:
+        """Largest tilt (rad), altitude and lateral excursion (m) so far (live)."""
+        return self._max
 
     @property
     def setpoint(self) -> Setpoint:
@@ -370,7 +530,16 @@ class MrftExperiment:
         if isinstance(sample, CommandSample):
             return self._on_command(sample)
         if isinstance(sample, ImuSample):
-            return self._out  # not used by the experiment
+            if self.phase == Phase.EXCITE:
+                g = sample.gyro_frd_rad_s
+                if _finite(*g):
+                    self._gyro_series.append((float(sample.t_us), float(g[0]), float(g[1]),
+                                              float(g[2])))
+            return self._out  # not used by the relay
+        if isinstance(sample, TargetSample):
+            if self.phase == Phase.SETTLE and _finite(sample.thrust):
+                self._target_thrust.append((int(sample.t_us), float(sample.thrust)))
+            return self._out
         raise InputError(f"experiment: unsupported sample type {type(sample).__name__}")
 
     def _clock(self, stream: str, t_us: int) -> bool:
@@ -448,6 +617,8 @@ class MrftExperiment:
             if dxy > env.max_lateral_excursion_m:
                 return self._abort(f"lateral excursion {dxy:.2f} m beyond the envelope "
                                    f"{env.max_lateral_excursion_m:g} m")
+            if self.phase == Phase.EXCITE:
+                self._update_holds(int(s.t_us))
         if self.loop == "altitude":
             return self._on_output(int(s.t_us), -p[2])
         if self.loop in LATERAL_LOOPS:
@@ -455,13 +626,67 @@ class MrftExperiment:
         return self._check_stale(int(s.t_us))
 
     def _on_command(self, s: CommandSample) -> Setpoint:
-        if self.phase != Phase.SETTLE or self.loop in LATERAL_LOOPS:
+        if self.phase == Phase.EXCITE:
+            if _finite(s.thrust, s.roll, s.pitch):
+                self._cmd_series.append((float(s.t_us), float(s.thrust), float(s.roll),
+                                         float(s.pitch)))
+            return self._out
+        if self.phase != Phase.SETTLE:
+            return self._out
+        if self.config.altitude_hold is not None and _finite(s.thrust):
+            self._coll.append((int(s.t_us), float(s.thrust)))
+        if self.loop in LATERAL_LOOPS:
             return self._out
         v = {"roll": s.roll, "pitch": s.pitch, "altitude": s.thrust}[self.loop]
         if not _finite(v):
             return self._abort("non-finite command sample")
         self._cmd.append((int(s.t_us), float(v)))
         return self._out
+
+    def _update_holds(self, t_us: int) -> None:
+        """Per position sample while excited: the relay axis' drift hold (roll / pitch) and
+        the altitude hold's integral."""
+        c = self.config
+        p, p0 = self._pos, self._start_pos
+        assert p is not None and p0 is not None
+        if self.loop in ATTITUDE_LOOPS and c.drift_hold_kp > 0:
+            # +roll accelerates +y (east), +pitch accelerates -x (north)
+            i, s = (1, 1.0) if self.loop == "roll" else (0, -1.0)
+            acc = c.drift_hold_kp * (p0[i] - p[i]) - c.drift_hold_kd * self._vel[i]
+            lim = c.drift_hold_max_rad
+            off = s * acc / _G
+            off = lim if off > lim else (-lim if off < -lim else off)
+            if self._drift_t is not None and t_us > self._drift_t:
+                dt = (t_us - self._drift_t) * 1e-6
+                a = 1.0 - math.exp(-dt / c.drift_hold_tc_s) if c.drift_hold_tc_s > 0 else 1.0
+                self._ref_off += a * (off - self._ref_off)
+            self._drift_t = t_us
+            self._max_ref_off = max(self._max_ref_off, abs(self._ref_off))
+        hold = c.altitude_hold
+        if hold is not None:
+            if self._alt_t is not None and t_us > self._alt_t:
+                e = p[2] - p0[2]  # height error up = (-z_ref) - (-z) = z - z_ref (NED)
+                i = self._alt_i + hold.kc * e * (t_us - self._alt_t) * 1e-6 / hold.ti_s
+                m = hold.max_correction
+                self._alt_i = m if i > m else (-m if i < -m else i)
+            self._alt_t = t_us
+
+    def _hold_thrust(self) -> float | None:
+        """The altitude hold's collective (:class:`AltitudeHold`), None without one."""
+        hold = self.config.altitude_hold
+        if hold is None:
+            return None
+        p, p0 = self._pos, self._start_pos
+        corr = self._alt_i
+        if p is not None and p0 is not None:
+            # height up error and vertical velocity up (NED z down)
+            corr += hold.kc * (p[2] - p0[2]) + hold.kc * hold.td_s * self._vel[2]
+        m = hold.max_correction
+        corr = m if corr > m else (-m if corr < -m else corr)
+        cos_now = 1.0
+        if self._att is not None:
+            cos_now = max(hold.min_cos, math.cos(self._att[0]) * math.cos(self._att[1]))
+        return min(1.0, max(0.0, (self._hover + corr) * self._c0 / cos_now))
 
     def _check_stale(self, t_us: int) -> Setpoint:
         """The streams the loop needs must stay fresh while the relay runs."""
@@ -479,6 +704,8 @@ class MrftExperiment:
 
     # ------------------------------------------------------------------ the loop output
     def _on_output(self, t_us: int, y: float) -> Setpoint:
+        if self.phase == Phase.EXCITE:
+            self._out_series.append((float(t_us), y - self.reference))
         tc = self.config.output_lpf_tc_s
         if tc > 0:  # first-order low-pass of the loop's output (exact for the sample interval)
             last = self._lpf_t
@@ -525,6 +752,12 @@ class MrftExperiment:
         t_lo = t_us - c.settle_min_s * 1e6
         if c.trim is not None:
             trim = float(c.trim)
+        elif self.injection == "rate":
+            trim = 0.0  # zero body rate holds the attitude
+        elif self.injection == "thrust" and self._target_thrust:
+            tt = [v for t, v in self._target_thrust if t >= t_lo] or [
+                v for _, v in self._target_thrust]
+            trim = float(np.mean(tt))
         elif self.loop in LATERAL_LOOPS:
             tl = [(r, p) for t, r, p in self._tilt if t >= t_lo] or [self._att[:2]]
             arr = np.array(tl)
@@ -540,6 +773,19 @@ class MrftExperiment:
             else:
                 trim = 0.0
         self.trim = trim
+        if c.altitude_hold is not None:
+            tt = [v for t, v in self._target_thrust if t >= t_lo] or [
+                v for _, v in self._target_thrust]
+            if not tt:  # no ATTITUDE_TARGET thrust: the motor collective
+                tt = [v for t, v in self._coll if t >= t_lo] or [v for _, v in self._coll]
+            if not tt:
+                self._abort("altitude hold: no thrust target or command samples to learn "
+                            "the hover collective in the settle phase")
+                return
+            self._hover = float(np.mean(tt))
+            if self._pos is None:
+                self._abort("altitude hold: no position samples")
+                return
         # attitude: the mean angle over the quiet window (the lean the autopilot holds, so
         # the relay does not start the vehicle drifting); position: the last sample
         self.reference = float(np.mean(ys)) if self.loop in ATTITUDE_LOOPS else y
@@ -549,6 +795,8 @@ class MrftExperiment:
             tl = [(r, p) for t, r, p in self._tilt if t >= t_lo] or [(roll, pitch)]
             arr = np.array(tl)
             self._hold_angles = (float(np.mean(arr[:, 0])), float(np.mean(arr[:, 1])), yaw)
+        else:
+            self._hold_angles = (roll, pitch, yaw)
         # initial peak band from the settle-phase noise (detrended by first differences)
         noise = float(np.std(np.diff(ys)) / math.sqrt(2)) if ys.size > 2 else 0.0
         band = c.band_noise_factor * noise
@@ -556,6 +804,7 @@ class MrftExperiment:
         self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
         self._relay = MrftBatch(self._relay_cfg, 1, self.dt_s)
         self._start_pos = self._pos if self._pos is not None else None
+        self._c0 = max(0.7, math.cos(roll) * math.cos(pitch))
         self._t0 = t_us
         self._k = 0
         self.phase = Phase.EXCITE
@@ -569,7 +818,7 @@ class MrftExperiment:
         u = 0.0
         ticks = 0
         while self._t0 + self._k * self._dt_us <= t_us + 1e-6:
-            yr = y - self.reference
+            yr = y - self.reference - self._ref_off  # the drift hold moves the reference
             u = float(relay.step(e_sign * -yr)[0])
             # the bias compensation integrates the duty cycle: a disturbance larger than the
             # relay (a gust) would wind it past h and the relay could no longer reverse
@@ -651,13 +900,19 @@ class MrftExperiment:
         if count >= c.cycles_after_steady + 1:
             self.phase = Phase.DONE
             self.reason = ""
-            self._out = Release("")
+            self._out = self._release("")
 
     def _command(self, u: float) -> Setpoint:
         """The setpoint for relay output ``u`` (already within +/- max_relay_amplitude)."""
         lim = self.config.envelope.max_relay_amplitude
         u = lim if u > lim else (-lim if u < -lim else u)
         v = self.trim + self.loop_sign * u
+        inj = self.injection
+        if inj == "rate":
+            return RateSetpoint((v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0),
+                                self._hold_thrust())
+        if inj == "thrust":
+            return AttitudeSetpoint(quat_from_euler(*self._hold_angles), min(1.0, max(0.0, v)))
         if self.loop == "roll":
             return ActuatorSetpoint(roll=min(1.0, max(-1.0, v)))
         if self.loop == "pitch":
@@ -683,13 +938,24 @@ class MrftExperiment:
         else:
             roll = v
             pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
-        return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), None)
+        return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), self._hold_thrust())
+
+    def _release(self, reason: str) -> Release:
+        hold = None
+        if self._pos is not None:
+            yaw = self._att[2] if self._att is not None else 0.0
+            p, v, ts = self._pos, self._vel, self.config.release_stop_s
+            stop = (p[0] + v[0] * ts, p[1] + v[1] * ts, p[2])  # height: where it is
+            hold = HoldTarget(stop, float(yaw), (float(v[0]), float(v[1]), float(v[2])), p)
+        # an override was sent once the excitation produced its first output
+        return Release(reason, clear_override=self.injection == "actuator" and bool(self._u),
+                       hold=hold)
 
     def _abort(self, reason: str) -> Release:
         if self.active:
             self.phase = Phase.ABORTED
             self.reason = reason
-            self._out = Release(reason)
+            self._out = self._release(reason)
         return self._out  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ the result
@@ -706,5 +972,10 @@ class MrftExperiment:
             dt_s=self.dt_s, relay=self._relay_cfg, loop_sign=self.loop_sign, trim=self.trim,
             reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
             steady_cycle=self._steady_at, excite_s=n * self.dt_s,
-            settle_s=(self._t0 - t_first) * 1e-6, max_excursion=dict(self._max),
-            window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0)
+            settle_s=(self._t0 - t_first) * 1e-6,
+            max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off),
+            window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0,
+            injection=self.injection,
+            output_series=np.asarray(self._out_series, dtype=float).reshape(-1, 2),
+            command_series=np.asarray(self._cmd_series, dtype=float).reshape(-1, 4),
+            gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4))

@@ -309,7 +309,231 @@ def test_closed_loop_roll_on_the_simulated_vehicle():
     # controller's performance (J); K and T_drag apart only as well as the class shape fits
     assert out.model.K / out.model.T_drag_s == pytest.approx(true.K / true.T_drag_s, rel=0.3)
     m = out.model
-    (j,) = _j_pairs([((m.K, m.T_prop_s, m.T_drag_s, m.tau_s),
-                      (true.K, true.T_prop_s, true.T_drag_s, true.tau_s))],
-                    default_classifier().beta)
-    assert j < 1.2
+    ((j, j_norm),) = _j_pairs([((m.K, m.T_prop_s, m.T_drag_s, m.tau_s),
+                                (true.K, true.T_prop_s, true.T_drag_s, true.tau_s))],
+                              default_classifier().beta)
+    assert j_norm < 1.2 and j < 1.2  # the honest J sees the gain and time scale too
+
+
+# ---------------------------------------------------------------- injections (plan)
+def test_injection_is_validated_per_loop():
+    with pytest.raises(ConfigError, match="injection"):
+        _config("x", injection="rate")
+    with pytest.raises(ConfigError, match="injection"):
+        _config("altitude", injection="rate")
+    assert _config("roll").injection == "actuator"
+    assert _config("x").injection == "attitude"
+
+
+def test_rate_injection_commands_body_rates_with_zero_trim():
+    exp = MrftExperiment(_config("pitch", h=0.3, injection="rate", trim=None))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        out = exp.step(_att(t))
+        t += 1000
+    from dynest.identification.experiment import RateSetpoint
+
+    assert isinstance(out, RateSetpoint)
+    assert exp.trim == 0.0
+    p, q, r = out.body_rates_frd_rad_s
+    assert p == 0.0 and r == 0.0 and q == pytest.approx(0.3)
+    assert out.thrust is None
+
+
+def test_thrust_injection_holds_attitude_and_takes_the_autopilots_thrust_as_trim():
+    from dynest.companion.samples import TargetSample
+
+    exp = MrftExperiment(_config("altitude", h=0.05, injection="thrust", trim=None))
+    t = 0
+    out = None
+    while exp.phase == Phase.SETTLE and t < 2_000_000:
+        exp.step(CommandSample(t, 0.61, 0.0, 0.0, 0.0))  # motor collective: another unit
+        exp.step(TargetSample(t, 0.42))
+        exp.step(_att(t, 0.02, -0.01))
+        out = exp.step(PositionSample(t, (1.0, 2.0, -3.0)))
+        t += 10_000
+    assert exp.phase == Phase.EXCITE
+    assert isinstance(out, AttitudeSetpoint)
+    assert exp.trim == pytest.approx(0.42)
+    assert out.thrust == pytest.approx(0.42 + 0.05)
+    roll, pitch, _ = euler_from_quat(out.q_ned_from_body)
+    assert roll == pytest.approx(0.02, abs=1e-9) and pitch == pytest.approx(-0.01, abs=1e-9)
+
+
+def test_release_says_what_to_send_and_raw_series_are_recorded():
+    exp = MrftExperiment(_config("roll"))
+    t = _to_excite(exp)
+    for k in range(200):
+        exp.step(ImuSample(t, (0.0, 0.0, -9.8), (0.01 * k, 0.0, 0.0)))
+        exp.step(CommandSample(t, 0.5, 0.001 * k, 0.0, 0.0))
+        exp.step(PositionSample(t, (0.5, -0.5, -2.0)))
+        exp.step(_att(t, 0.001 * math.sin(k / 10)))
+        t += 1000
+    rel = exp.abort("operator")
+    assert rel.clear_override  # an override went out
+    assert rel.hold is not None and rel.hold.pos_ned_m == (0.5, -0.5, -2.0)
+    assert rel.hold.yaw_rad == pytest.approx(0.3)
+    rec = exp.record()
+    assert rec.injection == "actuator"
+    assert rec.output_series.shape[1] == 2 and len(rec.output_series) >= 200
+    assert rec.command_series.shape == (200, 4)
+    assert rec.gyro_series.shape == (200, 4)
+    assert rec.command_series[-1, 2] == pytest.approx(0.199)
+
+
+def test_release_before_any_injection_clears_nothing():
+    exp = MrftExperiment(_config("roll"))
+    exp.step(_att(0))
+    rel = exp.abort("operator")
+    assert not rel.clear_override and rel.hold is None
+
+
+def test_flight_plan_orders_loops_and_pairs_injections():
+    from dynest.identification.plan import SEQUENCE, LoopPlan, experiment_config, flight_plan
+
+    stock = flight_plan(actuator_override=False)
+    assert tuple(p.loop for p in stock) == SEQUENCE == ("altitude", "roll", "pitch", "x", "y")
+    assert [p.injection for p in stock] == ["thrust", "rate", "rate", "attitude", "attitude"]
+    assert [p.classifier_kind for p in stock] == ["soiptd", "rate", "rate", "lateral",
+                                                  "lateral"]
+    sim = flight_plan(actuator_override=True, loops=["y", "roll"], h={"roll": 0.07})
+    assert [(p.loop, p.injection, p.h) for p in sim] == [("roll", "actuator", 0.07),
+                                                         ("y", "attitude", 0.1)]
+    with pytest.raises(ConfigError):
+        flight_plan(True, loops=["yaw"])
+    with pytest.raises(ConfigError):
+        LoopPlan("x", "rate", 0.1)
+    cfg = experiment_config(sim[0], default_classifier())
+    clf = default_classifier()
+    assert cfg.relay.beta == clf.beta and cfg.relay.h == 0.07
+    assert cfg.rate_hz == clf.sample_rate_hz and cfg.injection == "actuator"
+
+
+# ---------------------------------------------------------------------------- safety in wind
+def test_release_hold_is_where_the_vehicle_stops_not_where_it_was():
+    # moving east at 1 m/s at the release: the hold is 1 m/s * release_stop_s further east,
+    # so the autopilot's position loop starts with the vehicle's velocity (no hard brake)
+    exp = MrftExperiment(_config("roll", release_stop_s=0.8))
+    t = 0
+    while exp.phase == Phase.SETTLE or t < 1_500_000:
+        exp.step(_att(t))
+        if t % 10_000 == 0:
+            exp.step(PositionSample(t, (0.5, 1.0 * t * 1e-6, -2.0)))
+        t += 1000
+    rel = exp.abort("operator")
+    p0 = rel.hold.release_pos_ned_m
+    assert rel.hold.vel_ned_m_s[1] == pytest.approx(1.0, rel=0.02)
+    assert rel.hold.pos_ned_m[1] == pytest.approx(p0[1] + 0.8 * rel.hold.vel_ned_m_s[1])
+    assert rel.hold.pos_ned_m[0] == pytest.approx(0.5) and rel.hold.pos_ned_m[2] == -2.0
+
+
+def _rate_config(loop: str = "roll", **kw) -> ExperimentConfig:
+    clf = default_classifier()
+    relay = dataclasses.replace(clf.relay, beta=clf.beta, h=0.5, peak_noise_band=0.0)
+    return ExperimentConfig.for_loop(loop, relay, injection="rate", rate_hz=clf.sample_rate_hz,
+                                     cycles=clf.feature_config, **kw)
+
+
+def test_altitude_hold_fills_the_thrust_of_rate_and_attitude_setpoints():
+    from dynest.identification.experiment import AltitudeHold, RateSetpoint
+
+    hold = AltitudeHold(kc=0.2, td_s=0.5, ti_s=2.0)
+    exp = MrftExperiment(_rate_config(altitude_hold=hold))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        exp.step(CommandSample(t, 0.45, 0.0, 0.0, 0.0))  # the hover collective, learned
+        exp.step(PositionSample(t, (0.0, 0.0, -2.0)))
+        exp.step(_att(t))
+        t += 1000
+    out = exp.step(_att(t))
+    assert isinstance(out, RateSetpoint) and out.thrust == pytest.approx(0.45)
+    # 10 cm low (NED z -1.9 > -2.0): the PD adds kc * 0.1, the integral grows on top
+    exp.step(PositionSample(t, (0.0, 0.0, -1.9)))
+    t += 1000
+    out = exp.step(_att(t))
+    first = out.thrust - 0.45
+    assert first > 0.02 - 1e-9  # kc * 0.1, plus the derivative of the step (sinking)
+    for _ in range(500):
+        exp.step(PositionSample(t, (0.0, 0.0, -1.9)))
+        t += 1000
+        out = exp.step(_att(t))
+    # settled velocity: PD = kc * 0.1; integral 0.5 s * kc * 0.1 / ti
+    assert out.thrust == pytest.approx(0.45 + 0.02 + 0.5 * 0.02 / 2.0, abs=2e-3)
+    # too high: less thrust than hover
+    for _ in range(200):
+        exp.step(PositionSample(t, (0.0, 0.0, -2.3)))
+        t += 1000
+        out = exp.step(_att(t))
+    assert out.thrust < 0.45
+    # without a hold the autopilot keeps the height: no thrust
+    exp2 = MrftExperiment(_rate_config())
+    t = 0
+    while exp2.phase == Phase.SETTLE:
+        exp2.step(_att(t))
+        t += 1000
+    assert exp2.setpoint.thrust is None
+    with pytest.raises(ConfigError, match="altitude_hold"):
+        _config("altitude", altitude_hold=hold)
+    with pytest.raises(ConfigError, match="kc"):
+        AltitudeHold(kc=0.0, td_s=0.1)
+
+
+def test_altitude_hold_without_a_hover_collective_aborts():
+    from dynest.identification.experiment import AltitudeHold
+
+    exp = MrftExperiment(_rate_config(altitude_hold=AltitudeHold(kc=0.2, td_s=0.5)))
+    t = 0
+    while exp.active and t < 2_000_000:
+        exp.step(PositionSample(t, (0.0, 0.0, -2.0)))
+        exp.step(_att(t))
+        t += 1000
+    assert exp.phase == Phase.ABORTED and "hover collective" in exp.reason
+
+
+def _run_roll_in_wind(exp: MrftExperiment, wind_acc: float, t_max_s: float = 8.0):
+    """Roll SOIPTD at 1 kHz plus the lateral motion it drives (east: y'' = g roll - y' / T +
+    a wind acceleration); attitude samples at 1 kHz, positions at 100 Hz. Returns the
+    largest east drift from the start of the excitation."""
+    sim = DiscreteBatch(SoiptdBatch.of(*ROLL), 1e-3)
+    y = vy = 0.0
+    t_us, u, drift, y0 = 0, 0.0, 0.0, None
+    for k in range(int(t_max_s * 1000)):
+        roll = float(sim.output()[0])
+        out = exp.step(_att(t_us, roll))
+        if k % 10 == 0:
+            out = exp.step(PositionSample(t_us, (0.0, y, -2.0)))
+        if isinstance(out, Release):
+            break
+        relay = isinstance(out, ActuatorSetpoint)
+        u = out.roll - exp.trim if relay else 0.0
+        if exp.phase == Phase.EXCITE:
+            y0 = y if y0 is None else y0
+            drift = max(drift, abs(y - y0))
+            vy += (9.80665 * roll - vy / 1.16 + wind_acc) * 1e-3
+        else:  # the autopilot holds the position while settling
+            vy = 0.0
+        y += vy * 1e-3
+        sim.advance(u)
+        t_us += 1000
+    return drift
+
+
+def test_drift_hold_bounds_the_relay_axis_drift_and_keeps_the_identification():
+    # a steady crosswind of 0.5 m/s^2 along the roll axis' motion: without a position loop
+    # on that axis the vehicle drifts; the drift hold leans the relay's reference into it
+    free = MrftExperiment(_config("roll", h=0.05, drift_hold_kp=0.0, cycles_after_steady=8))
+    held = MrftExperiment(_config("roll", h=0.05, cycles_after_steady=8))
+    d_free = _run_roll_in_wind(free, 0.5)
+    d_held = _run_roll_in_wind(held, 0.5)
+    assert free.phase == held.phase == Phase.DONE
+    assert d_held < 0.7 * d_free  # measured: 0.54 m vs 0.89 m
+    assert 0 < held.record().max_excursion["reference_offset_rad"] <= 0.1
+    clf = default_classifier()
+    ids = []
+    for exp in (free, held):
+        rec = exp.record()
+        y, u, s = rec.window()
+        ids.append(identify_loop(y, u, rec.dt_s, rec.relay, sign=s, classifier=clf))
+    a, b = (i.provenance.class_index for i in ids)
+    assert clf.agree(a, b)  # the same class or a near-equivalent one
+    assert ids[1].model.K == pytest.approx(ids[0].model.K, rel=0.1)

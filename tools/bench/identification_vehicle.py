@@ -16,8 +16,10 @@ it, fed only what the product would receive (:mod:`dynest.companion.samples`):
 Setpoints go to the FC as the link would deliver them: an
 :class:`~dynest.identification.experiment.ActuatorSetpoint` to ``set_actuator_controls``
 (SET_ACTUATOR_CONTROL_TARGET group 0), an
-:class:`~dynest.identification.experiment.AttitudeSetpoint` to ``set_attitude_target``; a
-release clears the override and re-sends a position hold at the FC's estimate.
+:class:`~dynest.identification.experiment.AttitudeSetpoint` or ``RateSetpoint`` to
+``set_attitude_target``; at the release the bench does what the ``Release`` says (clear the
+override, GUIDED position hold at its ``hold``: where the vehicle stops) and watches
+``RELEASE_WATCH_S`` of the hand-back: ``release_tilt_max_deg``, ``release_travel_m``.
 
 Identification: :func:`~dynest.identification.identify.identify_loop` with the shipped SOIPTD
 classifier (its manifest's beta, sample rate, relay settings; relay amplitude ``h`` per loop
@@ -58,20 +60,22 @@ import numpy as np
 
 from dynest.companion.profiles import OutputMap
 from dynest.filters.mixer import unmix
-from dynest.tools.bench.identification import _finite_or_none, j_identified_vs_true
+from dynest.identification.plan import LoopPlan, flight_plan
+from dynest.identification.plan import experiment_config as plan_experiment_config
+from dynest.tools.bench.identification import _finite_or_none, j_both_vs_true
 
 _SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the simulated vehicle's PWM range
 
-__all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record",
+__all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record", "refine_record",
            "identify_lateral_record", "bench_vehicle_identification", "format_report"]
 
 PRESETS = ("small_1kg", "heavy_4kg")
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
-#: relay amplitude per loop: normalised command (attitude 0.04-0.1, altitude 0.07-0.1 in
-#: flight configs) or rad of tilt (lateral)
-DEFAULT_H = {"roll": 0.1, "pitch": 0.1, "altitude": 0.1, "x": 0.1, "y": 0.1}
+#: relay amplitude per loop on the actuator-override path (the product's flight plan)
+DEFAULT_H = {p.loop: p.h for p in flight_plan(actuator_override=True)}
 HOVER_BEFORE_S = 3.0  # simulated hover after boot before GUIDED (start transients)
 SIM_LIMIT_S = 40.0  # simulated seconds per loop at most (the envelope's duration aborts first)
+RELEASE_WATCH_S = 4.0  # simulated seconds watched after the release (the hand-back's tilt)
 
 _clf_cache: dict[str, Any] = {}
 
@@ -97,16 +101,12 @@ def _world_config(preset: str, seed: int, calm: bool = False):
 
 
 def experiment_config(loop: str, h: float | None = None, classifier=None, **kw):
-    """The experiment of ``loop`` matched to the classifier's manifest (beta, relay settings,
-    sample rate, steady-cycle settings)."""
-    from dynest.identification.experiment import ExperimentConfig
-
-    clf = classifier or _classifier()
-    relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(h or DEFAULT_H[loop]),
-                                peak_noise_band=0.0)
-    return ExperimentConfig.for_loop(loop, relay, rate_hz=clf.sample_rate_hz,
-                                     cycles=clf.feature_config,
-                                     peak_band_fraction=clf.peak_band_fraction, **kw)
+    """The product's experiment of ``loop`` on the actuator-override path
+    (:func:`dynest.identification.plan.experiment_config`), matched to ``classifier``'s
+    manifest (default: the SOIPTD classifier, for every loop as before)."""
+    plan = next(p for p in flight_plan(actuator_override=True) if p.loop == loop)
+    plan = LoopPlan(loop, plan.injection, float(h or plan.h))
+    return plan_experiment_config(plan, classifier or _classifier(), **kw)
 
 
 @dataclasses.dataclass
@@ -119,19 +119,29 @@ class LoopRun:
     sim_seconds: float  # from GUIDED to the release
     wall_seconds: float
     world: Any
+    # over RELEASE_WATCH_S after the release (the autopilot's GUIDED position hold at the
+    # Release's hold): largest tilt (rad), horizontal distance from the release point (m)
+    release_tilt_max_rad: float = 0.0
+    release_travel_m: float = 0.0
 
 
 def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
              config=None, hover_s: float = HOVER_BEFORE_S,
-             sim_limit_s: float = SIM_LIMIT_S, world_config=None) -> LoopRun:
+             sim_limit_s: float = SIM_LIMIT_S, world_config=None,
+             release_watch_s: float = RELEASE_WATCH_S, hold_at_release: bool = False) -> LoopRun:
     """Hover ``preset``, switch to GUIDED, run the experiment of ``loop`` until done or
-    aborted (product-side samples only; see the module docstring)."""
+    aborted (product-side samples only; see the module docstring), then do what the
+    Release says (clear the override, GUIDED position hold at its ``hold``) and watch
+    ``release_watch_s`` of the hand-back (largest tilt). ``hold_at_release``: hold at the
+    release point instead of the Release's hold (the former hand-back, for comparison)."""
     from dynest.companion.errors import InputError
     from dynest.companion.samples import AttitudeSample, CommandSample, PositionSample
+    from dynest.filters.quat import euler_from_quat
     from dynest.identification.experiment import (
         ActuatorSetpoint,
         AttitudeSetpoint,
         MrftExperiment,
+        RateSetpoint,
         Release,
     )
     from dynest.tools.sim.fc.modes import FlightMode
@@ -156,6 +166,8 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
             world.set_actuator_controls(sp.as_controls())
         elif isinstance(sp, AttitudeSetpoint):
             world.set_attitude_target(sp.q_ned_from_body, None, sp.thrust)
+        elif isinstance(sp, RateSetpoint):
+            world.set_attitude_target(None, sp.body_rates_frd_rad_s, sp.thrust)
 
     while exp.active and world.t_us < limit_us:
         world.step()
@@ -177,17 +189,37 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
         apply(out)
     if exp.active:
         exp.abort(f"simulation limit {sim_limit_s:g} s reached")
-    # hand control back: clear the override, hold the position where we are
-    world.set_actuator_controls((math.nan,) * 4)
+    t_release = world.t_us
+    # hand control back as the Release says: clear the override, hold at its hold
+    rel = exp.setpoint
+    assert isinstance(rel, Release)
+    if rel.clear_override:
+        world.set_actuator_controls((math.nan,) * 4)
+    if world.mode == guided:
+        if rel.hold is not None:
+            hold = rel.hold.release_pos_ned_m if hold_at_release else rel.hold.pos_ned_m
+            world.set_position_target(hold or rel.hold.pos_ned_m, None, None,
+                                      rel.hold.yaw_rad, None)
+        else:  # no position known: the FC's own hold where it is
+            est = world.position_estimate
+            if est is not None:
+                world.set_position_target(est[0], None, None, None, None)
     est = world.position_estimate
-    if est is not None and world.mode == guided:
-        world.set_position_target(est[0], None, None, None, None)
+    p_rel = est[0] if est is not None else None
+    tilt_max = travel = 0.0
+    for _ in range(int(round(release_watch_s / world.dt_s))):
+        world.step()
+        r, p, _ = euler_from_quat(world.attitude.q_ned_from_body)
+        tilt_max = max(tilt_max, abs(r), abs(p))
+        est = world.position_estimate
+        if est is not None and p_rel is not None:
+            travel = max(travel, math.hypot(est[0][0] - p_rel[0], est[0][1] - p_rel[1]))
     try:
         rec = exp.record()
     except InputError:  # nothing recorded (aborted in the settle phase)
         rec = None
-    return LoopRun(rec, exp.phase.value, exp.reason, (world.t_us - t0) * 1e-6,
-                   time.perf_counter() - t_wall, world)
+    return LoopRun(rec, exp.phase.value, exp.reason, (t_release - t0) * 1e-6,
+                   time.perf_counter() - t_wall, world, tilt_max, travel)
 
 
 def identify_record(record, classifier=None, config=None):
@@ -261,16 +293,42 @@ def _identified_row(ident, loop: str, loop_sign: int) -> dict[str, float]:
             "tau_s": float(m.tau_s)}
 
 
-def _j_pairs(pairs: list[tuple[tuple, tuple]], beta: float) -> list[float]:
-    """``J(identified, true)`` for (identified, true) SOIPTD parameter tuples, each with its
-    own optimal PD (as ``dynest bench identification``)."""
+def _j_pairs(pairs: list[tuple[tuple, tuple]], beta: float) -> list[tuple[float, float]]:
+    """``(J honest, J normalised)`` of (identified, true) SOIPTD parameter tuples
+    (:func:`~dynest.tools.bench.identification.j_both_vs_true`)."""
     from dynest.identification.processes import SoiptdBatch
 
     if not pairs:
         return []
     ident = SoiptdBatch.of(*(np.array([p[0][k] for p in pairs]) for k in range(4)))
     true = SoiptdBatch.of(*(np.array([p[1][k] for p in pairs]) for k in range(4)))
-    return [float(v) for v in j_identified_vs_true(ident, true, beta)]
+    honest, norm = j_both_vs_true(ident, true, beta)
+    return [(float(a), float(b)) for a, b in zip(honest, norm, strict=True)]
+
+
+def refine_record(record, ident):
+    """The refined model of a roll / pitch / altitude run
+    (:func:`dynest.identification.refine.refine_loop`, started from the class model)."""
+    from dynest.identification.refine import refine_loop
+
+    return refine_loop(record, ident.model)
+
+
+def _refined_fields(ref, loop: str, true: dict[str, float]) -> tuple[dict, tuple]:
+    """Row fields of a refinement and its ``(refined, true)`` SOIPTD pair for J."""
+    m = ref.model
+    ir = {"K": float(m.K), "T_prop_s": float(m.T_prop_s), "T_drag_s": float(m.T_drag_s),
+          "tau_s": float(m.tau_s)}
+    errors = {k: _rel(ir[k], true[k]) for k in true}
+    errors["K_over_T_drag"] = _rel(ir["K"] / ir["T_drag_s"], true["K"] / true["T_drag_s"])
+    fields = {"refined": ir, "refined_rel_errors": errors,
+              "refined_observed": dict(ref.observed),
+              "refined_std_errors": {k: (v if math.isfinite(v) else None)
+                                     for k, v in ref.std_errors.items()},
+              "refined_harmonics": list(ref.harmonics), "refined_cycles": ref.cycles,
+              "refined_residual_rms": ref.residual_rms, "J_refined": None}
+    pair = (tuple(ir.values()), (true["K"], true["T_prop_s"], true["T_drag_s"], true["tau_s"]))
+    return fields, pair
 
 
 def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tuple | None]:
@@ -349,6 +407,8 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
                 "trim": rec.trim if rec else None,
                 "max_excursion": rec.max_excursion if rec else None,
                 "peak_band": rec.relay.peak_noise_band if rec else None,
+                "release_tilt_max_deg": math.degrees(run.release_tilt_max_rad),
+                "release_travel_m": run.release_travel_m,
                 "tau_note": tau_note,
             }
             if rec is not None and run.phase == "done":
@@ -362,7 +422,16 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
                     fields, pair = _identified(ident, rec, loop, row["true"])
                     row.update(fields)
                     if pair is not None:
-                        j_pairs.append((row, pair))
+                        j_pairs.append(((row, "J"), pair))
+                    if loop not in ("x", "y"):
+                        try:
+                            ref = refine_record(rec, ident)
+                        except (InputError, ValueError) as exc:
+                            row["refine_error"] = str(exc)
+                        else:
+                            rfields, rpair = _refined_fields(ref, loop, row["true"])
+                            row.update(rfields)
+                            j_pairs.append(((row, "J_refined"), rpair))
             rows.append(row)
             if progress:
                 what = row["abort_reason"] or row["refusal_reason"] or "identified"
@@ -372,9 +441,11 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
     if progress and j_pairs:
         print(f"vehicle identification: J for {len(j_pairs)} loop(s) ...", file=sys.stderr,
               flush=True)
-    for (where, _), j in zip(j_pairs, _j_pairs([p for _, p in j_pairs], clf.beta), strict=True):
-        where["J"] = j if math.isfinite(j) else None
-        where["J_infinite"] = not math.isfinite(j)
+    for ((where, key), _), (j, jn) in zip(j_pairs, _j_pairs([p for _, p in j_pairs], clf.beta),
+                                          strict=True):
+        where[key] = j if math.isfinite(j) else None
+        where[key + "_infinite"] = not math.isfinite(j)
+        where[key + "_normalised"] = jn if math.isfinite(jn) else None
     n_ident = sum(r["identified"] is not None for r in rows)
     js = [r["J"] for r in rows if r["J"] is not None]
     off = ["wind (--calm)"] if calm else []
@@ -400,8 +471,15 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
             + " (wind mean + gusts, battery sag, motor mismatch, IMU vibration and noise, "
             "blade flapping, gyroscopic, actuator delay, sensor latency); product-side "
             "samples only",
-            "J(identified, true): each model with its own optimal PD; x / y: the identified "
-            "SOIPTD vs the true FOIPTD K, T with the identified inner pole and delay",
+            "J(identified, true) honest: the identified model's optimal PD in physical units "
+            "applied to the true process over the true process's own (cost.honest_cost); "
+            "J_normalised: the key-set cost on unit-gain, unit-frequency processes (blind to "
+            "gain and time scale); x / y: the identified SOIPTD vs the true FOIPTD K, T with "
+            "the identified inner pole and delay",
+            "refined (roll / pitch / altitude): identification.refine on the record's steady "
+            "window, relay output on the grid -> output series; a parameter with a relative "
+            "standard error above 10 % is refined_observed False and keeps the class value; "
+            "J_refined: honest J of the refined model",
             "K and T_drag separately are not pinned by a J-equivalent class shape; "
             "K / T_drag (and J) are",
             "x / y: the FOIPTD's tau is the position latency only; the identified delay "
@@ -441,6 +519,8 @@ def format_report(result: dict[str, Any]) -> str:
         if ex:
             head += (f"  max tilt {math.degrees(ex['tilt_rad']):.1f} deg, alt "
                      f"{ex['altitude_m']:.2f} m, lat {ex['lateral_m']:.2f} m")
+        if row.get("release_tilt_max_deg") is not None:
+            head += f"  after release: tilt {row['release_tilt_max_deg']:.1f} deg"
         lines.append(head)
         keys = list(t)
         lines.append("    true        " + "  ".join(f"{k} {_g(t[k])}" for k in keys))
@@ -448,7 +528,17 @@ def format_report(result: dict[str, Any]) -> str:
             lines.append("    identified  " + "  ".join(f"{k} {_g(i.get(k))}" for k in i))
             lines.append("    rel error   " + "  ".join(f"{k} {_pct(v)}" for k, v in e.items())
                          + f"   J {_g(row.get('J'), '.3f')}"
-                         + (" (inf)" if row.get("J_infinite") else ""))
+                         + (" (inf)" if row.get("J_infinite") else "")
+                         + f" (normalised {_g(row.get('J_normalised'), '.3f')})")
+        if row.get("refined") is not None:
+            ro, re_ = row["refined_observed"], row["refined_rel_errors"]
+            lines.append("    refined     " + "  ".join(
+                f"{k} {_g(v)}{'' if ro.get(k, True) else ' (not observed)'}"
+                for k, v in row["refined"].items()))
+            lines.append("    rel error   " + "  ".join(f"{k} {_pct(v)}" for k, v in re_.items())
+                         + f"   J {_g(row.get('J_refined'), '.3f')}")
+        if row.get("refine_error"):
+            lines.append(f"    refinement failed: {row['refine_error']}")
         if row["abort_reason"]:
             lines.append(f"    aborted: {row['abort_reason']}")
         if row["refusal_reason"]:

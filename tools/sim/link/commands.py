@@ -24,12 +24,14 @@ ArduCopter, outside GUIDED they are ignored silently):
 
 - SET_ATTITUDE_TARGET: type_mask bits 1/2/4 ignore body roll/pitch/yaw rate, 64 ignores
   thrust, 128 ignores the attitude. With the attitude ignored all three rates are required
-  (ArduCopter); with an attitude, given rates are feed-forward (ignored axes 0).
+  (ArduCopter); with an attitude, given rates are feed-forward (ignored axes 0). Thrust
+  ignored: the loopback's FC holds the height; ArduCopter stops (a position hold, the
+  message dropped); PX4 refuses it (``Personality.throttle_ignore``).
 - SET_POSITION_TARGET_LOCAL_NED: MAV_FRAME_LOCAL_NED only; POSITION_TARGET_TYPEMASK groups
   (position, velocity, acceleration) are all-or-nothing; FORCE_SET is unsupported;
   yaw / yaw rate optional.
 - SET_ACTUATOR_CONTROL_TARGET: group 0 (roll, pitch, yaw, thrust in controls[0..3]); NaN
-  leaves that channel to the FC.
+  leaves that channel to the FC (all four NaN: the override is cleared).
 - ODOMETRY (frame LOCAL_FRD or LOCAL_NED, child BODY_FRD: velocity rotated into NED with the
   message's quaternion, or child LOCAL_NED/LOCAL_FRD: NED velocity) and
   VISION_POSITION_ESTIMATE (+ the latest VISION_SPEED_ESTIMATE within 100 ms) feed
@@ -374,6 +376,18 @@ class InputHandler:
                 return self._invalid()
             rates = vals
         thrust = None
+        rule = self.pers.throttle_ignore if self.pers is not None else "accept"
+        if tm & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE and rule != "accept":
+            if rule == "hold":  # ArduCopter: "The throttle input is not defined" -> stop
+                w = self.world
+                est = w.position_estimate
+                pos = est[0] if est is not None else None
+                return self._setpoint("SET_ATTITUDE_TARGET", lambda: (
+                    w.set_position_target(pos, None, None, None, None) if pos is not None
+                    else None), tm) + self._refuse_setpoint(
+                        "SET_ATTITUDE_TARGET", "thrust ignored: position hold (ArduCopter)")
+            return self._refuse_setpoint("SET_ATTITUDE_TARGET",
+                                         f"thrust ignored: not accepted ({self.pers.name})")
         if not tm & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
             thrust = float(m.thrust)
             if not _FINITE(thrust):
@@ -438,8 +452,7 @@ class InputHandler:
         for c in controls:
             if math.isinf(c):
                 return self._invalid()
-        if all(c != c for c in controls):
-            return self._invalid()  # all NaN: nothing to apply
+        # all NaN: every channel back to the FC (how a companion clears its override)
         w = self.world
         return self._setpoint(
             "SET_ACTUATOR_CONTROL_TARGET", lambda: w.set_actuator_controls(controls), None

@@ -161,3 +161,22 @@ def test_matches_compares_as_the_wire_float32(tmp_path):
     wire = struct.unpack("<f", struct.pack("<f", 0.135))[0]
     assert wire != 0.135 and e.matches(wire) and e.matches(0.135)
     assert not e.matches(0.1351)
+
+
+def test_a_drop_in_for_the_sessions_memory_journal(tmp_path):
+    """The identification session's in-memory journal and this one agree, call for call."""
+    from dynest.companion.identify_session import MemoryJournal
+
+    mem, disk = MemoryJournal(), ParamJournal(tmp_path / "j.jsonl")
+    calls = [("record", (1, "GUID_TIMEOUT", 3.0, REAL32)), ("record", (1, "GUID_OPTIONS", 0.0,
+                                                                        INT32)),
+             ("record", (1, "GUID_TIMEOUT", 0.4, REAL32)), ("record", (2, "GUID_OPTIONS", 8.0,
+                                                                        INT32)),
+             ("restored", ("GUID_OPTIONS", 1)), ("restored", ("GUID_TIMEOUT",)),
+             ("record", (1, "GUID_TIMEOUT", 2.0, REAL32))]
+    for op, args in calls:
+        getattr(mem, op)(*args)
+        getattr(disk, op)(*args)
+        assert sorted(map(tuple, disk.pending())) == sorted(mem.pending())
+    assert sorted(map(tuple, ParamJournal(tmp_path / "j.jsonl").pending())) == sorted(
+        mem.pending())

@@ -272,6 +272,9 @@ class ControlSettings:
             raise ValueError(f"socket must be a non-empty path, got {self.socket!r}")
         if len(self.socket.encode()) > 107:
             raise ValueError(f"socket path must be at most 107 bytes, got {self.socket!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class RelayAmplitudes:
     """Relay amplitude h per loop (None: the flight plan's default for the injection:
     ``dynest.identification.plan.DEFAULT_H``)."""

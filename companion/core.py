@@ -274,7 +274,7 @@ class ServiceCore:
                     self._hb_missing = False
                     log.info("flight controller heartbeat back")
                 if ident is not None:
-                    return self._fc_out(ident.on_heartbeat(now, msg.base_mode, msg.custom_mode))
+                    return self.to_fc(ident.on_heartbeat(now, msg.base_mode, msg.custom_mode))
                 return None
             h = self._handlers.get(mid)
             return h(msg, now) if h is not None else None
@@ -338,7 +338,7 @@ class ServiceCore:
             out.append(("fc", M.MAVLink_timesync_message(0, self.timesync.request(now))))
         out.extend(self._origin(now))
         if self.ident is not None:
-            out.extend(self._fc_out(self.ident.poll(now)))
+            out.extend(self.to_fc(self.ident.poll(now)))
         if self.model is None and now - self._model_checked >= 5.0:
             self._try_load_model()
         if self._queued:
@@ -411,7 +411,7 @@ class ServiceCore:
         self.origin_confirmed = False
         if self.ident is not None:
             # parameters a crashed or cut-off test left changed (the journal) go back first
-            self._queued.extend(self._fc_out(self.ident.restore_pending(now)))
+            self._queued.extend(self.to_fc(self.ident.restore_pending(now)))
         return self.poll(now)
 
     def _stream_requests(self) -> list[StreamRequest]:
@@ -523,7 +523,7 @@ class ServiceCore:
         self.imu_rate.add(s.t_us)
         ident = self.ident
         if ident is not None and ident.state == "experiment":
-            self._queued.extend(self._fc_out(ident.on_sample(now, s)))
+            self._queued.extend(self.to_fc(ident.on_sample(now, s)))
         if not self.ready:
             self.ready = True
             log.info("flight controller streams flowing")
@@ -604,7 +604,7 @@ class ServiceCore:
         if self.estimator is not None:
             self.estimator.push_attitude(s)
         if self.ident is not None:
-            return self._fc_out(self.ident.on_sample(now, s))
+            return self.to_fc(self.ident.on_sample(now, s))
         return None
 
     def _actuators(self, m: Any, now: float) -> None:
@@ -623,7 +623,7 @@ class ServiceCore:
         if self.estimator is not None:
             self.estimator.push_command(c)
         if ident is not None and ident.state == "experiment":
-            return self._fc_out(ident.on_sample(now, c))
+            return self.to_fc(ident.on_sample(now, c))
         return None
 
     def _position(self, m: Any, src_sys: int, src_comp: int) -> None:
@@ -665,7 +665,7 @@ class ServiceCore:
             self.estimator.push_position(s)
             self._est_has_fix = True
         if self.ident is not None:
-            self._queued.extend(self._fc_out(self.ident.on_sample(self.clock(), s)))
+            self._queued.extend(self.to_fc(self.ident.on_sample(self.clock(), s)))
 
     def _fix_time_plausible(self, t_us: int, fc_now_us: int) -> bool:
         """A fix stamped far from the FC's clock (a source that does not stamp on it, or the
@@ -701,7 +701,7 @@ class ServiceCore:
         if self.streams is not None:
             self.streams.on_ack(m.command, m.result, now)
         if self.ident is not None:
-            return self._fc_out(self.ident.on_command_ack(now, int(m.command), int(m.result)))
+            return self.to_fc(self.ident.on_command_ack(now, int(m.command), int(m.result)))
         return None
 
     def _param_value(self, m: Any, now: float) -> Outgoing | None:
@@ -711,7 +711,7 @@ class ServiceCore:
             self.params.on_param_value(name, float(m.param_value), int(m.param_type))
         if self.ident is not None and self.fc is not None:
             v = decode_param_value(self.fc.profile, float(m.param_value), int(m.param_type))
-            return self._fc_out(self.ident.on_param_value(now, name, v, int(m.param_type)))
+            return self.to_fc(self.ident.on_param_value(now, name, v, int(m.param_type)))
         return None
 
     def _attitude_target(self, m: Any, now: float) -> Outgoing | None:
@@ -722,12 +722,12 @@ class ServiceCore:
         if not math.isfinite(thrust):
             self.counters["attitude_target_bad"] += 1
             return None
-        return self._fc_out(ident.on_sample(now, TargetSample(int(m.time_boot_ms) * 1000,
+        return self.to_fc(ident.on_sample(now, TargetSample(int(m.time_boot_ms) * 1000,
                                                               thrust)))
 
     # -- identification ----------------------------------------------------------------
     @staticmethod
-    def _fc_out(msgs: list[Any]) -> Outgoing:
+    def to_fc(msgs: list[Any]) -> Outgoing:
         return [("fc", m) for m in msgs]
 
     def _command_long(self, m: Any, now: float) -> Outgoing | None:
@@ -761,7 +761,7 @@ class ServiceCore:
         if self.ident is None or not self.connected:
             return False, "refused: no flight controller connected"
         ok, reason = self.ident.request(self.clock() if now is None else now, source)
-        self._queued.extend(self._fc_out(self.ident._flush()))  # noqa: SLF001
+        self._queued.extend(self.to_fc(self.ident.flush()))
         return ok, reason
 
     def abort_identification(self, source: str = "operator",
@@ -770,7 +770,7 @@ class ServiceCore:
             return False, "no identification running"
         ok, reason = self.ident.abort(self.clock() if now is None else now,
                                       f"operator abort ({source})")
-        self._queued.extend(self._fc_out(self.ident._flush()))  # noqa: SLF001
+        self._queued.extend(self.to_fc(self.ident.flush()))
         return ok, reason
 
     def identification_status(self) -> dict[str, Any]:
@@ -783,7 +783,7 @@ class ServiceCore:
         parameter restores are what this returns)."""
         if self.ident is None:
             return []
-        out = self._fc_out(self.ident.shutdown(self.clock() if now is None else now))
+        out = self.to_fc(self.ident.shutdown(self.clock() if now is None else now))
         return out
 
     def _write_results(self, outcomes: list, status: dict[str, Any]) -> str:

@@ -216,6 +216,7 @@ class IdentificationSession:
         self.max_altitude_excursion_m = 0.0
         self.events: deque[tuple[float, str]] = deque(maxlen=500)  # (now, STATUSTEXT sent)
         self._params_set = False  # the test values were queued (preparing)
+        self._relay_sign = 0  # the relay level last sent (a change goes out at once)
         self._aborting = False
         self._recovering = False
         self._out: list[Any] = []
@@ -307,7 +308,7 @@ class IdentificationSession:
             self._in_control = True
             self._say(now, f"in {self.profile.mode_name(self.custom_mode)}")
             self._next_loop(now)
-        return self._flush()
+        return self.flush()
 
     def on_fc_message(self, now: float) -> None:
         """Any message from the autopilot (link liveness)."""
@@ -326,14 +327,14 @@ class IdentificationSession:
             if name == self.profile.thrust_as_thrust_param:
                 self.inj.thrust_as_thrust = bool(int(op.value) & _THRUST_AS_THRUST_BIT)
             self._advance(now)
-        return self._flush()
+        return self.flush()
 
     def on_command_ack(self, now: float, command: int, result: int) -> list[Any]:
         if command == M.MAV_CMD_DO_SET_MODE and self.active and result not in (
                 M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_IN_PROGRESS) and self.state == "entering":
             self._abort(now, f"the autopilot refused the mode switch (result {result})",
                         command_mode=False)
-        return self._flush()
+        return self.flush()
 
     def on_sample(self, now: float, s: Any) -> list[Any]:
         """A decoded sample (attitude, position, command, IMU, target)."""
@@ -346,7 +347,7 @@ class IdentificationSession:
                 # the envelope holds between the experiments too (hold, settle)
                 self._abort(now, f"tilt {math.degrees(t.tilt):.1f} deg beyond the envelope "
                             f"{self.s.max_tilt_deg:g} deg")
-                return self._flush()
+                return self.flush()
         elif isinstance(s, PositionSample):
             t.pos, t.pos_s = s, now
             t.pos_hist.append((s.t_us, tuple(float(c) for c in s.pos_ned_m)))
@@ -356,7 +357,7 @@ class IdentificationSession:
             # says so comes up to a second later)
             self._abort(now, "motor outputs at zero: the vehicle was disarmed",
                         command_mode=False)
-            return self._flush()
+            return self.flush()
         if not self.active:
             return []
         exp = self._exp
@@ -369,13 +370,15 @@ class IdentificationSession:
             elif isinstance(sp, Hold):  # the experiment's own settle: the autopilot holds
                 self._inject(now, self._hold, relay=False)
             else:
-                self._inject(now, sp)
-        return self._flush()
+                sign = exp.relay_sign
+                self._inject(now, sp, urgent=sign != self._relay_sign)
+                self._relay_sign = sign
+        return self.flush()
 
     # ------------------------------------------------------------------ periodic
     def poll(self, now: float) -> list[Any]:
         if not self.active:
-            return self._flush()
+            return self.flush()
         s = self.s
         why = ""
         if now - self._last_fc_s > s.link_timeout_s:
@@ -391,15 +394,15 @@ class IdentificationSession:
                 why = f"position source stale ({now - self.trk.pos_s:.2f} s)"
         if why:
             self._abort(now, why, command_mode=not why.startswith(("link lost", "no heartbeat")))
-            return self._flush()
+            return self.flush()
         self._advance(now)
-        return self._flush()
+        return self.flush()
 
     def shutdown(self, now: float) -> list[Any]:
         """The service stops: abort and return what must still go out."""
         if self.active:
             self._abort(now, "service shutdown")
-        return self._flush()
+        return self.flush()
 
     # ------------------------------------------------------------------ jobs
     def take_jobs(self) -> list[Job]:
@@ -408,7 +411,7 @@ class IdentificationSession:
 
     def job_done(self, now: float, job_id: int, result: Any) -> list[Any]:
         if job_id != self._waiting_job:
-            return self._flush()
+            return self.flush()
         self._waiting_job = None
         if isinstance(result, BaseException):
             plan = self.plan[self._k]
@@ -421,7 +424,7 @@ class IdentificationSession:
             self._say(now, f"{result.loop}: not identified: {result.reason}"[:200],
                       M.MAV_SEVERITY_WARNING)
         self._advance(now)
-        return self._flush()
+        return self.flush()
 
     # ------------------------------------------------------------------ the machine
     def _to(self, now: float, state: str) -> None:
@@ -574,7 +577,7 @@ class IdentificationSession:
         self._recovering = True
         self._aborting = False
         self._advance(now)
-        return self._flush()
+        return self.flush()
 
     def _next_loop(self, now: float) -> None:
         self._k += 1
@@ -728,11 +731,11 @@ class IdentificationSession:
         t = self.fc_time_us()
         return int(t // 1000) & 0xFFFFFFFF if t is not None else 0
 
-    def _inject(self, now: float, sp: Any, relay: bool = True) -> None:
+    def _inject(self, now: float, sp: Any, relay: bool = True, urgent: bool = False) -> None:
         if sp is None:
             return
         try:
-            msgs = self.inj.setpoint(sp, now, self._fc_ms())
+            msgs = self.inj.setpoint(sp, now, self._fc_ms(), urgent=urgent)
         except InjectionError as exc:
             self._abort(now, f"setpoint refused by the profile: {exc}")
             return
@@ -756,7 +759,7 @@ class IdentificationSession:
         for seq, c in enumerate(chunks):
             self._out.append(M.MAVLink_statustext_message(severity, c.encode(), msg_id, seq))
 
-    def _flush(self) -> list[Any]:
+    def flush(self) -> list[Any]:
         out, self._out = self._out, []
         return out
 

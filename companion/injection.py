@@ -18,10 +18,12 @@ HoldTarget          SET_POSITION_TARGET_LOCAL_NED, position and yaw (the autopil
                     position controller holds there)
 ==================  ==================================================================
 
-**Refresh.** A message goes out when its content changed, or when ``refresh_s`` passed since
-the last one (the autopilots time setpoints out: ArduCopter after GUID_TIMEOUT, PX4 offboard
-after COM_OF_LOSS_T, the loopback after SIM_SP_TIMEOUT), never more often: a relay switch goes
-out on the sample that caused it, a constant level at the refresh rate.
+**Refresh.** A message goes out when ``refresh_s`` passed since the last one (the autopilots
+time setpoints out: ArduCopter after GUID_TIMEOUT, PX4 offboard after COM_OF_LOSS_T, the
+loopback after SIM_SP_TIMEOUT), at once when the caller marks it ``urgent`` (a relay switch
+goes out on the sample that caused it), and when its content changed but not more often than
+every ``min_interval_s`` (the slow position and altitude holds change it on every sample:
+the link carries at most ``1 / min_interval_s`` of them, not the sample rate).
 
 Times: ``time_boot_ms`` is the autopilot's clock (the newest stamp the service has seen).
 """
@@ -64,11 +66,12 @@ class Injector:
     """Builds and rate-limits the setpoint messages of one autopilot (module docstring)."""
 
     def __init__(self, profile: AutopilotProfile, target_system: int, target_component: int,
-                 *, refresh_s: float = 0.1) -> None:
+                 *, refresh_s: float = 0.1, min_interval_s: float = 0.02) -> None:
         self.profile = profile
         self.ts = int(target_system)
         self.tc = int(target_component)
         self.refresh_s = float(refresh_s)
+        self.min_interval_s = float(min_interval_s)
         #: ArduCopter: GUID_OPTIONS bit 3 is set (thrust is the collective, not a climb rate)
         self.thrust_as_thrust = False
         self._last_key: Any = None
@@ -97,8 +100,8 @@ class Injector:
         return float(hold), 0
 
     # ------------------------------------------------------------------ messages
-    def setpoint(self, sp: Any, now: float, t_boot_ms: int) -> list[Any]:
-        """The message for a setpoint, or [] when it is unchanged and not yet due."""
+    def setpoint(self, sp: Any, now: float, t_boot_ms: int, urgent: bool = False) -> list[Any]:
+        """The message for a setpoint, or [] when it is not due (module docstring)."""
         if isinstance(sp, ActuatorSetpoint):
             if not self.profile.actuator_override:
                 raise InjectionError(f"{self.profile.name} takes no actuator override")
@@ -131,7 +134,9 @@ class Injector:
                 float(sp.yaw_rad), 0.0)
         else:
             raise InjectionError(f"not a setpoint: {type(sp).__name__}")
-        if key == self._last_key and now - self._last_s < self.refresh_s:
+        since = now - self._last_s
+        if not urgent and since < self.refresh_s and (
+                key == self._last_key or since < self.min_interval_s):
             return []
         self._last_key = key
         self._last_s = now

@@ -139,6 +139,10 @@ class Service:
         try:
             await self._periodic()
         finally:
+            # an identification in progress is aborted: its hold and parameter restores
+            # go out before the link closes
+            with contextlib.suppress(Exception):
+                self._send(self.core.shutdown(self.clock()))
             if self.notifier is not None:
                 self.notifier.stopping()
             log.info("stopping: %s", self.status_line())
@@ -157,6 +161,7 @@ class Service:
         out = core.poll(self.clock())
         if out:
             self._send(out)
+        self._run_jobs()
         n = self.notifier
         if n is not None:
             if core.ready and not self._ready_sent:
@@ -170,6 +175,29 @@ class Service:
             log.info("status: %s", line)
             if n is not None:
                 n.status(line[:200])
+
+    def _run_jobs(self) -> None:
+        """The identification's jobs (classifying a record takes ~0.1-1 s of CPU): in a
+        worker thread, so that the event loop keeps streaming setpoints and odometry; inline
+        when the owner drives the service on simulated time (``poll_interval_s`` None)."""
+        ident = self.core.ident
+        if ident is None:
+            return
+        for job in ident.take_jobs():
+            if self.poll_interval_s is None:
+                try:
+                    result = job.fn()
+                except Exception as exc:  # noqa: BLE001 - reported as the loop's failure
+                    result = exc
+                self._send(self.core.to_fc(ident.job_done(self.clock(), job.id, result)))
+                continue
+            fut = asyncio.get_running_loop().run_in_executor(None, job.fn)
+
+            def done(f, job_id=job.id) -> None:
+                result = f.exception() if f.exception() is not None else f.result()
+                self._send(self.core.to_fc(ident.job_done(self.clock(), job_id, result)))
+
+            fut.add_done_callback(done)
 
     async def _periodic(self) -> None:
         self._next_status = self.clock() + self.settings.status_interval_s

@@ -912,7 +912,15 @@ class MrftExperiment:
             return RateSetpoint((v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0),
                                 self._hold_thrust())
         if inj == "thrust":
-            return AttitudeSetpoint(quat_from_euler(*self._hold_angles), min(1.0, max(0.0, v)))
+            # attitude held, plus the same slow PD position hold as the lateral loops' other
+            # axis on both horizontal axes (with the attitude commanded the autopilot's
+            # position loop is off, and a held lean drifts away in wind)
+            roll, pitch, yaw = self._hold_angles
+            ax, ay = self._hold_acc(0), self._hold_acc(1)
+            amax = self.config.envelope.max_angle_rad
+            pitch = min(amax, max(-amax, pitch - ax / _G))  # +pitch accelerates -x (north)
+            roll = min(amax, max(-amax, roll + ay / _G))  # +roll accelerates +y (east)
+            return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), min(1.0, max(0.0, v)))
         if self.loop == "roll":
             return ActuatorSetpoint(roll=min(1.0, max(-1.0, v)))
         if self.loop == "pitch":
@@ -939,6 +947,21 @@ class MrftExperiment:
             roll = v
             pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
         return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), self._hold_thrust())
+
+    def _hold_acc(self, i: int) -> float:
+        """Wanted acceleration (m/s^2, NED axis ``i``) of the slow PD position hold back to
+        the start of the excitation, at most ``off_axis_max_rad`` of tilt."""
+        c = self.config
+        if self._pos is None or self._start_pos is None or c.off_axis_kp <= 0:
+            return 0.0
+        acc = c.off_axis_kp * (self._start_pos[i] - self._pos[i]) - c.off_axis_kd * self._vel[i]
+        lim = c.off_axis_max_rad * _G
+        return lim if acc > lim else (-lim if acc < -lim else acc)
+
+    @property
+    def relay_sign(self) -> int:
+        """The relay's current level (+1 / -1; 0 before the excitation)."""
+        return self._sign[-1] if self._sign else 0
 
     def _release(self, reason: str) -> Release:
         hold = None

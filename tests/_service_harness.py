@@ -114,7 +114,7 @@ class CoreLoop:
         if ident is None:
             return
         for job in ident.take_jobs():
-            self.send(self.core._fc_out(ident.job_done(self.now(), job.id, job.fn())))
+            self.send(self.core.to_fc(ident.job_done(self.now(), job.id, job.fn())))
 
     def sent(self, name: str) -> list[Any]:
         return [m for m in self.to_vehicle if m.get_type() == name]

@@ -27,6 +27,8 @@ WORK = (
     ("dynest.tools.bench.identification", "bench_identification"),
     ("dynest.tools.bench.identification_lateral", "bench_lateral"),
     ("dynest.tools.bench.identification_vehicle", "bench_vehicle_identification"),
+    ("dynest.tools.bench.identify_flight", "bench_identify_flight"),
+    ("dynest.tools.demo", "run_demo"),
     ("dynest.tools.train.run", "run_training"),
     ("dynest.tools.bench.service", "bench_service"),
     ("dynest.companion.service", "run_service"),

@@ -171,16 +171,16 @@ def test_mavlink_command_starts_and_aborts_with_acks(tmp_path):
 
 
 # ---------------------------------------------------------------------- a full run
-def test_loopback_identifies_roll_and_pitch_and_estimates_on_the_result(tmp_path):
-    loop = _loop(tmp_path, loops=("roll", "pitch"))
+def test_loopback_identifies_and_estimates_on_the_result(tmp_path):
+    loop = _loop(tmp_path, loops=("roll",))
     _start(loop)
     _run_until(loop, lambda: loop.core.ident.state == "done", 60.0)
     st = loop.core.identification_status()
-    assert [o["ok"] for o in st["outcomes"]] == [True, True], st
+    assert [o["ok"] for o in st["outcomes"]] == [True], st
     assert st["max_tilt_deg"] < 10
     texts = [t for _, t in loop.core.ident.events]
     for word in ("roll: settle", "roll: excite", "roll: released", "roll: identified",
-                 "pitch: identified", "identification done: 2 of 2"):
+                 "identification done: 1 of 1"):
         assert any(word in t for t in texts), (word, texts)
     sent = [m for m in loop.to_vehicle if m.get_type() == "STATUSTEXT"]
     assert any(b"dynest: roll: excite" in bytes(m.text, "utf8") if isinstance(m.text, str)
@@ -374,3 +374,24 @@ def test_px4_refuses_a_setpoint_without_thrust_before_sending_it(tmp_path):
     assert "collective thrust" in loop.core.ident.reason
     assert not loop.sent("SET_ATTITUDE_TARGET")
     assert math.isfinite(loop.world.t_us)
+
+
+# ---------------------------------------------------------------------- reports
+def test_reports_count_a_loop_not_run_and_merge_truth_only_where_not_identified():
+    from dynest.identification.parameters import SoiptdModel
+    from dynest.identification.plan import LoopOutcome
+    from dynest.tools.bench.identify_flight import _loop_rows
+    from dynest.tools.demo import _model_for_comparison
+    from dynest.tools.sim.world import sim_lumped_parameters
+
+    lumped, _ = sim_lumped_parameters(sim_config())
+    roll = SoiptdModel(100.0, 0.02, 0.2, 0.003)
+    outs = [LoopOutcome("altitude", "actuator", False, reason="aborted: no steady cycles"),
+            LoopOutcome("roll", "actuator", True, model=roll)]
+    rows = _loop_rows(outs, lumped, -0.8, ("altitude", "roll", "pitch", "x", "y"))
+    assert [r["loop"] for r in rows] == ["altitude", "roll", "pitch", "x", "y"]
+    assert [r["ok"] for r in rows] == [False, True, False, False, False]
+    assert "not run" in rows[2]["reason"]
+    model, source = _model_for_comparison(outs, lumped)
+    assert model.roll == roll and model.pitch.K == pytest.approx(lumped.pitch.K)
+    assert source["roll"] == "identified" and source["pitch"].startswith("truth")

@@ -423,6 +423,36 @@ def _cmd_bench_vehicle_identification(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_identify_flight(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.identify_flight import (
+        PERSONALITIES,
+        bench_identify_flight,
+        format_report,
+    )
+
+    result = bench_identify_flight(presets=tuple(args.preset or ("small_1kg", "heavy_4kg")),
+                                   personalities=tuple(args.personality or PERSONALITIES),
+                                   seed=args.seed, calm=args.calm)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    else:
+        print(format_report(result))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from dynest.tools.demo import format_summary, run_demo
+
+    out = writable_dir(args.out, "--out")
+    summary = run_demo(preset=args.preset, personality=args.personality, seed=args.seed,
+                       calm=args.calm, out_dir=out, plot=not args.no_plot)
+    if args.json:
+        print(json.dumps(summary, sort_keys=True, default=str))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     import yaml
 
@@ -591,6 +621,37 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wind off (diagnosis; every other disturbance stays on)")
     p_bvid.add_argument("--json", action="store_true", help="print one JSON object")
     p_bvid.set_defaults(func=_cmd_bench_vehicle_identification)
+    p_bif = bench_sub.add_parser(
+        "identify-flight",
+        help="the in-service identification (trigger to last release) over UDP against the "
+             "simulated vehicle, every preset and personality, disturbances on")
+    p_bif.add_argument("--preset", action="append", choices=("small_1kg", "heavy_4kg"),
+                       help="vehicle preset (repeatable; default: small_1kg and heavy_4kg)")
+    p_bif.add_argument("--personality", action="append",
+                       choices=("loopback", "ardupilot", "px4"),
+                       help="autopilot personality (repeatable; default: all three)")
+    p_bif.add_argument("--seed", type=nonneg_int, default=0, help="world seed (default 0)")
+    p_bif.add_argument("--calm", action="store_true",
+                       help="wind off (diagnosis; every other disturbance stays on)")
+    p_bif.add_argument("--json", action="store_true", help="print one JSON object")
+    p_bif.set_defaults(func=_cmd_bench_identify_flight)
+
+    p_demo = sub.add_parser(
+        "demo", help="the whole job on the built-in simulated vehicle (disturbances on): the "
+                     "service identifies all five loops in flight over UDP, then the "
+                     "figure-eight on 10 Hz mocap, raw vs dynest odometry")
+    p_demo.add_argument("--preset", type=preset_name, default="small_1kg",
+                        help="vehicle preset (default small_1kg)")
+    p_demo.add_argument("--personality", choices=("loopback", "ardupilot", "px4"),
+                        default="loopback", help="autopilot personality (default loopback)")
+    p_demo.add_argument("--seed", type=nonneg_int, default=0, help="world seed (default 0)")
+    p_demo.add_argument("--calm", action="store_true",
+                        help="wind off (diagnosis; every other disturbance stays on)")
+    p_demo.add_argument("--out", metavar="DIR", default="runs/demo",
+                        help="parameters, summary.json and plots (default runs/demo)")
+    p_demo.add_argument("--no-plot", action="store_true", help="no PNG plots")
+    p_demo.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p_demo.set_defaults(func=_cmd_demo)
 
     p_run = sub.add_parser("run", help="the companion service: connect to the flight "
                                        "controller, estimate, publish odometry")

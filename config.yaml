@@ -21,6 +21,12 @@ service:
   parameters_file: parameters.yaml   # `dynest sim lumped --write parameters.yaml` for the sim
   record:
     directory: runs/tlogs
+  identification:              # in flight, on MAV_CMD_DO_AUTOTUNE_ENABLE (companion/README.md)
+    loops: [altitude, roll, pitch, x, y]   # always flown in this (the paper's) order
+    max_tilt_deg: 25.0         # the safety envelope: tilt, altitude and lateral excursion
+    max_altitude_excursion_m: 0.5
+    max_lateral_excursion_m: 1.5
+    max_flight_s: 120.0
 
 # The built-in simulated vehicle (`dynest sim`, benchmarks, tests).
 sim:

@@ -45,6 +45,7 @@ async def fly_identification(rig, limit_s: float = LIMIT_S) -> dict[str, Any]:
     await rig.run(HOVER_S)
     ok, reason = rig.core.request_identification("bench")
     t0 = rig.now()
+    rx0, fc0 = dict(rig.core.rx_counts), rig.core.fc_clock.t_us
     if not ok:
         return {"started": False, "reason": reason, "t_trigger": t0, "events": []}
     ident = rig.core.ident
@@ -53,7 +54,12 @@ async def fly_identification(rig, limit_s: float = LIMIT_S) -> dict[str, Any]:
         rig.core.abort_identification(f"bench limit {limit_s:g} s")
         await rig.run(0.5)
     releases = [t for t, e in ident.events if ": released" in e]
-    return {"started": True, "reason": ident.reason, "t_trigger": t0,
+    fc1 = rig.core.fc_clock.t_us
+    rates = {}
+    if fc0 is not None and fc1 is not None and fc1 > fc0:
+        rates = {k: round((v - rx0.get(k, 0)) * 1e6 / (fc1 - fc0), 1)
+                 for k, v in rig.core.rx_counts.items()}
+    return {"started": True, "reason": ident.reason, "t_trigger": t0, "rates_hz": rates,
             "flight_s": (releases[-1] - t0) if releases else None,
             "events": [(round(t - t0, 3), e) for t, e in ident.events],
             "status": ident.status(), "outcomes": list(ident.outcomes),
@@ -109,9 +115,7 @@ def _one(preset: str, personality: str, seed: int, calm: bool,
 
         async def main():
             async with FlightRig(cfg, {"parameters_file": str(params)}) as rig:
-                out = await fly_identification(rig)
-                out["rates_hz"] = {k: round(v, 1) for k, v in rig.core.update_rates().items()}
-                return out
+                return await fly_identification(rig)
 
         fl = asyncio.run(main())
     wall = time.perf_counter() - t_wall
@@ -189,7 +193,9 @@ def bench_identify_flight(presets=("small_1kg", "heavy_4kg"), personalities=PERS
             "at the rates the personality grants",
             "J honest: the identified model's optimal PD with its own gain and time scale on "
             "the true process; J_normalised: shapes only",
-            "a loop not identified counts as inf in j_max, k_err_max, t_drag_err_max",
+            "a loop not identified counts as inf in j_max, k_err_max, t_drag_err_max (null "
+            "in the JSON: not finite)",
+            "rates_hz: messages received per second of autopilot time during the test",
             "errors are of the class model (the refinement fit is not in the flight path yet)",
         ],
         "wall_seconds": time.perf_counter() - t0,

@@ -54,7 +54,8 @@ class FlightRig:
         self.ep: SimEndpoint | None = None
         svc: dict[str, Any] = {"link": {"endpoint": "udpin:127.0.0.1:0"},
                                "profile": sim.mavlink.personality,
-                               "record": {"enabled": False}, "status_interval_s": 1e6}
+                               "record": {"enabled": False}, "status_interval_s": 1e6,
+                               "control": {"enabled": False}}
         for k, v in (service or {}).items():
             svc[k] = {**svc[k], **v} if isinstance(v, dict) and isinstance(svc.get(k), dict) \
                 else v

@@ -788,27 +788,51 @@ class ServiceCore:
 
     def _write_results(self, outcomes: list, status: dict[str, Any]) -> str:
         """The identified loops, with the stored model for the others, to the parameters
-        file (the previous file kept); the filters restart on the new model."""
-        from dynest.identification.parameters import save_parameters
+        file with their provenance (:func:`~dynest.identification.parameters.write_parameters`:
+        atomic, the previous file kept as ``.prev``, a corrupt file never overwritten); the
+        filters restart on the new model."""
+        from dynest.identification.parameters import (
+            FoiptdLoopProvenance,
+            FoiptdObserved,
+            LoopsProvenance,
+            Provenance,
+            SoiptdLoopProvenance,
+            SoiptdObserved,
+            write_parameters,
+        )
 
-        fields_ = {o.loop: o.model for o in outcomes if o.ok}
+        loops = ("roll", "pitch", "altitude", "x", "y")
+        got = {o.loop: o for o in outcomes if o.ok and o.model is not None}
         prev = self.model
-        missing = [lp for lp in ("roll", "pitch", "altitude", "x", "y") if lp not in fields_]
+        missing = [lp for lp in loops if lp not in got]
         if missing and prev is None:
             raise ConfigError(f"loops {missing} not identified and no stored parameters to "
                               "take them from: parameters file not written")
-        base = prev if prev is not None else None
-        kw = {lp: fields_.get(lp, getattr(base, lp, None)) for lp in
-              ("roll", "pitch", "altitude", "x", "y")}
-        model = VehicleModel(**kw, hover_command=getattr(base, "hover_command", None),
-                             airframe_mode=getattr(base, "airframe_mode", None),
-                             imu_noise=getattr(base, "imu_noise", None), source="identified",
-                             notes=f"identified in flight: {sorted(fields_)}"
+        prov = {}
+        for lp, o in got.items():
+            pv = getattr(o.identified, "provenance", None)
+            common = {"model": "class", "cycles": max(1, int(getattr(pv, "cycles_used", 0)
+                                                              or o.cycles or 1)),
+                      "agreement": float(pv.agreement) if pv is not None else None,
+                      "note": (f"class {pv.class_index}, period {pv.period_s:.3f} s, "
+                               f"amplitude {pv.amplitude:.3g}, {o.injection} injection"
+                               if pv is not None else o.injection)}
+            if lp in ("x", "y"):  # the drag pole lies far below the oscillation frequency
+                prov[lp] = FoiptdLoopProvenance(observed=FoiptdObserved(T_s=False), **common)
+            else:  # a class pins K / T_drag and the response at the oscillation, not T_drag
+                prov[lp] = SoiptdLoopProvenance(observed=SoiptdObserved(T_drag_s=False),
+                                                **common)
+        fc = self.fc
+        provenance = Provenance.at(
+            time.time(), vehicle_system_id=fc.system_id if fc else None,
+            autopilot_profile=fc.profile.name if fc else None, loops=LoopsProvenance(**prov))
+        kw = {lp: got[lp].model if lp in got else getattr(prev, lp) for lp in loops}
+        model = VehicleModel(**kw, hover_command=getattr(prev, "hover_command", None),
+                             airframe_mode=getattr(prev, "airframe_mode", None),
+                             imu_noise=getattr(prev, "imu_noise", None), source="identified",
+                             notes=f"identified in flight: {sorted(got)}"
                              + (f"; from the previous file: {missing}" if missing else ""))
-        path = self._model_path
-        if path.exists():
-            path.with_name(path.name + ".prev").write_bytes(path.read_bytes())
-        save_parameters(model, path)
+        path = write_parameters(model, self._model_path, provenance)
         self.model = model
         self.model_error = None
         self._drop_estimator()

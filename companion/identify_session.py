@@ -463,7 +463,12 @@ class IdentificationSession:
             if not self._params_set:
                 self._params_set = True
                 if self.profile.guided_timeout_param:
-                    self._set_param(self.profile.guided_timeout_param, s.guided_timeout_s)
+                    try:
+                        self._set_param(self.profile.guided_timeout_param, s.guided_timeout_s)
+                    except Exception as exc:  # noqa: BLE001 - the journal cannot be written
+                        self._abort(now, f"cannot journal the parameters the test changes, "
+                                    f"so none is changed: {exc}", command_mode=False)
+                        return
             if self._ops_pending(now):
                 return
             self._params_set = False
@@ -551,6 +556,7 @@ class IdentificationSession:
         orig = self._originals.get(name)
         ptype = orig[1] if orig else M.MAV_PARAM_TYPE_REAL32
         if orig is not None:
+            # durably noted before the autopilot is changed (a failure raises: no change)
             self.journal.record(self.ts, name, orig[0], ptype)
         self._ops.append(_ParamOp(name, float(value), ptype, restore=False))
 
@@ -607,7 +613,12 @@ class IdentificationSession:
                                               self._originals[p.thrust_as_thrust_param][1],
                                               restore=True))
                 else:
-                    self._set_param(p.thrust_as_thrust_param, float(want))
+                    try:
+                        self._set_param(p.thrust_as_thrust_param, float(want))
+                    except Exception as exc:  # noqa: BLE001 - the journal cannot be written
+                        self._abort(now, f"cannot journal {p.thrust_as_thrust_param}, so it "
+                                    f"is not changed: {exc}")
+                        return
         self._say(now, f"{plan.loop}: settle ({plan.injection}, h {plan.h:g})")
         self._advance(now)
 
@@ -718,7 +729,7 @@ class IdentificationSession:
             try:
                 self.result_file = self.write_results(self.outcomes, self.status())
             except Exception as exc:  # noqa: BLE001 - reported, the vehicle is safe
-                self._say(now, f"results not written: {exc}"[:200], M.MAV_SEVERITY_ERROR)
+                self._say(now, f"results not written: {exc}", M.MAV_SEVERITY_ERROR)
         ok = sum(o.ok for o in self.outcomes)
         self._to(now, "aborted" if aborted else "done")
         self._say(now, f"identification {'aborted' if aborted else 'done'}: {ok} of "

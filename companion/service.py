@@ -354,6 +354,10 @@ def run_service(config_path: str | Path | None, *, parameters: str | None = None
             settings, link=dataclasses.replace(settings.link, endpoint=endpoint))
     configure_logging(log_level)
     core = ServiceCore(settings, filters)  # a corrupt parameters file stops us here
+    from dynest.companion.journal import ParamJournal
+
+    # autopilot parameters an identification changed, restored even after a crash
+    core.journal = ParamJournal(settings.journal_file)
     recorder = _recorder(settings)
     try:
         service = Service(settings, filters, core=core, recorder=recorder,

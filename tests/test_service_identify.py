@@ -188,10 +188,19 @@ def test_loopback_identifies_and_estimates_on_the_result(tmp_path):
     model = load_parameters(tmp_path / "parameters.yaml")
     assert model.source == "identified"
     assert model.roll.K == pytest.approx(st["outcomes"][0]["model"]["K"])
-    # the filters restart on the identified model and publish again
-    n = loop.core.published["ODOMETRY"]
-    loop.run(1.0)
-    assert loop.core.estimator is not None and loop.core.published["ODOMETRY"] > n
+    prov = model.provenance  # where it came from, and what the relay could not see
+    assert prov.autopilot_profile == "loopback" and prov.vehicle_system_id == 1
+    assert prov.loops.roll.model == "class" and prov.loops.roll.cycles >= 2
+    assert prov.loops.roll.unobserved == ("T_drag_s",)
+    assert prov.loops.pitch is None  # not identified in this run: from the stored model
+    # a restart with the stored parameters goes straight to estimation
+    from dynest.companion.core import ServiceCore
+
+    core2 = ServiceCore(loop.core.s, loop.core.filters, clock=loop.now)  # loads the file
+    assert core2.model is not None and core2.model.roll == model.roll
+    loop.core = core2
+    loop.run(1.5)
+    assert core2.estimator is not None and core2.published["ODOMETRY"] > 0
     assert loop.world.mode == FlightMode.LOITER  # handed back: the loopback's hold mode
     assert not loop.vlink.events.of_kind("failsafe")  # commanded, not a setpoint timeout
 
@@ -395,3 +404,16 @@ def test_reports_count_a_loop_not_run_and_merge_truth_only_where_not_identified(
     model, source = _model_for_comparison(outs, lumped)
     assert model.roll == roll and model.pitch.K == pytest.approx(lumped.pitch.K)
     assert source["roll"] == "identified" and source["pitch"].startswith("truth")
+
+
+def test_a_corrupt_parameters_file_is_kept_and_the_results_go_beside_it(tmp_path):
+    loop = _loop(tmp_path)
+    bad = tmp_path / "parameters.yaml"
+    bad.write_text("format: dynest-parameters/1\nroll: {K: oops\n")
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "done", 60.0)
+    assert bad.read_text() == "format: dynest-parameters/1\nroll: {K: oops\n"
+    new = tmp_path / "parameters.yaml.new"
+    assert load_parameters(new).source == "identified"
+    texts = [t for _, t in loop.core.ident.events]
+    assert any("results not written" in t and "parameters.yaml.new" in t for t in texts), texts

@@ -286,7 +286,7 @@ class IdentificationSession:
             return (f"refused: not hovering: speed {v:.2f} m/s above max_speed_m_s "
                     f"{self.s.max_speed_m_s:g}")
         tilt = max(abs(a) for a in euler_from_quat(t.att.q_ned_from_body)[:2])
-        if math.degrees(tilt) > 0.5 * self.s.max_tilt_deg:
+        if math.degrees(tilt) > 0.75 * self.s.max_tilt_deg:
             return f"refused: not hovering: tilt {math.degrees(tilt):.1f} deg"
         return ""
 

@@ -298,7 +298,9 @@ def test_closed_loop_roll_on_the_simulated_vehicle():
     from dynest.identification.identify import default_classifier
     from dynest.tools.bench.identification_vehicle import _j_pairs, identify_record, run_loop
 
-    run = run_loop("heavy_4kg", "roll", seed=1, h=0.1)
+    # every FC tick (1 kHz): the classifier's training rate; at the link's 250 Hz the
+    # identification needs the stream-rate-aware simulation (the bench's default now)
+    run = run_loop("heavy_4kg", "roll", seed=1, h=0.1, attitude_hz=None, actuator_hz=None)
     assert run.phase == "done", run.abort_reason
     rec = run.record
     assert run.sim_seconds < 10.0

@@ -417,3 +417,30 @@ def test_a_corrupt_parameters_file_is_kept_and_the_results_go_beside_it(tmp_path
     assert load_parameters(new).source == "identified"
     texts = [t for _, t in loop.core.ident.events]
     assert any("results not written" in t and "parameters.yaml.new" in t for t in texts), texts
+
+
+# ---------------------------------------------------------------------- over UDP
+@pytest.mark.udp
+def test_over_udp_the_daemon_identifies_and_writes_the_parameters(tmp_path):
+    """The real Service (UDP link, jobs, shutdown) against the simulated vehicle, calm air:
+    what ``dynest demo`` and ``dynest bench identify-flight`` fly."""
+    import asyncio
+
+    from dynest.tools.bench.flight_rig import FlightRig, rig_sim_config
+    from dynest.tools.bench.identify_flight import fly_identification
+
+    params = tmp_path / "parameters.yaml"
+
+    async def main():
+        cfg = rig_sim_config(calm=True, seed=3)
+        async with FlightRig(cfg, {"parameters_file": str(params),
+                                   "identification": {"loops": ["roll"]}}) as rig:
+            out = await fly_identification(rig, limit_s=40.0)
+            return out, rig.core.identification_status()
+
+    out, st = asyncio.run(main())
+    assert st["state"] == "done" and [o["ok"] for o in st["outcomes"]] == [True], st
+    assert out["flight_s"] is not None and out["flight_s"] < 30.0
+    assert out["rates_hz"]["ATTITUDE_QUATERNION"] == pytest.approx(250, rel=0.1)
+    assert not params.exists()  # no stored parameters: one loop cannot make a whole file
+    assert any("results not written" in e for _, e in out["events"])

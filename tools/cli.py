@@ -374,8 +374,11 @@ def _format_ctl_reply(action: str, reply: dict[str, Any]) -> str:
     if action == "status" and reply["ok"]:
         head = "status:"
     else:
-        head = (f"{action}: {'accepted' if reply['ok'] else 'refused'}: "
-                f"{reply.get('reason', '')}")
+        word = "accepted" if reply["ok"] else "refused"
+        reason = str(reply.get("reason", ""))
+        if reason.startswith(word + ": "):  # the service's reasons may already say it
+            reason = reason[len(word) + 2:]
+        head = f"{action}: {word}: {reason}"
     lines = [head]
     status = reply.get("status")
     if isinstance(status, dict) and status:

@@ -49,7 +49,7 @@ class FlightRig:
 
     def __init__(self, sim: SimConfig, service: dict | None = None, *,
                  model: VehicleModel | None = None, filters: FilterConfig | None = None,
-                 poll_s: float = 0.1) -> None:
+                 poll_s: float = 0.1, batch_ticks: int = 1) -> None:
         self.sim_cfg = sim
         self.ep: SimEndpoint | None = None
         svc: dict[str, Any] = {"link": {"endpoint": "udpin:127.0.0.1:0"},
@@ -66,6 +66,10 @@ class FlightRig:
         self.service = Service(self.settings, self.filters, core=self.core, clock=self.now,
                                poll_interval_s=None)
         self.poll_s = poll_s
+        # physics ticks between the service's turns: what it sends reaches the vehicle at
+        # the next batch (1: within a tick, as over a companion's UDP link; 5 is faster
+        # to simulate but adds up to 5 ms of actuation latency to every relay switch)
+        self.batch_ticks = int(batch_ticks)
         self._task: asyncio.Task | None = None
         self._next_poll = 0.0
         self.port: int | None = None
@@ -110,7 +114,8 @@ class FlightRig:
         end = ep.world.t_us + int(round(seconds * 1e6))
         step = 0.005
         while ep.world.t_us < end:
-            await ep.advance(min(step, (end - ep.world.t_us) * 1e-6), batch_ticks=5)
+            await ep.advance(min(step, (end - ep.world.t_us) * 1e-6),
+                             batch_ticks=self.batch_ticks)
             if self.now() >= self._next_poll:
                 self._next_poll = self.now() + self.poll_s
                 self.service.poll_once()

@@ -7,11 +7,12 @@ actuator delay and sensor latency**) hovers, is switched to GUIDED, and
 :class:`~dynest.identification.experiment.MrftExperiment` runs the relay in closed loop with
 it, fed only what the product would receive (:mod:`dynest.companion.samples`):
 
-* the FC's attitude estimate (ATTITUDE_QUATERNION) at every IMU sample, stamped with its
+* the FC's attitude estimate (ATTITUDE_QUATERNION) at the rate a stock link streams it
+  (``ATTITUDE_HZ``, 250 Hz), stamped with its measurement time;
+* motion-capture poses (the external position source) at their rate, stamped with their
   measurement time;
-* motion-capture poses (the external position source) stamped with their measurement time;
-* the motor outputs (SERVO_OUTPUT_RAW, 1000-2000 us -> 0..1) unmixed into
-  :class:`~dynest.companion.samples.CommandSample` (trim learning).
+* the motor outputs (SERVO_OUTPUT_RAW, 1000-2000 us -> 0..1, at ``ACTUATOR_HZ``, 100 Hz)
+  unmixed into :class:`~dynest.companion.samples.CommandSample` (trim learning).
 
 Setpoints go to the FC as the link would deliver them: an
 :class:`~dynest.identification.experiment.ActuatorSetpoint` to ``set_actuator_controls``
@@ -73,7 +74,11 @@ PRESETS = ("small_1kg", "heavy_4kg")
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
 #: relay amplitude per loop on the actuator-override path (the product's flight plan)
 DEFAULT_H = {p.loop: p.h for p in flight_plan(actuator_override=True)}
-HOVER_BEFORE_S = 3.0  # simulated hover after boot before GUIDED (start transients)
+HOVER_BEFORE_S = 3.0
+#: what a stock link streams (ArduPilot: ATTITUDE_QUATERNION 250 Hz at SCHED_LOOP_RATE 400
+#: with SR rates, SERVO_OUTPUT_RAW 100 Hz); the bench feeds the experiment at these rates
+ATTITUDE_HZ = 250.0
+ACTUATOR_HZ = 100.0  # simulated hover after boot before GUIDED (start transients)
 SIM_LIMIT_S = 40.0  # simulated seconds per loop at most (the envelope's duration aborts first)
 RELEASE_WATCH_S = 4.0  # simulated seconds watched after the release (the hand-back's tilt)
 
@@ -128,12 +133,17 @@ class LoopRun:
 def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
              config=None, hover_s: float = HOVER_BEFORE_S,
              sim_limit_s: float = SIM_LIMIT_S, world_config=None,
-             release_watch_s: float = RELEASE_WATCH_S, hold_at_release: bool = False) -> LoopRun:
+             release_watch_s: float = RELEASE_WATCH_S, hold_at_release: bool = False,
+             attitude_hz: float | None = ATTITUDE_HZ,
+             actuator_hz: float | None = ACTUATOR_HZ) -> LoopRun:
     """Hover ``preset``, switch to GUIDED, run the experiment of ``loop`` until done or
     aborted (product-side samples only; see the module docstring), then do what the
     Release says (clear the override, GUIDED position hold at its ``hold``) and watch
     ``release_watch_s`` of the hand-back (largest tilt). ``hold_at_release``: hold at the
-    release point instead of the Release's hold (the former hand-back, for comparison)."""
+    release point instead of the Release's hold (the former hand-back, for comparison).
+    ``attitude_hz`` / ``actuator_hz``: the rates the link streams the attitude estimate and
+    the motor outputs at (None: every FC tick, 1 kHz, as no stock link streams them); the
+    motion capture comes at its own rate."""
     from dynest.companion.errors import InputError
     from dynest.companion.samples import AttitudeSample, CommandSample, PositionSample
     from dynest.filters.quat import euler_from_quat
@@ -156,6 +166,9 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
         raise RuntimeError(f"GUIDED refused: {ack.reason}")
     exp = MrftExperiment(config or experiment_config(loop, h))
     last_att_t = last_pwm = None
+    att_us = 0 if attitude_hz is None else int(round(1e6 / attitude_hz))
+    pwm_us = 0 if actuator_hz is None else int(round(1e6 / actuator_hz))
+    next_att = next_pwm = 0
     guided = int(FlightMode.GUIDED)
     t0 = world.t_us
     limit_us = t0 + int(sim_limit_s * 1e6)
@@ -173,13 +186,17 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
         world.step()
         if world.mode != guided:
             out = exp.report_mode(False, FlightMode(world.mode).name)
+        pwm = world.motor_pwm_us
+        if pwm != last_pwm and world.t_us >= next_pwm:  # SERVO_OUTPUT_RAW at its stream rate
+            last_pwm = pwm
+            next_pwm = max(next_pwm + pwm_us, world.t_us + 1) if pwm_us else 0
+            out = exp.step(CommandSample(world.t_us, *unmix(_SIM_OUTPUTS.normalise(pwm))))
         att = world.attitude
-        if att.t_us != last_att_t:
+        if att.t_us != last_att_t and att.t_us >= next_att:  # the link's attitude stream
             last_att_t = att.t_us
-            pwm = world.motor_pwm_us
-            if pwm != last_pwm:
-                last_pwm = pwm
-                out = exp.step(CommandSample(world.t_us, *unmix(_SIM_OUTPUTS.normalise(pwm))))
+            next_att += att_us
+            if next_att <= att.t_us:
+                next_att = att.t_us + att_us
             out = exp.step(AttitudeSample(att.t_us, att.q_ned_from_body))
         mc = world.mocap
         if mc is not None:

@@ -52,6 +52,7 @@ __all__ = [
     "SoiptdBox",
     "FoiptdBox",
     "LateralBox",
+    "AltitudeBox",
     "KeySetConfig",
     "KeySet",
     "build_keyset",
@@ -173,8 +174,34 @@ class LateralBox:
         return {"T_i_s": p.T1.tolist(), "T_s": p.T2.tolist(), "tau_s": p.tau.tolist()}
 
 
-Box = SoiptdBox | FoiptdBox | LateralBox
-_BOXES: dict[str, type] = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
+@dataclass(frozen=True, slots=True)
+class AltitudeBox:
+    """Altitude loop box, unit gain: the SOIPTD of eq. siso_altitude,
+    ``e^{-tau s} / ((T_prop s + 1)(T_drag s + 1) s)``, over small and heavy multirotors.
+
+    Ranges: ``T_prop`` 3-300 ms (small quads' propulsion is ~5 ms, below the ``soiptd`` box),
+    ``T_drag`` (vertical drag, ``T_lambda_z``) 0.2-3 s, total delay 0.5-50 ms (a motion-capture
+    height adds its delivery latency: the paper's Table II has 53 ms). Its own key set and
+    classifier are identified at a ``beta`` nearer 0 than the attitude's (``KeySetConfig``'s
+    ``beta_candidates``): these low-lag loops oscillate at the attitude's ``beta`` with a
+    few mm, below motion-capture noise and vertical gusts."""
+
+    T1_s: tuple[float, float] = (0.003, 0.3)  # noqa: N815 - propulsion lag T_prop
+    T2_s: tuple[float, float] = (0.2, 3.0)  # noqa: N815 - vertical drag T_drag
+    tau_s: tuple[float, float] = (0.0005, 0.05)
+    kind: str = "altitude"
+
+    def __post_init__(self) -> None:
+        _check_ranges(self, ("T1_s", "T2_s", "tau_s"))
+
+    sample = SoiptdBox.sample
+    coordinates = staticmethod(SoiptdBox.coordinates)
+    table = staticmethod(SoiptdBox.table)
+
+
+Box = SoiptdBox | FoiptdBox | LateralBox | AltitudeBox
+_BOXES: dict[str, type] = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox,
+                           "altitude": AltitudeBox}
 
 
 def _draw(rng: np.random.Generator, bounds: tuple[float, float], n: int, log: bool

@@ -22,7 +22,11 @@ x / y       ``attitude``: tilt setpoint             ``attitude``: tilt setpoint
 The relay's unit follows the injection: normalised command (``actuator``, ``thrust``), rad/s of
 body rate (``rate``) or rad of tilt (``attitude``). Each loop is paired with the classifier whose
 key-process set describes what that relay sees (:attr:`LoopPlan.classifier_kind`): ``soiptd``
-for the open-loop attitude and altitude dynamics (paper eqs. siso_attitude, siso_altitude),
+for the open-loop attitude dynamics (paper eq. siso_attitude), ``altitude`` for the altitude
+loop (eq. siso_altitude: the SOIPTD over its own box, at its own beta, -0.3: at the attitude's
+-0.8 the low-lag altitude loops oscillate with a few mm at 0.2-0.4 s, under motion-capture
+noise and vertical gusts; at -0.3, 3 cm / 0.5 s on ``small_1kg`` and 12 cm / 1.1 s on
+``heavy_4kg`` with ``h`` 0.1),
 ``rate`` for the closed rate loop times an integrator, ``lateral`` for the position behind the
 closed attitude loop (eq. siso_outer in cascade). The relay settings (``beta``, peak
 confirmation, hold-off, bias compensation, the peak band's fraction of the amplitude) and the
@@ -66,6 +70,8 @@ DEFAULT_H: dict[tuple[str, str], float] = {
 }
 _CLASSIFIER_KIND = {"actuator": "soiptd", "thrust": "soiptd", "rate": "rate",
                     "attitude": "lateral"}
+#: loops whose classifier is their own, whatever the injection
+_LOOP_CLASSIFIER = {"altitude": "altitude"}
 #: which injection each loop gets on an autopilot that takes actuator overrides, or not
 _BY_OVERRIDE = {
     True: {"altitude": "actuator", "roll": "actuator", "pitch": "actuator",
@@ -96,7 +102,7 @@ class LoopPlan:
     @property
     def classifier_kind(self) -> str:
         """The key-process set that describes what this relay sees (module docstring)."""
-        return _CLASSIFIER_KIND[self.injection]
+        return _LOOP_CLASSIFIER.get(self.loop, _CLASSIFIER_KIND[self.injection])
 
 
 def flight_plan(actuator_override: bool, loops: tuple[str, ...] | list[str] = SEQUENCE,
@@ -117,13 +123,15 @@ _classifiers: dict[str, Any] = {}
 
 
 def classifier_for(kind: str):
-    """The shipped classifier of a key-process set kind (``soiptd``, ``lateral``, ``rate``),
-    loaded once. A kind not shipped raises ``ConfigError`` naming it."""
+    """The shipped classifier of a key-process set kind (``soiptd``, ``altitude``,
+    ``lateral``, ``rate``), loaded once. A kind not shipped raises ``ConfigError`` naming it."""
     if kind not in _classifiers:
         from dynest.identification.classifier import Classifier
 
         if kind == "soiptd":
             _classifiers[kind] = Classifier.load()
+        elif kind == "altitude":
+            _classifiers[kind] = _packaged_classifier("altitude")
         elif kind == "lateral":
             from dynest.identification.lateral import lateral_classifier
 
@@ -138,6 +146,25 @@ def classifier_for(kind: str):
         else:
             raise ConfigError(f"unknown classifier kind {kind!r}")
     return _classifiers[kind]
+
+
+def _packaged_classifier(box_kind: str):
+    """The classifier shipped as ``identification/models/<box_kind>.yaml`` (package data)."""
+    from importlib import resources
+
+    import yaml
+
+    from dynest.identification.classifier import Classifier
+
+    models = resources.files("dynest.identification").joinpath("models")
+    try:
+        manifest = yaml.safe_load(models.joinpath(f"{box_kind}.yaml").read_text(encoding="utf-8"))
+        model = models.joinpath(manifest["model_file"]).read_bytes()
+    except (OSError, KeyError, TypeError, yaml.YAMLError) as exc:
+        raise ConfigError(f"cannot load the shipped {box_kind} classifier: {exc}") from exc
+    if manifest.get("box_kind") != box_kind:
+        raise ConfigError(f"models/{box_kind}.yaml is a {manifest.get('box_kind')!r} classifier")
+    return Classifier(manifest, model, f"<package>/models/{box_kind}.yaml")
 
 
 def experiment_config(plan: LoopPlan, classifier=None, **kw):

@@ -394,8 +394,10 @@ def test_flight_plan_orders_loops_and_pairs_injections():
     stock = flight_plan(actuator_override=False)
     assert tuple(p.loop for p in stock) == SEQUENCE == ("altitude", "roll", "pitch", "x", "y")
     assert [p.injection for p in stock] == ["thrust", "rate", "rate", "attitude", "attitude"]
-    assert [p.classifier_kind for p in stock] == ["soiptd", "rate", "rate", "lateral",
+    assert [p.classifier_kind for p in stock] == ["altitude", "rate", "rate", "lateral",
                                                   "lateral"]
+    assert [p.classifier_kind for p in flight_plan(actuator_override=True)] == [
+        "altitude", "soiptd", "soiptd", "lateral", "lateral"]
     sim = flight_plan(actuator_override=True, loops=["y", "roll"], h={"roll": 0.07})
     assert [(p.loop, p.injection, p.h) for p in sim] == [("roll", "actuator", 0.07),
                                                          ("y", "attitude", 0.1)]

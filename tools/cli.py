@@ -683,9 +683,10 @@ def build_parser() -> argparse.ArgumentParser:
                             "replacing the shipped classifiers")
     p_train.add_argument("--cache", metavar="DIR",
                          help="key-set cache (default ~/.cache/dynest/keysets)")
-    p_train.add_argument("--kind", choices=("soiptd", "foiptd", "lateral", "all"),
+    p_train.add_argument("--kind", choices=("soiptd", "foiptd", "lateral", "altitude", "all"),
                          help="train one box only (default: soiptd, plus the degenerate "
-                              "foiptd note; lateral: the cascade with the closed inner loop)")
+                              "foiptd note; lateral: the cascade with the closed inner loop; "
+                              "altitude: the altitude loop at its own beta)")
     p_train.set_defaults(func=_cmd_train)
     return parser
 

@@ -80,7 +80,12 @@ RELEASE_WATCH_S = 4.0  # simulated seconds watched after the release (the hand-b
 _clf_cache: dict[str, Any] = {}
 
 
-def _classifier():
+def _classifier(loop: str = ""):
+    """The SOIPTD classifier, or the plan's own for the altitude loop."""
+    if loop == "altitude":
+        from dynest.identification.plan import classifier_for
+
+        return classifier_for("altitude")
     if "clf" not in _clf_cache:
         from dynest.identification.classifier import Classifier
 
@@ -103,10 +108,11 @@ def _world_config(preset: str, seed: int, calm: bool = False):
 def experiment_config(loop: str, h: float | None = None, classifier=None, **kw):
     """The product's experiment of ``loop`` on the actuator-override path
     (:func:`dynest.identification.plan.experiment_config`), matched to ``classifier``'s
-    manifest (default: the SOIPTD classifier, for every loop as before)."""
+    manifest (default: the altitude classifier for altitude, the SOIPTD classifier for the
+    other loops)."""
     plan = next(p for p in flight_plan(actuator_override=True) if p.loop == loop)
     plan = LoopPlan(loop, plan.injection, float(h or plan.h))
-    return plan_experiment_config(plan, classifier or _classifier(), **kw)
+    return plan_experiment_config(plan, classifier or _classifier(loop), **kw)
 
 
 @dataclasses.dataclass
@@ -223,12 +229,13 @@ def run_loop(preset: str, loop: str, *, seed: int = 0, h: float | None = None,
 
 
 def identify_record(record, classifier=None, config=None):
-    """The shipped SOIPTD identification of a recorded run's window (``identify_loop``)."""
+    """The shipped SOIPTD identification of a recorded run's window (``identify_loop``;
+    altitude: with the altitude classifier)."""
     from dynest.identification.identify import IdentifyConfig, identify_loop
 
     y, u, sign = record.window()
     return identify_loop(y, u, record.dt_s, record.relay, sign=sign,
-                         classifier=classifier or _classifier(),
+                         classifier=classifier or _classifier(record.loop),
                          config=config or IdentifyConfig())
 
 

@@ -43,6 +43,7 @@ from dynest.identification.cycles import (
     up_switches,
 )
 from dynest.identification.keyset import (
+    AltitudeBox,
     FoiptdBox,
     KeySet,
     LateralBox,
@@ -138,7 +139,8 @@ def draw_processes(keys: KeySet, n: int, rng: np.random.Generator, cfg: DataConf
         return np.clip(t * scale * np.exp(rng.normal(0.0, cfg.near_key_spread, n_near)),
                        *bounds)
 
-    if isinstance(box, SoiptdBox | LateralBox):  # lateral: SOIPTD-shaped, T1 = T_i, T2 = T
+    # lateral: SOIPTD-shaped, T1 = T_i, T2 = T; altitude: the SOIPTD over its own box
+    if isinstance(box, SoiptdBox | LateralBox | AltitudeBox):
         t1, t2 = jiggle(kp.T1, box.T1_s), jiggle(kp.T2, box.T2_s)
         near = SoiptdBatch.of(1.0, np.minimum(t1, t2), np.maximum(t1, t2),
                               jiggle(kp.tau, box.tau_s))

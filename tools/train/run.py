@@ -1,6 +1,8 @@
 """``dynest train``: key sets -> simulated cycles -> network -> ONNX + manifest, per box.
 
-Boxes by kind (``run_training(kind=...)``, CLI ``--kind``): ``soiptd`` (attitude, altitude),
+Boxes by kind (``run_training(kind=...)``, CLI ``--kind``): ``soiptd`` (attitude),
+``altitude`` (the altitude loop's SOIPTD box at its own beta,
+:class:`~dynest.identification.keyset.AltitudeBox`),
 ``foiptd`` (bare lateral FOIPTD: a degenerate one-class set, nothing shipped), ``lateral``
 (the FOIPTD behind the closed inner loop, :class:`~dynest.identification.keyset.LateralBox`),
 ``all``. No kind: the plan's default boxes (``soiptd`` and ``foiptd``, as before).
@@ -25,6 +27,7 @@ import numpy as np
 import yaml
 
 from dynest.identification.keyset import (
+    AltitudeBox,
     FoiptdBox,
     KeySet,
     KeySetConfig,
@@ -33,6 +36,7 @@ from dynest.identification.keyset import (
     build_keyset,
     save_keyset,
 )
+from dynest.identification.cycles import CycleConfig
 from dynest.identification.processes import SoiptdBatch
 from dynest.tools.train.data import CycleSet, DataConfig, generate
 from dynest.tools.train.model import NetConfig, evaluate, export_onnx, predict, soft_targets, train
@@ -43,12 +47,25 @@ __all__ = ["MANIFEST_FORMAT", "KINDS", "DEFAULT_OUT", "PACKAGE_MODELS", "TrainPl
 MANIFEST_FORMAT = "dynest-classifier/1"
 PACKAGE_MODELS = Path(__file__).resolve().parents[2] / "identification" / "models"
 DEFAULT_OUT = Path("dynest-models")  # relative to the working directory
-BOXES = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
+BOXES = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox,
+         "altitude": AltitudeBox}
 KINDS = (*BOXES, "all")  # the CLI's --kind choices
 # lateral: K = g T (m/s per rad, T 0.2-6 s); the relay commands a tilt angle of 0.05-0.2 rad
 # (position relays in flight configs: 0.1-0.2). Both only set units (the features are
 # amplitude-normalised), recorded in the manifest's training ranges
 _LATERAL_DATA = {"gain_range": (2.0, 60.0), "h_range": (0.05, 0.2)}
+# altitude: K = thrust per collective / mass, 5-100 (m/s^2 per unit collective: hover at
+# 0.2-0.8 of full thrust); collective relays 0.04-0.15. Units only, as for lateral
+# Steadiness looser than soiptd's (vertical gusts move a cycle's period and amplitude by
+# 5-10 % on the simulated vehicles): the identification averages the steady cycles instead
+_ALTITUDE_DATA = {"gain_range": (5.0, 100.0), "h_range": (0.04, 0.15), "noise_max": 0.03,
+                  "features": CycleConfig(steady_cycles=2, period_tolerance=0.12,
+                                          amplitude_tolerance=0.25, skip_cycles=3,
+                                          length=200, per_cycle=True)}
+# the altitude key set's beta: ALTITUDE_BETA fixed (not the min-max over the candidates, which
+# wants beta <= -0.8): the phase -197 deg puts the oscillation of these low-lag loops at
+# 10x the amplitude of the attitude's beta (see identification/models/README.md)
+ALTITUDE_BETA = -0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,10 +83,19 @@ class TrainPlan:
                    data=DataConfig(processes=300), net=NetConfig(epochs=10))
 
     def data_for(self, box) -> DataConfig:
-        """The data configuration of one box (lateral: its gain and relay ranges)."""
+        """The data configuration of one box (lateral, altitude: their gain and relay
+        ranges)."""
         if isinstance(box, LateralBox):
             return dataclasses.replace(self.data, **_LATERAL_DATA)
+        if isinstance(box, AltitudeBox):
+            return dataclasses.replace(self.data, **_ALTITUDE_DATA)
         return self.data
+
+    def keyset_for(self, box) -> KeySetConfig:
+        """The key-set configuration of one box (altitude: its fixed beta)."""
+        if isinstance(box, AltitudeBox):
+            return dataclasses.replace(self.keyset, beta_candidates=(ALTITUDE_BETA,))
+        return self.keyset
 
     def with_kind(self, kind: str | None) -> TrainPlan:
         """The plan restricted to one kind (``all``: every box; ``None``: unchanged)."""
@@ -150,7 +176,8 @@ def _per_run(prob: np.ndarray, process: np.ndarray, j: np.ndarray, j_max: float)
 def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
               say: Callable[[str], None]) -> dict:
     t0 = time.perf_counter()
-    keys = build_keyset(box, plan.keyset, cache_dir=cache_dir, progress=say)
+    kcfg = plan.keyset_for(box)
+    keys = build_keyset(box, kcfg, cache_dir=cache_dir, progress=say)
     say(f"[{box.kind}] {len(keys)} classes, coverage {keys.coverage['within_fraction']:.3f}")
     t_keys = time.perf_counter() - t0
     if len(keys) < 2:
@@ -185,7 +212,7 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
     check = _onnx_check(onnx_path, data.x[ho], prob_ho)
     held = {"x": data.x[ho[:64]], "label": data.label[ho[:64]], "j": jrows[ho[:64]]}
     np.savez_compressed(out_dir / f"{box.kind}_heldout_sample.npz", **held)
-    save_keyset(keys, out_dir / f"{box.kind}_keyset.npz", plan.keyset)
+    save_keyset(keys, out_dir / f"{box.kind}_keyset.npz", kcfg)
     feats = data.features if hasattr(data, "features") else dcfg.features
     form = "soiptd" if isinstance(keys.processes, SoiptdBatch) else "foiptd"
     manifest = {
@@ -232,12 +259,13 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
 def run_training(out_dir: str | Path | None = None, *, quick: bool = False,
                  cache_dir: str | Path | None = None,
                  progress: Callable[[str], None] = print,
-                 kind: str | None = None) -> list[dict]:
+                 kind: str | None = None, plan: TrainPlan | None = None) -> list[dict]:
     """Train every box of the plan (``kind``: only that box, see the module docstring);
     ONNX models and manifests into ``out_dir`` (default ``./dynest-models``; the shipped
     models are replaced only when ``out_dir`` is :data:`PACKAGE_MODELS` explicitly). Load a
-    result with ``Classifier.load(out_dir / "soiptd.yaml")``."""
-    plan = (TrainPlan.quick() if quick else TrainPlan()).with_kind(kind)
+    result with ``Classifier.load(out_dir / "soiptd.yaml")``. ``plan`` replaces the default
+    (or quick) plan."""
+    plan = (plan or (TrainPlan.quick() if quick else TrainPlan())).with_kind(kind)
     out = Path(out_dir) if out_dir is not None else DEFAULT_OUT
     cache = (Path(cache_dir) if cache_dir is not None
              else Path.home() / ".cache" / "dynest" / "keysets")

@@ -72,6 +72,13 @@ _CLASSIFIER_KIND = {"actuator": "soiptd", "thrust": "soiptd", "rate": "rate",
                     "attitude": "lateral"}
 #: loops whose classifier is their own, whatever the injection
 _LOOP_CLASSIFIER = {"altitude": "altitude"}
+#: per-loop experiment settings: altitude records 8 cycles past the steady one, so that the
+#: identification averages ~10 cycles (vertical gusts move each one's shape by 5-10 %)
+_EXPERIMENT_KW: dict[str, dict[str, Any]] = {"altitude": {"cycles_after_steady": 8}}
+#: per-loop identification settings: altitude's shape check (median over the steady cycles
+#: of each one's RMS from the class model) at 0.1: measured 0.06-0.08 in the default world's
+#: vertical gusts on the simulated vehicles, whose loops are SOIPTDs of the box
+_IDENTIFY_KW: dict[str, dict[str, Any]] = {"altitude": {"shape_tolerance": 0.1}}
 #: which injection each loop gets on an autopilot that takes actuator overrides, or not
 _BY_OVERRIDE = {
     True: {"altitude": "actuator", "roll": "actuator", "pitch": "actuator",
@@ -175,6 +182,7 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
 
     clf = classifier if classifier is not None else classifier_for(plan.classifier_kind)
     relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(plan.h), peak_noise_band=0.0)
+    kw = {**_EXPERIMENT_KW.get(plan.loop, {}), **kw}
     return ExperimentConfig.for_loop(plan.loop, relay, injection=plan.injection,
                                      rate_hz=clf.sample_rate_hz, cycles=clf.feature_config,
                                      peak_band_fraction=clf.peak_band_fraction, **kw)
@@ -234,9 +242,10 @@ def identify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
             raise IdentificationError(
                 "the open-loop model behind the closed rate loop is not recovered yet "
                 "(roll / pitch through body-rate setpoints)")
-        from dynest.identification.identify import identify_loop
+        from dynest.identification.identify import IdentifyConfig, identify_loop
 
-        ident = identify_loop(y, u, record.dt_s, record.relay, sign=sign, classifier=clf)
+        ident = identify_loop(y, u, record.dt_s, record.relay, sign=sign, classifier=clf,
+                              config=IdentifyConfig(**_IDENTIFY_KW.get(plan.loop, {})))
         m = ident.model
         model = SoiptdModel(record.loop_sign * m.K, m.T_prop_s, m.T_drag_s, m.tau_s)
         return LoopOutcome(ok=True, model=model, identified=ident, **base)

@@ -126,8 +126,18 @@ def test_plan_by_kind_keeps_the_default_and_selects_the_lateral_box():
     assert plan.with_kind(None) == plan  # default unchanged: soiptd (+ the foiptd note)
     assert [b.kind for b in plan.boxes] == ["soiptd", "foiptd"]
     assert plan.with_kind("lateral").boxes == (LateralBox(),)
-    assert [b.kind for b in plan.with_kind("all").boxes] == ["soiptd", "foiptd", "lateral"]
-    assert set(KINDS) == {"soiptd", "foiptd", "lateral", "all"}
+    assert [b.kind for b in plan.with_kind("all").boxes] == ["soiptd", "foiptd", "lateral",
+                                                             "altitude"]
+    assert set(KINDS) == {"soiptd", "foiptd", "lateral", "altitude", "all"}
+    from dynest.identification.keyset import AltitudeBox
+    from dynest.tools.train.run import ALTITUDE_BETA
+
+    alt = plan.with_kind("altitude")
+    assert alt.boxes == (AltitudeBox(),)
+    assert alt.keyset_for(AltitudeBox()).beta_candidates == (ALTITUDE_BETA,)
+    assert plan.keyset_for(LateralBox()) == plan.keyset  # other boxes: the plan's min-max
+    assert plan.data_for(AltitudeBox()).features.amplitude_tolerance > \
+        plan.data.features.amplitude_tolerance
     lat = plan.data_for(LateralBox())
     assert lat.gain_range != plan.data.gain_range and lat.processes == plan.data.processes
     assert plan.data_for(SoiptdBox()) == plan.data == plan.data_for(FoiptdBox())

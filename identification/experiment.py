@@ -248,6 +248,12 @@ class ExperimentConfig:
     # the service holds the altitude (thrust of Rate/AttitudeSetpoint) where the autopilot
     # does not: None = thrust None (the autopilot holds the height)
     altitude_hold: AltitudeHold | None = None
+    # x / y: done after excite_budget_s of excitation once budget_min_cycles complete relay
+    # cycles are in, steady or not (in gusts the position cycles of a relay on a near double
+    # integrator rarely agree; identification.lateral_fit needs no steady cycles); done
+    # earlier when steady. 0 = off (done only when steady)
+    excite_budget_s: float = 0.0
+    budget_min_cycles: int = 4
     # the release's hold: where the vehicle stops from its velocity at release, assuming
     # the autopilot's position P loop (about 1 / s on ArduPilot and PX4): pos + v * this
     release_stop_s: float = 1.0
@@ -280,10 +286,14 @@ class ExperimentConfig:
             raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
         for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s",
                      "drift_hold_kp", "drift_hold_kd", "drift_hold_max_rad", "release_stop_s",
-                     "drift_hold_tc_s"):
+                     "drift_hold_tc_s", "excite_budget_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"experiment.{name} must be finite and >= 0, got {v!r}")
+        if self.excite_budget_s > 0 and self.loop not in LATERAL_LOOPS:
+            raise ConfigError("experiment.excite_budget_s is for the lateral loops (x, y)")
+        if self.budget_min_cycles < 2:
+            raise ConfigError("experiment.budget_min_cycles must be >= 2")
         if self.altitude_hold is not None:
             if not isinstance(self.altitude_hold, AltitudeHold):
                 raise ConfigError("experiment.altitude_hold must be an AltitudeHold or None")
@@ -406,6 +416,10 @@ class ExperimentRecord:
     output_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     command_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
     gyro_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
+    # x / y: (t_us, roll, pitch) of the attitude estimate during the excitation (the
+    # lateral fit's inner-loop output and the tilt that drives the position)
+    tilt_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    budget_done: bool = False  # x / y: ended by excite_budget_s (not by steady cycles)
 
     def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
         """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
@@ -462,6 +476,8 @@ class MrftExperiment:
         self._out_series: list[tuple[float, float]] = []
         self._cmd_series: list[tuple[float, float, float, float]] = []
         self._gyro_series: list[tuple[float, float, float, float]] = []
+        self._tilt_series: list[tuple[float, float, float]] = []
+        self._budget_done = False
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
         self._relay: MrftBatch | None = None
@@ -585,8 +601,11 @@ class MrftExperiment:
         if tilt > self.config.envelope.max_angle_rad:
             return self._abort(f"tilt {math.degrees(tilt):.1f} deg beyond the envelope "
                                f"{math.degrees(self.config.envelope.max_angle_rad):.1f} deg")
-        if self.loop in LATERAL_LOOPS and self.phase == Phase.SETTLE:
-            self._tilt.append((int(s.t_us), att[0], att[1]))
+        if self.loop in LATERAL_LOOPS:
+            if self.phase == Phase.SETTLE:
+                self._tilt.append((int(s.t_us), att[0], att[1]))
+            elif self.phase == Phase.EXCITE:
+                self._tilt_series.append((float(s.t_us), att[0], att[1]))
         if self.loop in ATTITUDE_LOOPS:
             return self._on_output(int(s.t_us), att[0] if self.loop == "roll" else att[1])
         return self._check_stale(int(s.t_us))
@@ -842,6 +861,16 @@ class MrftExperiment:
         if relay.abort[0]:
             return self._abort(f"relay aborted: {relay.abort_reasons[0]}")
         self._out = self._command(u)
+        if (c.excite_budget_s > 0 and self._k * self.dt_s >= c.excite_budget_s
+                and self._cycles_seen >= c.budget_min_cycles):
+            # a budget-ended window: from the first cycle on (start-up included; the fit
+            # skips what it needs)
+            self.phase = Phase.DONE
+            self.reason = ""
+            self._budget_done = True
+            self._win_cycle = 0
+            self._out = self._release("")
+            return self._out
         if self._cycles_seen >= c.max_excite_cycles:
             return self._abort(f"no {c.cycles_after_steady + 1} steady cycles in a row after "
                                f"{self._cycles_seen} relay cycles (disturbed or not periodic)")
@@ -1001,4 +1030,6 @@ class MrftExperiment:
             injection=self.injection,
             output_series=np.asarray(self._out_series, dtype=float).reshape(-1, 2),
             command_series=np.asarray(self._cmd_series, dtype=float).reshape(-1, 4),
-            gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4))
+            gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4),
+            tilt_series=np.asarray(self._tilt_series, dtype=float).reshape(-1, 3),
+            budget_done=self._budget_done)

@@ -41,6 +41,13 @@ from dynest.identification.identify import (
     Provenance,
     identify_loop,
 )
+from dynest.identification.lateral_fit import (
+    InnerLoopFit,
+    LateralFitConfig,
+    TranslationFit,
+    fit_inner_loop,
+    fit_translation,
+)
 from dynest.identification.parameters import FoiptdModel, SoiptdModel
 from dynest.identification.relay import MrftConfig
 
@@ -48,6 +55,8 @@ __all__ = [
     "BOX_KIND",
     "GAIN_SIGN",
     "IdentifiedLateral",
+    "LateralFitProvenance",
+    "identify_lateral_fit",
     "identify_lateral_loop",
     "lateral_classifier",
     "load_lateral_classifier",
@@ -124,7 +133,10 @@ class IdentifiedLateral:
     cascade: SoiptdModel  # the identified process |K| e^{-tau s}/((T_i s+1)(T s+1) s)
     gain_sign: int
     controller: PdController  # the class's optimal PD, on the positive-gain loop
-    provenance: Provenance
+    provenance: Provenance | LateralFitProvenance
+    # which parameters the data pinned (the fit route; None: the class route, all from
+    # the class); a False one is a stand-in for control, not a measurement
+    observed: dict | None = None
 
     def to_mapping(self) -> dict:
         """Plain YAML-ready mapping; ``model`` is the parameters-file entry of the axis."""
@@ -169,3 +181,94 @@ def identify_lateral_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftCo
     return IdentifiedLateral(model=FoiptdModel(gain_sign * m.K, t, m.tau_s), inner_lag_s=t_i,
                              cascade=SoiptdModel(m.K, t_i, t, m.tau_s), gain_sign=gain_sign,
                              controller=out.controller, provenance=out.provenance)
+
+
+# --------------------------------------------------------------- the fit route (no classes)
+@dataclass(frozen=True, slots=True)
+class LateralFitProvenance:
+    """Where a fitted lateral model came from (:func:`identify_lateral_fit`); the fields the
+    status and the benches read of a class provenance, plus both fits."""
+
+    inner: InnerLoopFit
+    translation: TranslationFit
+    observed: dict
+    cycles_used: int  # relay cycles fitted
+    period_s: float  # median over them
+    amplitude: float  # median half peak-to-peak of the position, m
+    budget_done: bool  # the experiment ended on its excitation budget (not steady)
+    method: str = "fit"
+    classifier: str = ""
+    class_index: int = -1  # no class: fitted
+    cycle_classes: tuple[int, ...] = ()
+    agreement: float = math.nan
+    cycles_to_steady: int = 0
+
+
+def identify_lateral_fit(record, *, beta: float | None = None,
+                         config: LateralFitConfig = LateralFitConfig()  # noqa: B008
+                         ) -> IdentifiedLateral:
+    """Identify a lateral loop from its :class:`~dynest.identification.experiment.
+    ExperimentRecord` by the two fits of :mod:`~dynest.identification.lateral_fit` (no
+    steady cycles needed): the closed attitude loop from the commanded to the measured tilt,
+    ``K / T`` and ``T`` from the measured tilt to the position. ``T`` not observed: the
+    model takes ``config.t_unobserved_s`` and ``observed["T_s"]`` (and ``["K"]``, ``K =
+    (K / T) T``) is False. The controller is the optimal PD (beta ``beta``, default the
+    record's relay's) of the cascade ``|K| k_i e^{-(tau_i + tau_p) s} / ((T_i s + 1)(T s +
+    1) s)``. Refusals are :class:`IdentificationError` with the reason."""
+    from dynest.identification.keyset import sorted_optimal_pd
+    from dynest.identification.processes import SoiptdBatch
+    from dynest.identification.tuning import TuningConfig
+
+    if record.loop not in GAIN_SIGN:
+        raise IdentificationError(f"not a lateral record (loop {record.loop!r})")
+    tilt = np.asarray(record.tilt_series, dtype=float)
+    out = np.asarray(record.output_series, dtype=float)
+    if tilt.shape[0] < 10 or out.shape[0] < 10:
+        raise IdentificationError("the record has no tilt or position series (x / y need both)")
+    sign = np.asarray(record.sign)
+    ups = np.nonzero((sign[:-1] < 0) & (sign[1:] > 0))[0] + 1
+    ups = ups[config.skip_cycles:]
+    if ups.size < config.min_cycles + 1:
+        raise IdentificationError(f"{max(0, ups.size - 1)} relay cycles after the start-up; "
+                                  f"the lateral fit needs {config.min_cycles}")
+    t_grid0 = record.t_start_us * 1e-6
+    t_cmd = t_grid0 + np.arange(record.u.size) * record.dt_s
+    cmd = record.trim + record.loop_sign * np.asarray(record.u, dtype=float)
+    col = 2 if record.loop == "x" else 1  # pitch drives x, roll drives y
+    t_tilt = tilt[:, 0] * 1e-6
+    inner = fit_inner_loop(t_cmd, cmd, t_tilt, tilt[:, col], config)
+    bounds = t_grid0 + ups * record.dt_s
+    tr = fit_translation(t_tilt, tilt[:, col], out[:, 0] * 1e-6, out[:, 1], bounds, config)
+    gain_sign = GAIN_SIGN[record.loop]
+    rel_k = tr.kappa_observed_rel_se
+    if not (tr.kappa * gain_sign > 0 and rel_k <= config.max_rel_se):
+        raise IdentificationError(
+            f"K / T not observed: {tr.kappa:.3g} m/s^2 per rad, relative standard error "
+            f"{rel_k:.2g} (limit {config.max_rel_se:g}; sign expected {gain_sign:+d})")
+    t_seen = tr.t_rel_se <= config.max_rel_se
+    t_c = 1.0 / tr.inv_t if t_seen else config.t_unobserved_s
+    observed = {"K_over_T": True, "T_s": bool(t_seen), "K": bool(t_seen),
+                "inner_lag_s": bool(inner.std_errors.get("lag_s", math.inf)
+                                    <= config.max_rel_se * inner.lag_s)}
+    tau = inner.delay_s + tr.latency_s
+    k_casc = abs(tr.kappa) * inner.gain * t_c
+    t1, t2 = sorted((inner.lag_s, t_c))
+    cascade = SoiptdModel(k_casc, t1, t2, max(tau, 1e-4))
+    b = float(record.relay.beta if beta is None else beta)
+    pd = sorted_optimal_pd(SoiptdBatch.from_models([cascade]), TuningConfig(
+        beta_distinguishing=b))
+    if not (math.isfinite(float(pd.kc[0])) and float(pd.kc[0]) > 0):
+        raise IdentificationError("no stabilising PD for the fitted cascade")
+    ctrl = PdController(kc=float(pd.kc[0]), td_s=float(pd.td_s[0]), kc_n=float(pd.kc_n[0]),
+                        td_n=float(pd.td_n[0]), beta=float(pd.beta[0]),
+                        phase_margin_deg=math.degrees(float(pd.phase_margin_rad[0])))
+    per = np.diff(ups) * record.dt_s
+    y = np.asarray(record.y)
+    amps = [0.5 * float(np.ptp(y[a:c])) for a, c in zip(ups[:-1], ups[1:], strict=True)]
+    prov = LateralFitProvenance(inner=inner, translation=tr, observed=observed,
+                                cycles_used=int(ups.size - 1), period_s=float(np.median(per)),
+                                amplitude=float(np.median(amps)),
+                                budget_done=bool(getattr(record, "budget_done", False)))
+    return IdentifiedLateral(model=FoiptdModel(tr.kappa * t_c, t_c, max(tau, 1e-4)),
+                             inner_lag_s=inner.lag_s, cascade=cascade, gain_sign=gain_sign,
+                             controller=ctrl, provenance=prov, observed=observed)

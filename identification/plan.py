@@ -64,6 +64,10 @@ DEFAULT_H: dict[tuple[str, str], float] = {
     ("roll", "rate"): 0.5, ("pitch", "rate"): 0.5,
     ("x", "attitude"): 0.1, ("y", "attitude"): 0.1,
 }
+#: x / y: seconds of excitation after which the lateral relay ends, steady or not, and its
+#: record goes to the lateral fit (identification.lateral_fit): in gusts the position cycles
+#: of the relay rarely become steady; the issue's budget is 60 s for five loops
+LATERAL_EXCITE_BUDGET_S = 8.0
 _CLASSIFIER_KIND = {"actuator": "soiptd", "thrust": "soiptd", "rate": "rate",
                     "attitude": "lateral"}
 #: which injection each loop gets on an autopilot that takes actuator overrides, or not
@@ -148,6 +152,8 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
 
     clf = classifier if classifier is not None else classifier_for(plan.classifier_kind)
     relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(plan.h), peak_noise_band=0.0)
+    if plan.loop in ("x", "y"):
+        kw.setdefault("excite_budget_s", LATERAL_EXCITE_BUDGET_S)
     return ExperimentConfig.for_loop(plan.loop, relay, injection=plan.injection,
                                      rate_hz=clf.sample_rate_hz, cycles=clf.feature_config,
                                      peak_band_fraction=clf.peak_band_fraction, **kw)
@@ -175,6 +181,9 @@ class LoopOutcome:
             out["reason"] = self.reason
         if self.model is not None:
             out["model"] = {k: float(getattr(self.model, k)) for k in self.model.__slots__}
+        obs = getattr(self.identified, "observed", None)
+        if obs is not None:  # a parameter the data did not pin is a stand-in, not measured
+            out["observed"] = dict(obs)
         pv = getattr(self.identified, "provenance", None)
         if pv is not None:
             out.update(class_index=int(pv.class_index), agreement=float(pv.agreement),
@@ -197,11 +206,11 @@ def identify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
         clf = classifier if classifier is not None else classifier_for(plan.classifier_kind)
         y, u, sign = record.window()
         if plan.classifier_kind == "lateral":
-            from dynest.identification.lateral import identify_lateral_loop
+            # the fit route (no steady cycles needed; identification.lateral_fit): the
+            # closed attitude loop from the tilt, K / T from tilt to position
+            from dynest.identification.lateral import identify_lateral_fit
 
-            ident = identify_lateral_loop(record.loop_sign * y, u, record.dt_s, record.relay,
-                                          gain_sign=record.loop_sign, sign=sign,
-                                          classifier=clf)
+            ident = identify_lateral_fit(record, beta=clf.beta)
             return LoopOutcome(ok=True, model=ident.model, identified=ident, **base)
         if plan.classifier_kind == "rate":
             raise IdentificationError(

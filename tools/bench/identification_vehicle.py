@@ -67,7 +67,8 @@ from dynest.tools.bench.identification import _finite_or_none, j_both_vs_true
 _SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the simulated vehicle's PWM range
 
 __all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record", "refine_record",
-           "identify_lateral_record", "bench_vehicle_identification", "format_report"]
+           "identify_lateral_record", "identify_lateral_class_record",
+           "bench_vehicle_identification", "format_report"]
 
 PRESETS = ("small_1kg", "heavy_4kg")
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
@@ -233,6 +234,16 @@ def identify_record(record, classifier=None, config=None):
 
 
 def identify_lateral_record(record, classifier=None, config=None):
+    """A lateral run as the product identifies it (:func:`dynest.identification.plan.
+    identify_record`): the lateral fit (:func:`dynest.identification.lateral.
+    identify_lateral_fit`; no steady cycles needed), the controller at the lateral
+    classifier's beta. ``classifier``, ``config``: ignored (the class route's)."""
+    from dynest.identification.lateral import identify_lateral_fit, lateral_classifier
+
+    return identify_lateral_fit(record, beta=lateral_classifier().beta)
+
+
+def identify_lateral_class_record(record, classifier=None, config=None):
     """A lateral run through the dedicated lateral classifier
     (:func:`dynest.identification.lateral.identify_lateral_loop`): the swap-in for
     :func:`identify_record` on x / y (``bench_vehicle_identification(lateral_identify=...)``).
@@ -257,6 +268,7 @@ def _lateral_manifest_classifier():
 
 # the relay of an x / y run must match the classifier that will identify it (its manifest)
 identify_lateral_record.manifest_classifier = _lateral_manifest_classifier  # type: ignore[attr-defined]
+identify_lateral_class_record.manifest_classifier = _lateral_manifest_classifier  # type: ignore[attr-defined]
 
 
 # ---------------------------------------------------------------------- the benchmark

@@ -108,6 +108,7 @@ from dynest.companion.samples import (
 )
 from dynest.filters.quat import euler_from_quat, quat_from_euler
 from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
+from dynest.identification.lateral_observer import LateralObserver
 from dynest.identification.relay import MrftBatch, MrftConfig
 
 __all__ = [
@@ -248,12 +249,20 @@ class ExperimentConfig:
     # the service holds the altitude (thrust of Rate/AttitudeSetpoint) where the autopilot
     # does not: None = thrust None (the autopilot holds the height)
     altitude_hold: AltitudeHold | None = None
-    # x / y: done after excite_budget_s of excitation once budget_min_cycles complete relay
-    # cycles are in, steady or not (in gusts the position cycles of a relay on a near double
-    # integrator rarely agree; identification.lateral_fit needs no steady cycles); done
-    # earlier when steady. 0 = off (done only when steady)
+    # x / y: done at the first cycle end after excite_budget_s of excitation (at 1.5 times
+    # it without one) once budget_min_cycles complete relay cycles are in, steady or not (in
+    # gusts the position cycles of a relay on a near double integrator rarely agree;
+    # identification.lateral_fit needs no steady cycles); done earlier when steady. 0 = off
     excite_budget_s: float = 0.0
     budget_min_cycles: int = 4
+    # x / y: cancel the gusts on the relay's tilt: the disturbance observer's
+    # (identification.lateral_observer, this bandwidth; 0 = off) acceleration beyond what the
+    # trim balances, at most disturbance_ff_max_rad of tilt
+    disturbance_ff_bw_rad_s: float = 0.0
+    disturbance_ff_max_rad: float = 0.15
+    # x / y: the relay axis' tilt command stays this far inside envelope.max_angle_rad (the
+    # attitude loop overshoots a step a little; the envelope aborts on the measured tilt)
+    tilt_command_margin_rad: float = 0.03
     # the release's hold: where the vehicle stops from its velocity at release, assuming
     # the autopilot's position P loop (about 1 / s on ArduPilot and PX4): pos + v * this
     release_stop_s: float = 1.0
@@ -286,12 +295,15 @@ class ExperimentConfig:
             raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
         for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s",
                      "drift_hold_kp", "drift_hold_kd", "drift_hold_max_rad", "release_stop_s",
-                     "drift_hold_tc_s", "excite_budget_s"):
+                     "drift_hold_tc_s", "excite_budget_s", "disturbance_ff_bw_rad_s",
+                     "disturbance_ff_max_rad", "tilt_command_margin_rad"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"experiment.{name} must be finite and >= 0, got {v!r}")
-        if self.excite_budget_s > 0 and self.loop not in LATERAL_LOOPS:
-            raise ConfigError("experiment.excite_budget_s is for the lateral loops (x, y)")
+        if (self.excite_budget_s > 0 or self.disturbance_ff_bw_rad_s > 0) and \
+                self.loop not in LATERAL_LOOPS:
+            raise ConfigError("experiment.excite_budget_s and disturbance_ff_bw_rad_s are for "
+                              "the lateral loops (x, y)")
         if self.budget_min_cycles < 2:
             raise ConfigError("experiment.budget_min_cycles must be >= 2")
         if self.altitude_hold is not None:
@@ -420,6 +432,10 @@ class ExperimentRecord:
     # lateral fit's inner-loop output and the tilt that drives the position)
     tilt_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
     budget_done: bool = False  # x / y: ended by excite_budget_s (not by steady cycles)
+    # x / y: (t_us, tilt) the relay axis' tilt command (trim + loop_sign u + the gust
+    # feedforward, clamped) at the stamp of each sample that set it: the lateral fit's
+    # inner-loop input, a staircase
+    applied_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
 
     def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
         """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
@@ -478,6 +494,15 @@ class MrftExperiment:
         self._gyro_series: list[tuple[float, float, float, float]] = []
         self._tilt_series: list[tuple[float, float, float]] = []
         self._budget_done = False
+        self._applied: list[tuple[float, float]] = []  # (t_us, relay axis tilt command)
+        self._last_tilt = 0.0
+        # x / y gust feedforward (config.disturbance_ff_bw_rad_s > 0)
+        self._obs: LateralObserver | None = None
+        if c.loop in LATERAL_LOOPS and c.disturbance_ff_bw_rad_s > 0:
+            self._obs = LateralObserver(0 if c.loop == "x" else 1, c.disturbance_ff_bw_rad_s)
+        self._d0 = 0.0  # the disturbance the trim balances
+        self._ff = 0.0  # feedforward tilt on the relay axis, rad
+        self._max_ff = 0.0
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
         self._relay: MrftBatch | None = None
@@ -606,6 +631,8 @@ class MrftExperiment:
                 self._tilt.append((int(s.t_us), att[0], att[1]))
             elif self.phase == Phase.EXCITE:
                 self._tilt_series.append((float(s.t_us), att[0], att[1]))
+            if self._obs is not None:
+                self._obs.on_attitude(int(s.t_us), tuple(c / n for c in q))
         if self.loop in ATTITUDE_LOOPS:
             return self._on_output(int(s.t_us), att[0] if self.loop == "roll" else att[1])
         return self._check_stale(int(s.t_us))
@@ -641,8 +668,22 @@ class MrftExperiment:
         if self.loop == "altitude":
             return self._on_output(int(s.t_us), -p[2])
         if self.loop in LATERAL_LOOPS:
+            if self._obs is not None:
+                self._obs.on_position(int(s.t_us), p[self._obs.axis])
+                self._update_ff()
             return self._on_output(int(s.t_us), p[0] if self.loop == "x" else p[1])
         return self._check_stale(int(s.t_us))
+
+    def _update_ff(self) -> None:
+        """The gust feedforward: the tilt that cancels the observer's disturbance beyond
+        what the trim's lean balances (+pitch accelerates -x, +roll accelerates +y)."""
+        if self.phase != Phase.EXCITE or self._obs is None:
+            return
+        dd = self._obs.disturbance - self._d0  # wanted: -dd of acceleration
+        ff = dd / _G if self.loop == "x" else -dd / _G
+        lim = self.config.disturbance_ff_max_rad
+        self._ff = lim if ff > lim else (-lim if ff < -lim else ff)
+        self._max_ff = max(self._max_ff, abs(self._ff))
 
     def _on_command(self, s: CommandSample) -> Setpoint:
         if self.phase == Phase.EXCITE:
@@ -823,6 +864,8 @@ class MrftExperiment:
         self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
         self._relay = MrftBatch(self._relay_cfg, 1, self.dt_s)
         self._start_pos = self._pos if self._pos is not None else None
+        if self._obs is not None:  # the disturbance the trim's lean balances
+            self._d0 = _G * math.tan(trim) * (1.0 if self.loop == "x" else -1.0)
         self._c0 = max(0.7, math.cos(roll) * math.cos(pitch))
         self._t0 = t_us
         self._k = 0
@@ -849,6 +892,7 @@ class MrftExperiment:
                 u = float(relay.compensation[0] + relay.config.h * relay.sign[0])
             self._y.append(yr)
             self._u.append(u)
+
             self._sign.append(int(relay.sign[0]))
             self._k += 1
             ticks += 1
@@ -861,16 +905,13 @@ class MrftExperiment:
         if relay.abort[0]:
             return self._abort(f"relay aborted: {relay.abort_reasons[0]}")
         self._out = self._command(u)
-        if (c.excite_budget_s > 0 and self._k * self.dt_s >= c.excite_budget_s
+        if self.loop in LATERAL_LOOPS and isinstance(self._out, AttitudeSetpoint):
+            # the tilt as commanded now, at the stamp of the sample it answers (a slow
+            # position source applies the relay's switches late: the grid would not say)
+            self._applied.append((float(t_us), self._last_tilt))
+        if (c.excite_budget_s > 0 and self._k * self.dt_s >= 1.5 * c.excite_budget_s
                 and self._cycles_seen >= c.budget_min_cycles):
-            # a budget-ended window: from the first cycle on (start-up included; the fit
-            # skips what it needs)
-            self.phase = Phase.DONE
-            self.reason = ""
-            self._budget_done = True
-            self._win_cycle = 0
-            self._out = self._release("")
-            return self._out
+            return self._end_on_budget()  # no cycle end came within half the budget more
         if self._cycles_seen >= c.max_excite_cycles:
             return self._abort(f"no {c.cycles_after_steady + 1} steady cycles in a row after "
                                f"{self._cycles_seen} relay cycles (disturbed or not periodic)")
@@ -894,7 +935,21 @@ class MrftExperiment:
             band = max(self._band_floor, c.peak_band_fraction * amp)
             self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
             self._relay.config = self._relay_cfg
+        if (c.excite_budget_s > 0 and self._k * self.dt_s >= c.excite_budget_s
+                and self._cycles_seen >= c.budget_min_cycles):
+            self._end_on_budget()  # at a cycle's end: the fit gets complete cycles
+            return
         self._find_window()
+
+    def _end_on_budget(self) -> Release:
+        """x / y: the excitation budget is spent: done with the whole record as the window
+        (the start-up cycles included; the lateral fit skips what it needs)."""
+        self.phase = Phase.DONE
+        self.reason = ""
+        self._budget_done = True
+        self._win_cycle = 0
+        self._out = self._release("")
+        return self._out
 
     def _find_window(self) -> None:
         """The identification's steady-cycle run on the cycles from the window's start:
@@ -957,7 +1012,7 @@ class MrftExperiment:
         if self.loop == "altitude":
             return ActuatorSetpoint(thrust=min(1.0, max(0.0, v)))
         amax = self.config.envelope.max_angle_rad
-        v = min(amax, max(-amax, v))
+        v = self._last_tilt = self._tilt_command(u)
         roll, pitch, yaw = self._hold_angles
         # the other horizontal axis: a slow PD position hold on its tilt (the autopilot's
         # position loop is off while the attitude is commanded), at most off_axis_max_rad
@@ -976,6 +1031,15 @@ class MrftExperiment:
             roll = v
             pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
         return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), self._hold_thrust())
+
+    def _tilt_command(self, u: float) -> float:
+        """x / y: the relay axis' tilt for relay output ``u`` (already clamped to the relay
+        amplitude): trim, loop sign, gust feedforward, inside the envelope's tilt by the
+        margin."""
+        c = self.config
+        lim = max(0.0, c.envelope.max_angle_rad - c.tilt_command_margin_rad)
+        v = self.trim + self.loop_sign * u + self._ff
+        return lim if v > lim else (-lim if v < -lim else v)
 
     def _hold_acc(self, i: int) -> float:
         """Wanted acceleration (m/s^2, NED axis ``i``) of the slow PD position hold back to
@@ -1025,11 +1089,13 @@ class MrftExperiment:
             reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
             steady_cycle=self._steady_at, excite_s=n * self.dt_s,
             settle_s=(self._t0 - t_first) * 1e-6,
-            max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off),
+            max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off,
+                               gust_feedforward_rad=self._max_ff),
             window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0,
             injection=self.injection,
             output_series=np.asarray(self._out_series, dtype=float).reshape(-1, 2),
             command_series=np.asarray(self._cmd_series, dtype=float).reshape(-1, 4),
             gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4),
             tilt_series=np.asarray(self._tilt_series, dtype=float).reshape(-1, 3),
-            budget_done=self._budget_done)
+            budget_done=self._budget_done,
+            applied_series=np.asarray(self._applied, dtype=float).reshape(-1, 2))

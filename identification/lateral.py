@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 BOX_KIND = "lateral"
+_G = 9.80665
 GAIN_SIGN = {"x": -1, "y": 1}  # north from pitch (K < 0), east from roll (K > 0)
 _PACKAGE = "dynest.identification"
 
@@ -232,26 +233,41 @@ def identify_lateral_fit(record, *, beta: float | None = None,
         raise IdentificationError(f"{max(0, ups.size - 1)} relay cycles after the start-up; "
                                   f"the lateral fit needs {config.min_cycles}")
     t_grid0 = record.t_start_us * 1e-6
-    t_cmd = t_grid0 + np.arange(record.u.size) * record.dt_s
-    cmd = record.trim + record.loop_sign * np.asarray(record.u, dtype=float)
+    app = np.asarray(record.applied_series, dtype=float).reshape(-1, 2)
+    if app.shape[0] < 10:
+        raise IdentificationError("the record has no tilt-command series (x / y need it)")
+    t_cmd, cmd = app[:, 0] * 1e-6, app[:, 1]
     col = 2 if record.loop == "x" else 1  # pitch drives x, roll drives y
     t_tilt = tilt[:, 0] * 1e-6
     inner = fit_inner_loop(t_cmd, cmd, t_tilt, tilt[:, col], config)
     bounds = t_grid0 + ups * record.dt_s
     tr = fit_translation(t_tilt, tilt[:, col], out[:, 0] * 1e-6, out[:, 1], bounds, config)
     gain_sign = GAIN_SIGN[record.loop]
+    # K / T: a tilt theta with the altitude held accelerates g tan(theta) (the thrust
+    # balances the weight), so K / T = g about level; the fitted kappa only checks it (in
+    # gusts its error is several of its standard errors: the gust is not piecewise linear)
+    kappa = gain_sign * _G
     rel_k = tr.kappa_observed_rel_se
-    if not (tr.kappa * gain_sign > 0 and rel_k <= config.max_rel_se):
+    if tr.kappa * gain_sign <= 0 or (rel_k <= 2 * config.max_rel_se and abs(
+            tr.kappa / kappa - 1.0) > config.max_kappa_mismatch):
         raise IdentificationError(
-            f"K / T not observed: {tr.kappa:.3g} m/s^2 per rad, relative standard error "
-            f"{rel_k:.2g} (limit {config.max_rel_se:g}; sign expected {gain_sign:+d})")
-    t_seen = tr.t_rel_se <= config.max_rel_se
-    t_c = 1.0 / tr.inv_t if t_seen else config.t_unobserved_s
-    observed = {"K_over_T": True, "T_s": bool(t_seen), "K": bool(t_seen),
+            f"the tilt does not drive the position as a held-altitude multirotor's: K / T "
+            f"fitted {tr.kappa:.3g} m/s^2 per rad (relative standard error {rel_k:.2g}), "
+            f"expected {kappa:+.3g} (gain sign {gain_sign:+d}); check the axis mapping and "
+            f"the altitude hold")
+    per = np.diff(ups) * record.dt_s
+    w0 = 2.0 * math.pi / float(np.median(per))
+    # the drag pole counts as seen when its fit is tight and it turns the phase at the
+    # oscillation by at least min_drag_phase_deg (else the gust knots absorb it)
+    t_fit = 1.0 / tr.inv_t if tr.inv_t > 0 else math.inf
+    t_seen = bool(tr.t_rel_se <= config.max_rel_se and math.degrees(
+        math.atan(1.0 / (w0 * t_fit))) >= config.min_drag_phase_deg)
+    t_c = t_fit if t_seen else config.t_unobserved_s
+    observed = {"K_over_T": True, "T_s": t_seen, "K": t_seen,
                 "inner_lag_s": bool(inner.std_errors.get("lag_s", math.inf)
                                     <= config.max_rel_se * inner.lag_s)}
     tau = inner.delay_s + tr.latency_s
-    k_casc = abs(tr.kappa) * inner.gain * t_c
+    k_casc = _G * inner.gain * t_c
     t1, t2 = sorted((inner.lag_s, t_c))
     cascade = SoiptdModel(k_casc, t1, t2, max(tau, 1e-4))
     b = float(record.relay.beta if beta is None else beta)
@@ -262,13 +278,12 @@ def identify_lateral_fit(record, *, beta: float | None = None,
     ctrl = PdController(kc=float(pd.kc[0]), td_s=float(pd.td_s[0]), kc_n=float(pd.kc_n[0]),
                         td_n=float(pd.td_n[0]), beta=float(pd.beta[0]),
                         phase_margin_deg=math.degrees(float(pd.phase_margin_rad[0])))
-    per = np.diff(ups) * record.dt_s
     y = np.asarray(record.y)
     amps = [0.5 * float(np.ptp(y[a:c])) for a, c in zip(ups[:-1], ups[1:], strict=True)]
     prov = LateralFitProvenance(inner=inner, translation=tr, observed=observed,
                                 cycles_used=int(ups.size - 1), period_s=float(np.median(per)),
                                 amplitude=float(np.median(amps)),
                                 budget_done=bool(getattr(record, "budget_done", False)))
-    return IdentifiedLateral(model=FoiptdModel(tr.kappa * t_c, t_c, max(tau, 1e-4)),
+    return IdentifiedLateral(model=FoiptdModel(kappa * t_c, t_c, max(tau, 1e-4)),
                              inner_lag_s=inner.lag_s, cascade=cascade, gain_sign=gain_sign,
                              controller=ctrl, provenance=prov, observed=observed)

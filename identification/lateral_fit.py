@@ -63,12 +63,15 @@ class LateralFitConfig:
     latency_max_s: float = 0.08  # tau_p grid: 0 .. this
     latency_step_s: float = 0.002
     max_rel_se: float = 0.1  # relative standard error above: not observed
+    min_drag_phase_deg: float = 15.0  # T seen only if atan(1 / (W0 T)) >= this, too
+    max_kappa_mismatch: float = 0.5  # a tight fitted K / T this far off g: refused
     t_unobserved_s: float = 6.0  # T for control when not observed (module docstring)
     max_points: int = 3000  # output samples used per fit at most (evenly thinned)
 
     def __post_init__(self) -> None:
         for name in ("dt_s", "inner_delay_max_s", "latency_max_s", "latency_step_s",
-                     "max_rel_se", "t_unobserved_s"):
+                     "max_rel_se", "t_unobserved_s", "min_drag_phase_deg",
+                     "max_kappa_mismatch"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"lateral fit: {name} must be finite and > 0, got {v!r}")
@@ -157,9 +160,10 @@ def _lag(x: NDArray, lag_s: float, dt: float, x0: float) -> NDArray:
 def fit_inner_loop(t_cmd_s: ArrayLike, cmd: ArrayLike, t_out_s: ArrayLike, out: ArrayLike,
                    config: LateralFitConfig = LateralFitConfig()  # noqa: B008
                    ) -> InnerLoopFit:
-    """Fit the closed attitude loop (module docstring, 1.) from the commanded tilt on a
-    uniform grid ``t_cmd_s`` (held between points) to the measured tilt ``(t_out_s, out)``
-    at its own stamps, over the output samples within the command's span."""
+    """Fit the closed attitude loop (module docstring, 1.) from the commanded tilt, a
+    staircase at the stamps ``t_cmd_s`` (held from one to the next), to the measured tilt
+    ``(t_out_s, out)`` at its own stamps, over the output samples within the command's
+    span."""
     tc = np.asarray(t_cmd_s, dtype=float)
     uc = np.asarray(cmd, dtype=float)
     to = np.asarray(t_out_s, dtype=float)

@@ -68,6 +68,10 @@ DEFAULT_H: dict[tuple[str, str], float] = {
 #: record goes to the lateral fit (identification.lateral_fit): in gusts the position cycles
 #: of the relay rarely become steady; the issue's budget is 60 s for five loops
 LATERAL_EXCITE_BUDGET_S = 8.0
+#: x / y: bandwidth of the gust feedforward's disturbance observer (rad/s;
+#: identification.lateral_observer): fast enough to follow gusts of a few seconds, slow
+#: enough for a 10 Hz position source (exp(-bw dt) = 0.67 there)
+LATERAL_GUST_FF_BW_RAD_S = 4.0
 _CLASSIFIER_KIND = {"actuator": "soiptd", "thrust": "soiptd", "rate": "rate",
                     "attitude": "lateral"}
 #: which injection each loop gets on an autopilot that takes actuator overrides, or not
@@ -154,6 +158,7 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
     relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(plan.h), peak_noise_band=0.0)
     if plan.loop in ("x", "y"):
         kw.setdefault("excite_budget_s", LATERAL_EXCITE_BUDGET_S)
+        kw.setdefault("disturbance_ff_bw_rad_s", LATERAL_GUST_FF_BW_RAD_S)
     return ExperimentConfig.for_loop(plan.loop, relay, injection=plan.injection,
                                      rate_hz=clf.sample_rate_hz, cycles=clf.feature_config,
                                      peak_band_fraction=clf.peak_band_fraction, **kw)

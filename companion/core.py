@@ -800,11 +800,17 @@ class ServiceCore:
         base = prev if prev is not None else None
         kw = {lp: fields_.get(lp, getattr(base, lp, None)) for lp in
               ("roll", "pitch", "altitude", "x", "y")}
+        unseen = [f"{o.loop}: {', '.join(k for k, v in o.identified.observed.items() if not v)}"
+                  for o in outcomes if o.ok and getattr(o.identified, "observed", None)
+                  and not all(o.identified.observed.values())]
         model = VehicleModel(**kw, hover_command=getattr(base, "hover_command", None),
                              airframe_mode=getattr(base, "airframe_mode", None),
                              imu_noise=getattr(base, "imu_noise", None), source="identified",
                              notes=f"identified in flight: {sorted(fields_)}"
-                             + (f"; from the previous file: {missing}" if missing else ""))
+                             + (f"; from the previous file: {missing}" if missing else "")
+                             + (f"; not observed by the relay (stand-ins for control, left to "
+                                f"the filters' in-flight refinement): {'; '.join(unseen)}"
+                                if unseen else ""))
         path = self._model_path
         if path.exists():
             path.with_name(path.name + ".prev").write_bytes(path.read_bytes())

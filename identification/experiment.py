@@ -86,7 +86,16 @@ the clamp never cuts a relay level) and an injected tilt to ``max_angle_rad``.
 off: the other horizontal axis is held by a slow PD on its tilt (``off_axis_*``) from the
 position samples. ``output_lpf_tc_s`` (default off) low-passes the loop's output before the
 relay (for a noisy position source); the filter is then part of the identified loop (about
-``tc`` more delay than the bare process).
+``tc`` more delay than the bare process). In wind (``disturbance_ff_bw_rad_s`` > 0, the
+plan's default for x / y) a disturbance observer
+(:mod:`~dynest.identification.lateral_observer`) estimates the acceleration the tilt does not
+explain, and the relay's tilt (the other axis' hold too) cancels its change since the start
+(gusts would hold the relay on one level for seconds and push the vehicle off); the relay
+axis' tilt command stays ``tilt_command_margin_rad`` inside the envelope.
+``excite_budget_s`` (x / y) ends the excitation at the first cycle end
+after the budget, steady or not; the record then carries what the lateral fit
+(:mod:`~dynest.identification.lateral_fit`) needs: the tilt command as applied
+(``applied_series``) and the attitude (``tilt_series``), at their stamps.
 """
 
 from __future__ import annotations
@@ -497,11 +506,16 @@ class MrftExperiment:
         self._applied: list[tuple[float, float]] = []  # (t_us, relay axis tilt command)
         self._last_tilt = 0.0
         # x / y gust feedforward (config.disturbance_ff_bw_rad_s > 0)
+        # (and on the other horizontal axis, added to its position hold)
         self._obs: LateralObserver | None = None
+        self._obs_off: LateralObserver | None = None
         if c.loop in LATERAL_LOOPS and c.disturbance_ff_bw_rad_s > 0:
-            self._obs = LateralObserver(0 if c.loop == "x" else 1, c.disturbance_ff_bw_rad_s)
-        self._d0 = 0.0  # the disturbance the trim balances
+            ax = 0 if c.loop == "x" else 1
+            self._obs = LateralObserver(ax, c.disturbance_ff_bw_rad_s)
+            self._obs_off = LateralObserver(1 - ax, c.disturbance_ff_bw_rad_s)
+        self._d0 = self._d0_off = 0.0  # the disturbances the trim / hold angles balance
         self._ff = 0.0  # feedforward tilt on the relay axis, rad
+        self._ff_off = 0.0  # feedforward acceleration / g on the other axis (world)
         self._max_ff = 0.0
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
@@ -631,8 +645,10 @@ class MrftExperiment:
                 self._tilt.append((int(s.t_us), att[0], att[1]))
             elif self.phase == Phase.EXCITE:
                 self._tilt_series.append((float(s.t_us), att[0], att[1]))
-            if self._obs is not None:
-                self._obs.on_attitude(int(s.t_us), tuple(c / n for c in q))
+            if self._obs is not None and self._obs_off is not None:
+                qn = tuple(c / n for c in q)
+                self._obs.on_attitude(int(s.t_us), qn)
+                self._obs_off.on_attitude(int(s.t_us), qn)
         if self.loop in ATTITUDE_LOOPS:
             return self._on_output(int(s.t_us), att[0] if self.loop == "roll" else att[1])
         return self._check_stale(int(s.t_us))
@@ -668,8 +684,9 @@ class MrftExperiment:
         if self.loop == "altitude":
             return self._on_output(int(s.t_us), -p[2])
         if self.loop in LATERAL_LOOPS:
-            if self._obs is not None:
+            if self._obs is not None and self._obs_off is not None:
                 self._obs.on_position(int(s.t_us), p[self._obs.axis])
+                self._obs_off.on_position(int(s.t_us), p[self._obs_off.axis])
                 self._update_ff()
             return self._on_output(int(s.t_us), p[0] if self.loop == "x" else p[1])
         return self._check_stale(int(s.t_us))
@@ -684,6 +701,10 @@ class MrftExperiment:
         lim = self.config.disturbance_ff_max_rad
         self._ff = lim if ff > lim else (-lim if ff < -lim else ff)
         self._max_ff = max(self._max_ff, abs(self._ff))
+        if self._obs_off is not None:  # the other axis: wanted acceleration -dd, over g
+            off = -(self._obs_off.disturbance - self._d0_off) / _G
+            self._ff_off = lim if off > lim else (-lim if off < -lim else off)
+            self._max_ff = max(self._max_ff, abs(self._ff_off))
 
     def _on_command(self, s: CommandSample) -> Setpoint:
         if self.phase == Phase.EXCITE:
@@ -864,8 +885,11 @@ class MrftExperiment:
         self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
         self._relay = MrftBatch(self._relay_cfg, 1, self.dt_s)
         self._start_pos = self._pos if self._pos is not None else None
-        if self._obs is not None:  # the disturbance the trim's lean balances
+        if self._obs is not None:  # the disturbances the trim's and the hold's leans balance
             self._d0 = _G * math.tan(trim) * (1.0 if self.loop == "x" else -1.0)
+            h_roll, h_pitch, _ = self._hold_angles
+            self._d0_off = (-_G * math.tan(h_roll) if self.loop == "x"
+                            else _G * math.tan(h_pitch))
         self._c0 = max(0.7, math.cos(roll) * math.cos(pitch))
         self._t0 = t_us
         self._k = 0
@@ -1024,6 +1048,7 @@ class MrftExperiment:
                    - c.off_axis_kd * self._vel[i])  # wanted acceleration, m/s^2
             off = acc / _G
             off = min(c.off_axis_max_rad, max(-c.off_axis_max_rad, off))
+        off += self._ff_off  # the gust feedforward (0 when off)
         if self.loop == "x":
             pitch = v
             roll = min(amax, max(-amax, roll + off))  # +roll accelerates +y (east)

@@ -20,6 +20,14 @@ gain loop. ``x`` (north from pitch) has ``K < 0`` (nose up accelerates south), s
 runs on ``-x`` (or flips its output): pass the measured position ``y`` as is with
 ``gain_sign = -1`` (:data:`GAIN_SIGN`), and the output is negated before identification;
 ``u`` is the tilt setpoint as the relay produced it.
+
+**Two routes.** :func:`identify_lateral_loop` classifies steady relay cycles (the class
+route: in calm air). :func:`identify_lateral_fit` fits the recorded streams instead and needs
+no steady cycles (:mod:`~dynest.identification.lateral_fit`: the closed attitude loop from
+commanded to measured tilt, ``K / T = g`` checked by a tilt-to-position fit, ``T`` only when
+the data pin it); it is what the product uses
+(:func:`dynest.identification.plan.identify_record`): in the simulator's default gusts the
+position cycles of the relay never became steady within 30 s on either preset.
 """
 
 from __future__ import annotations

@@ -19,13 +19,19 @@ ExperimentRecord`):
    every relay cycle bound. Integrated twice it is linear in ``(p0, v0, kappa, 1/T, d
    knots)`` (the drag term on the measured position); ``tau_p`` on a grid.
 
-A parameter whose relative standard error exceeds ``max_rel_se`` is not observed; the drag
-pole lies far below the oscillation frequency, so ``T`` usually is not (its effect over a
-cycle is confounded with the gust knots). The model for control then takes ``T`` at
-``t_unobserved_s`` (the lateral box's slowest drag: the least drag the box admits; a
-controller designed for less drag than the vehicle has stays stable on it, one designed for
-more may not) and ``K = kappa T``: what the relay-frequency dynamics pin is ``K / T``. The
-result says so (``observed``), and the filters' in-flight refinement is left with ``T``.
+How :func:`~dynest.identification.lateral.identify_lateral_fit` uses them. ``K / T`` is
+the held-altitude physics, ``g`` (a tilt ``theta`` accelerates ``g tan(theta)`` when the
+thrust balances the weight); the fitted ``kappa`` only checks it (refused when its sign is
+wrong or a tight fit is off by more than ``max_kappa_mismatch``): in the default gusts its
+error was several of its standard errors (the gust is not piecewise linear over a cycle).
+``T`` counts as observed only when its relative standard error is at most ``max_rel_se`` and
+the drag pole turns the phase at the oscillation by ``min_drag_phase_deg`` (``atan(1 / (W0
+T))``); else the gust knots can absorb it (a 2x wrong ``T`` came out "tight" in gusts). Not
+observed, the model for control takes ``T = t_unobserved_s`` (the lateral box's slowest
+drag, the least the box admits: a controller designed for less drag than the vehicle has
+stays stable on it, one designed for more may not; measured J 1.03-1.04 on the presets) and
+``K = g T``; the result says so (``observed``), and ``T`` is left to the filters' in-flight
+refinement.
 
 No I/O, no wall clock: time is the samples' stamps.
 """

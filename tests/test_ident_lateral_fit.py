@@ -177,8 +177,9 @@ def test_slow_position_source_gives_the_same_inner_loop():
 
 def test_gust_feedforward_leans_into_a_step_of_wind():
     # a steady push north (+x) after the start: the feedforward pitches up (nose up
-    # accelerates south) by about d / g, and off by config it stays level
-    def lean(bw):
+    # accelerates south) by about d / g, and off by config it stays level; a push east on
+    # the x loop: the other axis' hold gets -d / g of (world) acceleration
+    def lean(bw, axis=0):
         exp = MrftExperiment(_x_config(disturbance_ff_bw_rad_s=bw, excite_budget_s=0.0))
         t = 0
         while exp.phase == Phase.SETTLE:
@@ -191,10 +192,11 @@ def test_gust_feedforward_leans_into_a_step_of_wind():
             v += 0.5 * 0.004
             x += v * 0.004
             exp.step(AttitudeSample(t, quat_from_euler(0.0, 0.0, 0.0)))
-            exp.step(PositionSample(t, (x, 0.0, -1.0)))
-        return exp._ff
+            exp.step(PositionSample(t, (x, 0.0, -1.0) if axis == 0 else (0.0, x, -1.0)))
+        return exp._ff if axis == 0 else exp._ff_off
     assert lean(4.0) == pytest.approx(0.5 / G, rel=0.1)
-    assert lean(0.0) == 0.0
+    assert lean(4.0, axis=1) == pytest.approx(-0.5 / G, rel=0.1)
+    assert lean(0.0) == 0.0 and lean(0.0, axis=1) == 0.0
 
 
 def test_lateral_options_are_refused_on_other_loops():

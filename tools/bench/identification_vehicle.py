@@ -355,6 +355,8 @@ def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tu
         "cycles_to_steady": pv.cycles_to_steady, "cycles_used": pv.cycles_used,
         "period_s": pv.period_s, "amplitude": pv.amplitude, "J": None,
     }
+    if getattr(ident, "observed", None) is not None:  # the lateral fit: what it did not see
+        out["observed"] = dict(ident.observed)
     m = getattr(ident, "cascade", ident.model)  # a lateral identifier's SOIPTD cascade
     if not hasattr(m, "T_prop_s"):  # a FOIPTD-only lateral model: no SOIPTD J here
         return out, None
@@ -537,7 +539,10 @@ def format_report(result: dict[str, Any]) -> str:
         keys = list(t)
         lines.append("    true        " + "  ".join(f"{k} {_g(t[k])}" for k in keys))
         if i is not None:
-            lines.append("    identified  " + "  ".join(f"{k} {_g(i.get(k))}" for k in i))
+            obs = row.get("observed") or {}
+            lines.append("    identified  " + "  ".join(
+                f"{k} {_g(i.get(k))}{' (not observed)' if obs.get(k) is False else ''}"
+                for k in i))
             lines.append("    rel error   " + "  ".join(f"{k} {_pct(v)}" for k, v in e.items())
                          + f"   J {_g(row.get('J'), '.3f')}"
                          + (" (inf)" if row.get("J_infinite") else "")

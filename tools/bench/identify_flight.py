@@ -92,6 +92,8 @@ def _loop_rows(outcomes, lumped, beta: float, planned=()) -> list[dict[str, Any]
             fields, pair = _identified(o.identified, _Rec, o.loop, true)
             row.update({k: fields[k] for k in ("identified", "rel_errors", "class_index",
                                                 "agreement", "period_s", "amplitude")})
+            if "observed" in fields:  # the lateral fit: a stand-in is not a measurement
+                row["observed"] = fields["observed"]
             if pair is not None:
                 pairs.append((row, pair))
         rows.append(row)

@@ -811,14 +811,19 @@ class ServiceCore:
         prov = {}
         for lp, o in got.items():
             pv = getattr(o.identified, "provenance", None)
+            agree = float(getattr(pv, "agreement", math.nan))
+            how = (f"class {pv.class_index}" if getattr(pv, "class_index", -1) >= 0
+                   else f"{getattr(pv, 'method', 'fit')} (no class)")
             common = {"model": "class", "cycles": max(1, int(getattr(pv, "cycles_used", 0)
                                                               or o.cycles or 1)),
-                      "agreement": float(pv.agreement) if pv is not None else None,
-                      "note": (f"class {pv.class_index}, period {pv.period_s:.3f} s, "
-                               f"amplitude {pv.amplitude:.3g}, {o.injection} injection"
+                      "agreement": agree if math.isfinite(agree) else None,
+                      "note": (f"{how}, period {pv.period_s:.3f} s, amplitude "
+                               f"{pv.amplitude:.3g}, {o.injection} injection"
                                if pv is not None else o.injection)}
             if lp in ("x", "y"):  # the drag pole lies far below the oscillation frequency
-                prov[lp] = FoiptdLoopProvenance(observed=FoiptdObserved(T_s=False), **common)
+                obs = getattr(o.identified, "observed", None) or {}
+                seen = {k: bool(obs.get(k, k != "T_s")) for k in ("K", "T_s", "tau_s")}
+                prov[lp] = FoiptdLoopProvenance(observed=FoiptdObserved(**seen), **common)
             else:  # a class pins K / T_drag and the response at the oscillation, not T_drag
                 prov[lp] = SoiptdLoopProvenance(observed=SoiptdObserved(T_drag_s=False),
                                                 **common)
@@ -827,11 +832,15 @@ class ServiceCore:
             time.time(), vehicle_system_id=fc.system_id if fc else None,
             autopilot_profile=fc.profile.name if fc else None, loops=LoopsProvenance(**prov))
         kw = {lp: got[lp].model if lp in got else getattr(prev, lp) for lp in loops}
+        unseen = [f"{lp}: {', '.join(p.unobserved)}" for lp, p in prov.items() if p.unobserved]
         model = VehicleModel(**kw, hover_command=getattr(prev, "hover_command", None),
                              airframe_mode=getattr(prev, "airframe_mode", None),
                              imu_noise=getattr(prev, "imu_noise", None), source="identified",
                              notes=f"identified in flight: {sorted(got)}"
-                             + (f"; from the previous file: {missing}" if missing else ""))
+                             + (f"; from the previous file: {missing}" if missing else "")
+                             + (f"; not observed by the relay (stand-ins for control, left to "
+                                f"the filters' in-flight refinement): {'; '.join(unseen)}"
+                                if unseen else ""))
         path = write_parameters(model, self._model_path, provenance)
         self.model = model
         self.model_error = None

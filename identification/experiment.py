@@ -86,7 +86,16 @@ the clamp never cuts a relay level) and an injected tilt to ``max_angle_rad``.
 off: the other horizontal axis is held by a slow PD on its tilt (``off_axis_*``) from the
 position samples. ``output_lpf_tc_s`` (default off) low-passes the loop's output before the
 relay (for a noisy position source); the filter is then part of the identified loop (about
-``tc`` more delay than the bare process).
+``tc`` more delay than the bare process). In wind (``disturbance_ff_bw_rad_s`` > 0, the
+plan's default for x / y) a disturbance observer
+(:mod:`~dynest.identification.lateral_observer`) estimates the acceleration the tilt does not
+explain, and the relay's tilt (the other axis' hold too) cancels its change since the start
+(gusts would hold the relay on one level for seconds and push the vehicle off); the relay
+axis' tilt command stays ``tilt_command_margin_rad`` inside the envelope.
+``excite_budget_s`` (x / y) ends the excitation at the first cycle end
+after the budget, steady or not; the record then carries what the lateral fit
+(:mod:`~dynest.identification.lateral_fit`) needs: the tilt command as applied
+(``applied_series``) and the attitude (``tilt_series``), at their stamps.
 """
 
 from __future__ import annotations
@@ -108,6 +117,7 @@ from dynest.companion.samples import (
 )
 from dynest.filters.quat import euler_from_quat, quat_from_euler
 from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
+from dynest.identification.lateral_observer import LateralObserver
 from dynest.identification.relay import MrftBatch, MrftConfig
 
 __all__ = [
@@ -248,6 +258,20 @@ class ExperimentConfig:
     # the service holds the altitude (thrust of Rate/AttitudeSetpoint) where the autopilot
     # does not: None = thrust None (the autopilot holds the height)
     altitude_hold: AltitudeHold | None = None
+    # x / y: done at the first cycle end after excite_budget_s of excitation (at 1.5 times
+    # it without one) once budget_min_cycles complete relay cycles are in, steady or not (in
+    # gusts the position cycles of a relay on a near double integrator rarely agree;
+    # identification.lateral_fit needs no steady cycles); done earlier when steady. 0 = off
+    excite_budget_s: float = 0.0
+    budget_min_cycles: int = 4
+    # x / y: cancel the gusts on the relay's tilt: the disturbance observer's
+    # (identification.lateral_observer, this bandwidth; 0 = off) acceleration beyond what the
+    # trim balances, at most disturbance_ff_max_rad of tilt
+    disturbance_ff_bw_rad_s: float = 0.0
+    disturbance_ff_max_rad: float = 0.15
+    # x / y: the relay axis' tilt command stays this far inside envelope.max_angle_rad (the
+    # attitude loop overshoots a step a little; the envelope aborts on the measured tilt)
+    tilt_command_margin_rad: float = 0.03
     # the release's hold: where the vehicle stops from its velocity at release, assuming
     # the autopilot's position P loop (about 1 / s on ArduPilot and PX4): pos + v * this
     release_stop_s: float = 1.0
@@ -280,10 +304,17 @@ class ExperimentConfig:
             raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
         for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s",
                      "drift_hold_kp", "drift_hold_kd", "drift_hold_max_rad", "release_stop_s",
-                     "drift_hold_tc_s"):
+                     "drift_hold_tc_s", "excite_budget_s", "disturbance_ff_bw_rad_s",
+                     "disturbance_ff_max_rad", "tilt_command_margin_rad"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"experiment.{name} must be finite and >= 0, got {v!r}")
+        if (self.excite_budget_s > 0 or self.disturbance_ff_bw_rad_s > 0) and \
+                self.loop not in LATERAL_LOOPS:
+            raise ConfigError("experiment.excite_budget_s and disturbance_ff_bw_rad_s are for "
+                              "the lateral loops (x, y)")
+        if self.budget_min_cycles < 2:
+            raise ConfigError("experiment.budget_min_cycles must be >= 2")
         if self.altitude_hold is not None:
             if not isinstance(self.altitude_hold, AltitudeHold):
                 raise ConfigError("experiment.altitude_hold must be an AltitudeHold or None")
@@ -406,6 +437,14 @@ class ExperimentRecord:
     output_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     command_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
     gyro_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4)))
+    # x / y: (t_us, roll, pitch) of the attitude estimate during the excitation (the
+    # lateral fit's inner-loop output and the tilt that drives the position)
+    tilt_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    budget_done: bool = False  # x / y: ended by excite_budget_s (not by steady cycles)
+    # x / y: (t_us, tilt) the relay axis' tilt command (trim + loop_sign u + the gust
+    # feedforward, clamped) at the stamp of each sample that set it: the lateral fit's
+    # inner-loop input, a staircase
+    applied_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
 
     def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
         """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
@@ -462,6 +501,22 @@ class MrftExperiment:
         self._out_series: list[tuple[float, float]] = []
         self._cmd_series: list[tuple[float, float, float, float]] = []
         self._gyro_series: list[tuple[float, float, float, float]] = []
+        self._tilt_series: list[tuple[float, float, float]] = []
+        self._budget_done = False
+        self._applied: list[tuple[float, float]] = []  # (t_us, relay axis tilt command)
+        self._last_tilt = 0.0
+        # x / y gust feedforward (config.disturbance_ff_bw_rad_s > 0)
+        # (and on the other horizontal axis, added to its position hold)
+        self._obs: LateralObserver | None = None
+        self._obs_off: LateralObserver | None = None
+        if c.loop in LATERAL_LOOPS and c.disturbance_ff_bw_rad_s > 0:
+            ax = 0 if c.loop == "x" else 1
+            self._obs = LateralObserver(ax, c.disturbance_ff_bw_rad_s)
+            self._obs_off = LateralObserver(1 - ax, c.disturbance_ff_bw_rad_s)
+        self._d0 = self._d0_off = 0.0  # the disturbances the trim / hold angles balance
+        self._ff = 0.0  # feedforward tilt on the relay axis, rad
+        self._ff_off = 0.0  # feedforward acceleration / g on the other axis (world)
+        self._max_ff = 0.0
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
         self._relay: MrftBatch | None = None
@@ -585,8 +640,15 @@ class MrftExperiment:
         if tilt > self.config.envelope.max_angle_rad:
             return self._abort(f"tilt {math.degrees(tilt):.1f} deg beyond the envelope "
                                f"{math.degrees(self.config.envelope.max_angle_rad):.1f} deg")
-        if self.loop in LATERAL_LOOPS and self.phase == Phase.SETTLE:
-            self._tilt.append((int(s.t_us), att[0], att[1]))
+        if self.loop in LATERAL_LOOPS:
+            if self.phase == Phase.SETTLE:
+                self._tilt.append((int(s.t_us), att[0], att[1]))
+            elif self.phase == Phase.EXCITE:
+                self._tilt_series.append((float(s.t_us), att[0], att[1]))
+            if self._obs is not None and self._obs_off is not None:
+                qn = tuple(c / n for c in q)
+                self._obs.on_attitude(int(s.t_us), qn)
+                self._obs_off.on_attitude(int(s.t_us), qn)
         if self.loop in ATTITUDE_LOOPS:
             return self._on_output(int(s.t_us), att[0] if self.loop == "roll" else att[1])
         return self._check_stale(int(s.t_us))
@@ -622,8 +684,27 @@ class MrftExperiment:
         if self.loop == "altitude":
             return self._on_output(int(s.t_us), -p[2])
         if self.loop in LATERAL_LOOPS:
+            if self._obs is not None and self._obs_off is not None:
+                self._obs.on_position(int(s.t_us), p[self._obs.axis])
+                self._obs_off.on_position(int(s.t_us), p[self._obs_off.axis])
+                self._update_ff()
             return self._on_output(int(s.t_us), p[0] if self.loop == "x" else p[1])
         return self._check_stale(int(s.t_us))
+
+    def _update_ff(self) -> None:
+        """The gust feedforward: the tilt that cancels the observer's disturbance beyond
+        what the trim's lean balances (+pitch accelerates -x, +roll accelerates +y)."""
+        if self.phase != Phase.EXCITE or self._obs is None:
+            return
+        dd = self._obs.disturbance - self._d0  # wanted: -dd of acceleration
+        ff = dd / _G if self.loop == "x" else -dd / _G
+        lim = self.config.disturbance_ff_max_rad
+        self._ff = lim if ff > lim else (-lim if ff < -lim else ff)
+        self._max_ff = max(self._max_ff, abs(self._ff))
+        if self._obs_off is not None:  # the other axis: wanted acceleration -dd, over g
+            off = -(self._obs_off.disturbance - self._d0_off) / _G
+            self._ff_off = lim if off > lim else (-lim if off < -lim else off)
+            self._max_ff = max(self._max_ff, abs(self._ff_off))
 
     def _on_command(self, s: CommandSample) -> Setpoint:
         if self.phase == Phase.EXCITE:
@@ -804,6 +885,11 @@ class MrftExperiment:
         self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
         self._relay = MrftBatch(self._relay_cfg, 1, self.dt_s)
         self._start_pos = self._pos if self._pos is not None else None
+        if self._obs is not None:  # the disturbances the trim's and the hold's leans balance
+            self._d0 = _G * math.tan(trim) * (1.0 if self.loop == "x" else -1.0)
+            h_roll, h_pitch, _ = self._hold_angles
+            self._d0_off = (-_G * math.tan(h_roll) if self.loop == "x"
+                            else _G * math.tan(h_pitch))
         self._c0 = max(0.7, math.cos(roll) * math.cos(pitch))
         self._t0 = t_us
         self._k = 0
@@ -830,6 +916,7 @@ class MrftExperiment:
                 u = float(relay.compensation[0] + relay.config.h * relay.sign[0])
             self._y.append(yr)
             self._u.append(u)
+
             self._sign.append(int(relay.sign[0]))
             self._k += 1
             ticks += 1
@@ -842,6 +929,13 @@ class MrftExperiment:
         if relay.abort[0]:
             return self._abort(f"relay aborted: {relay.abort_reasons[0]}")
         self._out = self._command(u)
+        if self.loop in LATERAL_LOOPS and isinstance(self._out, AttitudeSetpoint):
+            # the tilt as commanded now, at the stamp of the sample it answers (a slow
+            # position source applies the relay's switches late: the grid would not say)
+            self._applied.append((float(t_us), self._last_tilt))
+        if (c.excite_budget_s > 0 and self._k * self.dt_s >= 1.5 * c.excite_budget_s
+                and self._cycles_seen >= c.budget_min_cycles):
+            return self._end_on_budget()  # no cycle end came within half the budget more
         if self._cycles_seen >= c.max_excite_cycles:
             return self._abort(f"no {c.cycles_after_steady + 1} steady cycles in a row after "
                                f"{self._cycles_seen} relay cycles (disturbed or not periodic)")
@@ -865,7 +959,21 @@ class MrftExperiment:
             band = max(self._band_floor, c.peak_band_fraction * amp)
             self._relay_cfg = replace(self._relay_cfg, peak_noise_band=band)
             self._relay.config = self._relay_cfg
+        if (c.excite_budget_s > 0 and self._k * self.dt_s >= c.excite_budget_s
+                and self._cycles_seen >= c.budget_min_cycles):
+            self._end_on_budget()  # at a cycle's end: the fit gets complete cycles
+            return
         self._find_window()
+
+    def _end_on_budget(self) -> Release:
+        """x / y: the excitation budget is spent: done with the whole record as the window
+        (the start-up cycles included; the lateral fit skips what it needs)."""
+        self.phase = Phase.DONE
+        self.reason = ""
+        self._budget_done = True
+        self._win_cycle = 0
+        self._out = self._release("")
+        return self._out
 
     def _find_window(self) -> None:
         """The identification's steady-cycle run on the cycles from the window's start:
@@ -928,7 +1036,7 @@ class MrftExperiment:
         if self.loop == "altitude":
             return ActuatorSetpoint(thrust=min(1.0, max(0.0, v)))
         amax = self.config.envelope.max_angle_rad
-        v = min(amax, max(-amax, v))
+        v = self._last_tilt = self._tilt_command(u)
         roll, pitch, yaw = self._hold_angles
         # the other horizontal axis: a slow PD position hold on its tilt (the autopilot's
         # position loop is off while the attitude is commanded), at most off_axis_max_rad
@@ -940,6 +1048,7 @@ class MrftExperiment:
                    - c.off_axis_kd * self._vel[i])  # wanted acceleration, m/s^2
             off = acc / _G
             off = min(c.off_axis_max_rad, max(-c.off_axis_max_rad, off))
+        off += self._ff_off  # the gust feedforward (0 when off)
         if self.loop == "x":
             pitch = v
             roll = min(amax, max(-amax, roll + off))  # +roll accelerates +y (east)
@@ -947,6 +1056,15 @@ class MrftExperiment:
             roll = v
             pitch = min(amax, max(-amax, pitch - off))  # +pitch accelerates -x (north)
         return AttitudeSetpoint(quat_from_euler(roll, pitch, yaw), self._hold_thrust())
+
+    def _tilt_command(self, u: float) -> float:
+        """x / y: the relay axis' tilt for relay output ``u`` (already clamped to the relay
+        amplitude): trim, loop sign, gust feedforward, inside the envelope's tilt by the
+        margin."""
+        c = self.config
+        lim = max(0.0, c.envelope.max_angle_rad - c.tilt_command_margin_rad)
+        v = self.trim + self.loop_sign * u + self._ff
+        return lim if v > lim else (-lim if v < -lim else v)
 
     def _hold_acc(self, i: int) -> float:
         """Wanted acceleration (m/s^2, NED axis ``i``) of the slow PD position hold back to
@@ -996,9 +1114,13 @@ class MrftExperiment:
             reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
             steady_cycle=self._steady_at, excite_s=n * self.dt_s,
             settle_s=(self._t0 - t_first) * 1e-6,
-            max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off),
+            max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off,
+                               gust_feedforward_rad=self._max_ff),
             window_start=max(0, self._ups[self._win_cycle] - 1) if self._ups else 0,
             injection=self.injection,
             output_series=np.asarray(self._out_series, dtype=float).reshape(-1, 2),
             command_series=np.asarray(self._cmd_series, dtype=float).reshape(-1, 4),
-            gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4))
+            gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4),
+            tilt_series=np.asarray(self._tilt_series, dtype=float).reshape(-1, 3),
+            budget_done=self._budget_done,
+            applied_series=np.asarray(self._applied, dtype=float).reshape(-1, 2))

@@ -68,7 +68,8 @@ from dynest.tools.bench.identification import _finite_or_none, j_both_vs_true
 _SIM_OUTPUTS = OutputMap.uniform(1000.0, 2000.0)  # the simulated vehicle's PWM range
 
 __all__ = ["DEFAULT_H", "PRESETS", "LOOPS", "run_loop", "identify_record", "refine_record",
-           "identify_lateral_record", "bench_vehicle_identification", "format_report"]
+           "identify_lateral_record", "identify_lateral_class_record",
+           "bench_vehicle_identification", "format_report"]
 
 PRESETS = ("small_1kg", "heavy_4kg")
 LOOPS = ("roll", "pitch", "altitude", "x", "y")
@@ -257,6 +258,16 @@ def identify_record(record, classifier=None, config=None):
 
 
 def identify_lateral_record(record, classifier=None, config=None):
+    """A lateral run as the product identifies it (:func:`dynest.identification.plan.
+    identify_record`): the lateral fit (:func:`dynest.identification.lateral.
+    identify_lateral_fit`; no steady cycles needed), the controller at the lateral
+    classifier's beta. ``classifier``, ``config``: ignored (the class route's)."""
+    from dynest.identification.lateral import identify_lateral_fit, lateral_classifier
+
+    return identify_lateral_fit(record, beta=lateral_classifier().beta)
+
+
+def identify_lateral_class_record(record, classifier=None, config=None):
     """A lateral run through the dedicated lateral classifier
     (:func:`dynest.identification.lateral.identify_lateral_loop`): the swap-in for
     :func:`identify_record` on x / y (``bench_vehicle_identification(lateral_identify=...)``).
@@ -281,6 +292,7 @@ def _lateral_manifest_classifier():
 
 # the relay of an x / y run must match the classifier that will identify it (its manifest)
 identify_lateral_record.manifest_classifier = _lateral_manifest_classifier  # type: ignore[attr-defined]
+identify_lateral_class_record.manifest_classifier = _lateral_manifest_classifier  # type: ignore[attr-defined]
 
 
 # ---------------------------------------------------------------------- the benchmark
@@ -367,6 +379,8 @@ def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tu
         "cycles_to_steady": pv.cycles_to_steady, "cycles_used": pv.cycles_used,
         "period_s": pv.period_s, "amplitude": pv.amplitude, "J": None,
     }
+    if getattr(ident, "observed", None) is not None:  # the lateral fit: what it did not see
+        out["observed"] = dict(ident.observed)
     m = getattr(ident, "cascade", ident.model)  # a lateral identifier's SOIPTD cascade
     if not hasattr(m, "T_prop_s"):  # a FOIPTD-only lateral model: no SOIPTD J here
         return out, None
@@ -549,7 +563,10 @@ def format_report(result: dict[str, Any]) -> str:
         keys = list(t)
         lines.append("    true        " + "  ".join(f"{k} {_g(t[k])}" for k in keys))
         if i is not None:
-            lines.append("    identified  " + "  ".join(f"{k} {_g(i.get(k))}" for k in i))
+            obs = row.get("observed") or {}
+            lines.append("    identified  " + "  ".join(
+                f"{k} {_g(i.get(k))}{' (not observed)' if obs.get(k) is False else ''}"
+                for k in i))
             lines.append("    rel error   " + "  ".join(f"{k} {_pct(v)}" for k, v in e.items())
                          + f"   J {_g(row.get('J'), '.3f')}"
                          + (" (inf)" if row.get("J_infinite") else "")

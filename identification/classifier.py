@@ -33,13 +33,16 @@ from numpy.typing import ArrayLike, NDArray
 
 from dynest.companion.errors import InputError
 from dynest.identification.cycles import CycleConfig, SteadyCycle, network_input
-from dynest.identification.keyset import SoiptdBox
+from dynest.identification.keyset import RateBox, SoiptdBox
 from dynest.identification.parameters import SoiptdModel
+from dynest.identification.processes import RateLoopBatch, RateLoopModel, SoiptdBatch
 from dynest.identification.relay import MrftConfig
 
 __all__ = ["MANIFEST_FORMAT", "IdentificationError", "ClassController", "Classifier"]
 
 MANIFEST_FORMAT = "dynest-classifier/1"
+#: transfer-function forms of the classes the run time simulates (manifest ``kind``)
+FORMS = ("soiptd", "rate_loop")
 _PACKAGE = "dynest.identification"
 _DEFAULT_KIND = "soiptd"
 
@@ -77,9 +80,10 @@ class Classifier:
         if manifest.get("format") != MANIFEST_FORMAT:
             raise IdentificationError(f"{source}: manifest format must be {MANIFEST_FORMAT!r}, "
                                       f"got {manifest.get('format')!r}")
-        if manifest.get("kind") != "soiptd":
-            raise IdentificationError(f"{source}: only SOIPTD classifiers are supported at run "
-                                      f"time, got kind {manifest.get('kind')!r}")
+        if manifest.get("kind") not in FORMS:
+            raise IdentificationError(f"{source}: only {' / '.join(FORMS)} classifiers are "
+                                      f"supported at run time, got kind {manifest.get('kind')!r}")
+        self.form: str = manifest["kind"]
         self.manifest = manifest
         self.source = source
         opts = ort.SessionOptions()
@@ -118,9 +122,18 @@ class Classifier:
         self.j_keys: NDArray[np.float64] = np.where(j >= 1e8, np.inf, j)  # stored inf as 1e9
         # 2 sigma of the training data's output noise, fraction of the amplitude (0: unknown)
         self.noise_max = float(manifest["training_ranges"].get("noise_max") or 0.0)
+        # output stream rates the training cycles were recorded at (held onto the grid);
+        # a manifest without them was trained on a fresh sample every grid tick
+        rates = manifest["training_ranges"].get("output_rate_hz") or [self.sample_rate_hz] * 2
+        self.output_rate_range_hz: tuple[float, float] = (float(rates[0]), float(rates[1]))
         box = manifest["training_ranges"]["box"]
-        self.box = SoiptdBox(T1_s=tuple(box["T1_s"]), T2_s=tuple(box["T2_s"]),
-                             tau_s=tuple(box["tau_s"]))
+        self.box: SoiptdBox | RateBox
+        if self.form == "rate_loop":
+            self.box = RateBox(wn_rad_s=tuple(box["wn_rad_s"]), zeta=tuple(box["zeta"]),
+                               tau_s=tuple(box["tau_s"]))
+        else:
+            self.box = SoiptdBox(T1_s=tuple(box["T1_s"]), T2_s=tuple(box["T2_s"]),
+                                 tau_s=tuple(box["tau_s"]))
         self._classes = manifest["classes"]
 
     # ------------------------------------------------------------------ loading
@@ -146,12 +159,31 @@ class Classifier:
         return cls(manifest, model, str(p))
 
     # ------------------------------------------------------------------ classes
-    def class_model(self, c: int, time_scale: float = 1.0, gain: float = 1.0) -> SoiptdModel:
+    def class_model(self, c: int, time_scale: float = 1.0, gain: float = 1.0
+                    ) -> SoiptdModel | RateLoopModel:
         """Class ``c``'s representative (unit gain in the manifest), time constants times
-        ``time_scale``, gain ``gain``."""
+        ``time_scale`` (a rate loop's ``wn`` divided by it), gain ``gain``."""
         m = self._classes[c]["model_unit_gain"]
+        if self.form == "rate_loop":
+            return RateLoopModel(float(gain), m["wn_rad_s"] / time_scale, m["zeta"],
+                                 m["tau_s"] * time_scale)
         return SoiptdModel(float(gain), m["T_prop_s"] * time_scale, m["T_drag_s"] * time_scale,
                            m["tau_s"] * time_scale)
+
+    def class_batch(self, c: int, time_scales: ArrayLike, gain: float = 1.0):
+        """Class ``c``'s representative at each of ``time_scales``, one batch (the form's
+        :mod:`~dynest.identification.processes` class)."""
+        s = np.atleast_1d(np.asarray(time_scales, dtype=float))
+        m = self._classes[c]["model_unit_gain"]
+        if self.form == "rate_loop":
+            return RateLoopBatch.of(gain, m["wn_rad_s"] / s, m["zeta"], m["tau_s"] * s)
+        return SoiptdBatch.of(gain, m["T_prop_s"] * s, m["T_drag_s"] * s, m["tau_s"] * s)
+
+    def model_batch(self, models: list):
+        """A batch of identified models of this classifier's form."""
+        if self.form == "rate_loop":
+            return RateLoopBatch.from_models(models)
+        return SoiptdBatch.from_models(models)
 
     def class_period_s(self, c: int) -> float:
         """Harmonic-balance MRFT period of class ``c``'s unit-gain representative (``beta``)."""

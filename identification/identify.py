@@ -101,7 +101,7 @@ from dynest.identification.cycles import (
     up_switches,
 )
 from dynest.identification.parameters import SoiptdModel
-from dynest.identification.processes import SoiptdBatch, mrft_point
+from dynest.identification.processes import RateLoopModel, SoiptdBatch, mrft_point
 from dynest.identification.relay import MrftConfig, MrftTrace, simulate_mrft
 
 __all__ = [
@@ -227,7 +227,7 @@ class Provenance:
 
 @dataclass(frozen=True, slots=True)
 class IdentifiedLoop:
-    model: SoiptdModel
+    model: SoiptdModel | RateLoopModel  # the classifier's form
     controller: PdController
     provenance: Provenance
 
@@ -311,19 +311,20 @@ class _Sim:
 
 def _simulate(clf: Classifier, c: int, scales: NDArray, relay: MrftConfig, dt_s: float,
               bias: float, cycles: int, period_s: float,
-              drift_samples: int | None = None) -> _Sim:
+              drift_samples: int | None = None, output_rate_hz: float | None = None) -> _Sim:
     """The unit-gain class model at each time scale under ``relay`` (one batch): after the
     manifest's ``skip_cycles + 1`` start-up cycles, ``cycles`` complete cycles, each within
     the manifest's period / amplitude tolerances of the first of them. ``drift_samples``
     (not None): each cycle through :func:`~dynest.identification.cycles.remove_drift` as the
-    measured ones are (the model's own settling drift is treated alike)."""
-    rep = clf.class_model(c)
-    batch = SoiptdBatch.of(1.0, rep.T_prop_s * scales, rep.T_drag_s * scales,
-                           rep.tau_s * scales)
+    measured ones are (the model's own settling drift is treated alike). ``output_rate_hz``:
+    the output measured at that rate and held onto the grid, as the measured run was."""
+    batch = clf.class_batch(c, scales)
     skip = clf.feature_config.skip_cycles + 1
     longest = period_s * float(scales.max() / np.median(scales))
+    if output_rate_hz is not None:
+        longest += 2.0 / output_rate_hz
     n = int(math.ceil(1.15 * (skip + cycles + 1) * longest / dt_s)) + 20
-    tr = simulate_mrft(batch, relay, dt_s, n, input_bias=bias)
+    tr = simulate_mrft(batch, relay, dt_s, n, input_bias=bias, output_rate_hz=output_rate_hz)
     fc = clf.feature_config
     per = np.empty((len(scales), cycles))
     amp = np.empty((len(scales), cycles))
@@ -381,10 +382,14 @@ def _box_periods(clf: Classifier, beta: float) -> tuple[float, float]:
     """Harmonic-balance MRFT periods of the box's fastest and slowest corners (the phase
     lag of a SOIPTD grows with every time constant, so these bound the box's periods)."""
     b = clf.box
-    corners = SoiptdBatch.of(1.0, [b.T1_s[0], b.T1_s[1]], [b.T2_s[0], b.T2_s[1]],
-                             [b.tau_s[0], b.tau_s[1]])
+    if hasattr(b, "corners"):  # a rate loop's damping moves the phase either way: all corners
+        corners = b.corners()
+    else:
+        corners = SoiptdBatch.of(1.0, [b.T1_s[0], b.T1_s[1]], [b.T2_s[0], b.T2_s[1]],
+                                 [b.tau_s[0], b.tau_s[1]])
     w, _ = mrft_point(corners, beta)
-    return float(2 * math.pi / w[0]), float(2 * math.pi / w[1])
+    periods = 2 * math.pi / w[np.isfinite(w)]
+    return float(periods.min()), float(periods.max())
 
 
 def _unit_relay(relay: MrftConfig, gain: float) -> MrftConfig:
@@ -395,7 +400,8 @@ def _unit_relay(relay: MrftConfig, gain: float) -> MrftConfig:
 
 # ---------------------------------------------------------------------- identification
 def identify_trace(trace: MrftTrace, relay: MrftConfig, row: int = 0, **kw) -> IdentifiedLoop:
-    """:func:`identify_loop` on row ``row`` of a simulated :class:`MrftTrace`."""
+    """:func:`identify_loop` on row ``row`` of a simulated :class:`MrftTrace` (``kw``: its
+    keywords, e.g. the ``output_rate_hz`` the trace was simulated with)."""
     return identify_loop(trace.y[row], trace.u[row], trace.dt_s, relay, sign=trace.sign[row],
                          **kw)
 
@@ -404,7 +410,8 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
                   sign: ArrayLike | None = None, input_bias: float | None = None,
                   classifier: Classifier | None = None,
                   config: IdentifyConfig = IdentifyConfig(),  # noqa: B008
-                  force_class: int | None = None) -> IdentifiedLoop:
+                  force_class: int | None = None,
+                  output_rate_hz: float | None = None) -> IdentifiedLoop:
     """Identify a SOIPTD loop from one MRFT run (see the module docstring).
 
     ``y``: measured process output; ``u``: relay output as applied (with its bias
@@ -413,6 +420,12 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     ``u`` when omitted); ``input_bias``: the constant input disturbance to simulate with
     (default: ``-mean(u)`` over the steady cycles, exact for an integrating plant in a
     periodic oscillation). ``force_class`` skips the network (for testing gain recovery).
+    ``output_rate_hz``: the rate the output stream was measured at, when slower than the
+    relay's grid (``None``: a fresh sample every tick of ``dt_s``), the record holding each
+    measurement over the grid ticks before it (the experiment's fixed-rate relay); the class
+    model is simulated with the same sample-and-hold
+    (:func:`~dynest.identification.relay.simulate_mrft`), so the period and gain matching
+    see the relay the vehicle saw. Refused below the classifier's trained stream rates.
     """
     t_wall = time.perf_counter()
     clf = classifier or default_classifier()
@@ -435,6 +448,7 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
         raise IdentificationError(f"sample rate {rate:g} Hz is more than "
                                   f"{config.rate_tolerance:.0%} off the training rate "
                                   f"{clf.sample_rate_hz:g} Hz")
+    out_rate = _output_rate(output_rate_hz, rate, clf, config)
     sg = (sign_from_relay_output(u, relay.h) if sign is None else np.asarray(sign))
     try:
         cycles = steady_cycle_run(y, sg, dt_s, clf, config.max_cycles)
@@ -461,7 +475,8 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
             f"class can reproduce it (the loop is {'faster' if period < p_lo else 'slower'} "
             "than the processes the classifier was trained on)")
 
-    noise = _noise(y[cycles[0].start:cycles[-1].stop], amp)
+    noise = (_noise(y[cycles[0].start:cycles[-1].stop], amp) if out_rate is None
+             else _noise_held(y, cycles))
     if clf.noise_max > 0 and noise > config.noise_factor * clf.noise_max:
         raise IdentificationError(
             f"output noise too high: 2 sigma = {noise:.1%} of the oscillation amplitude, "
@@ -517,7 +532,7 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     runs: list[int] = []  # batch simulations, one entry each
     for c in candidates:
         try:
-            fit = _fit_class(clf, c, measured, relay, dt_s, config, runs)
+            fit = _fit_class(clf, c, measured, relay, dt_s, config, runs, out_rate)
             break
         except IdentificationError as exc:
             failures.append(str(exc))
@@ -530,7 +545,7 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     c, s, gain = fit.c, fit.time_scale, fit.gain
 
     model = clf.class_model(c, s, gain)
-    ident = SoiptdBatch.from_models([model])
+    ident = clf.model_batch([model])
     w_d, mag_d = mrft_point(ident, clf.beta)
     k = clf.class_controller(c)
     ctrl = PdController(kc=k.kc_n / float(mag_d[0]), td_s=k.td_n / float(w_d[0]),
@@ -550,6 +565,52 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
         input_bias=float(input_bias), simulations=len(runs), inference_ms_per_cycle=infer_ms,
         wall_s=time.perf_counter() - t_wall)
     return IdentifiedLoop(model=model, controller=ctrl, provenance=prov)
+
+
+def _output_rate(output_rate_hz: float | None, grid_hz: float, clf: Classifier,
+                 config: IdentifyConfig) -> float | None:
+    """The held output stream's rate, ``None`` when every grid tick has a fresh sample."""
+    if output_rate_hz is None:
+        return None
+    r = output_rate_hz
+    if not (isinstance(r, int | float) and math.isfinite(r) and r > 0):
+        raise IdentificationError(f"output_rate_hz must be finite and > 0, got {r!r}")
+    if r > grid_hz * (1 + config.rate_tolerance):
+        raise IdentificationError(f"output stream rate {r:g} Hz is faster than the relay's "
+                                  f"grid ({grid_hz:g} Hz): the record cannot hold it")
+    lo = clf.output_rate_range_hz[0]
+    if r < lo * (1 - config.rate_tolerance):
+        raise IdentificationError(
+            f"output stream rate {r:g} Hz is below the classifier's trained stream rates "
+            f"({lo:g}-{clf.output_rate_range_hz[1]:g} Hz): its cycle shapes are not the "
+            "ones it learned; stream the output faster or train for this rate")
+    return None if r >= grid_hz * (1 - 1e-6) else float(r)
+
+
+def _noise_held(y: NDArray, cycles: list[SteadyCycle], harmonics: int = 8) -> float:
+    """2 sigma of the output noise over the amplitude for a held (slower) output stream:
+    the distinct measurements of the steady cycles, folded over each cycle's phase and
+    normalised by its centre and amplitude, minus a periodic fit (Fourier series, at most
+    ``harmonics``). Second differences (:func:`_noise`) would read the oscillation itself
+    as noise at a few tens of samples per cycle."""
+    ph, v = [], []
+    for cy in cycles:
+        seg = y[cy.start:cy.stop]
+        new = np.r_[True, np.diff(seg) != 0]  # each measurement once (first grid tick)
+        idx = np.nonzero(new)[0]
+        ph.append(idx / (cy.stop - cy.start))
+        v.append((seg[idx] - cy.centre) / cy.amplitude)
+    phase, val = np.concatenate(ph), np.concatenate(v)
+    m = phase.size
+    h = int(min(harmonics, max((m // len(cycles) - 1) // 2, 1)))
+    cols = [np.ones(m)]
+    for k in range(1, h + 1):
+        cols += [np.cos(2 * np.pi * k * phase), np.sin(2 * np.pi * k * phase)]
+    a = np.column_stack(cols)
+    if m <= a.shape[1] + 2:
+        return 0.0
+    res = val - a @ np.linalg.lstsq(a, val, rcond=None)[0]
+    return 2.0 * float(np.sqrt(res @ res / (m - a.shape[1])))
 
 
 def _noise(y: NDArray, amp: float) -> float:
@@ -594,17 +655,17 @@ class _Fit:
 
 
 def _fit_class(clf: Classifier, c: int, m: _Measured, relay: MrftConfig, dt_s: float,
-               config: IdentifyConfig, runs: list[int]) -> _Fit:
+               config: IdentifyConfig, runs: list[int], output_rate_hz: float | None = None
+               ) -> _Fit:
     """Time scale and exact gain of class ``c`` on the measured cycles, then the period and
     shape checks (module docstring, steps 3-5); :class:`IdentificationError` when it does
     not reproduce them. Each batch simulation run appends ``c`` to ``runs``."""
     period, amp, p_lo, p_hi = m.period, m.amp, m.p_lo, m.p_hi
-    rep = clf.class_model(c)
     base = clf.class_period_s(c)
     s_lo = p_lo / config.box_margin / base
     s_hi = p_hi * config.box_margin / base
     s0 = period / base
-    scaled = SoiptdBatch.of(1.0, rep.T_prop_s * s0, rep.T_drag_s * s0, rep.tau_s * s0)
+    scaled = clf.class_batch(c, [s0])
     _, mag_hb = mrft_point(scaled, relay.beta)
     gain = math.pi * amp / (4 * relay.h * float(mag_hb[0]))  # describing function
     gain_df = gain
@@ -616,7 +677,8 @@ def _fit_class(clf: Classifier, c: int, m: _Measured, relay: MrftConfig, dt_s: f
         scales = np.unique(np.array([lo_s, np.clip(s, s_lo, s_hi), hi_s]))
         sim = _simulate(clf, c, scales, _unit_relay(relay, gain), dt_s, m.input_bias, ns,
                         max(period, float(np.median(scales)) * base),
-                        config.drift_samples if config.remove_drift else None)
+                        config.drift_samples if config.remove_drift else None,
+                        output_rate_hz)
         runs.append(c)
         s_new, model_amp, model_period = _interpolate(scales, sim, period)
         s_new = float(np.clip(s_new, s_lo, s_hi))

@@ -45,13 +45,14 @@ import yaml
 from numpy.typing import NDArray
 
 from dynest.identification.cost import joint_cost, take
-from dynest.identification.processes import FoiptdBatch, SoiptdBatch
+from dynest.identification.processes import FoiptdBatch, RateLoopBatch, SoiptdBatch
 from dynest.identification.tuning import OptimalPd, TuningConfig, normalise, optimal_pd, rule_ise
 
 __all__ = [
     "SoiptdBox",
     "FoiptdBox",
     "LateralBox",
+    "RateBox",
     "KeySetConfig",
     "KeySet",
     "build_keyset",
@@ -75,9 +76,11 @@ def _check_ranges(box, names: tuple[str, ...]) -> None:
 
 @dataclass(frozen=True, slots=True)
 class SoiptdBox:
-    """Attitude / altitude box, unit gain. Defaults: the authors' random-test ranges."""
+    """Attitude / altitude box, unit gain. Defaults: the authors' random-test ranges, the
+    propulsion lag widened down to 3 ms (small quads: 3-10 ms; the authors' 15 ms refused
+    them). ``tau`` 0.5-25 ms covers a small quad's ESC, FC loop and link latency."""
 
-    T1_s: tuple[float, float] = (0.015, 0.3)  # noqa: N815 - propulsion lag
+    T1_s: tuple[float, float] = (0.003, 0.3)  # noqa: N815 - propulsion lag
     T2_s: tuple[float, float] = (0.2, 2.0)  # noqa: N815 - drag / body lag
     tau_s: tuple[float, float] = (0.0005, 0.025)
     kind: str = "soiptd"
@@ -173,8 +176,52 @@ class LateralBox:
         return {"T_i_s": p.T1.tolist(), "T_s": p.T2.tolist(), "tau_s": p.tau.tolist()}
 
 
-Box = SoiptdBox | FoiptdBox | LateralBox
-_BOXES: dict[str, type] = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
+@dataclass(frozen=True, slots=True)
+class RateBox:
+    """Roll / pitch through body-rate setpoints: the autopilot's closed rate loop times the
+    integrator to the Euler angle, unit DC gain (:class:`~dynest.identification.processes.
+    RateLoopBatch`)::
+
+        G(s) = wn^2 e^{-tau s} / ((s^2 + 2 zeta wn s + wn^2) s)
+
+    Ranges: ``wn`` 8-80 rad/s (the closed rate loops of stock ArduPilot / PX4 multirotors,
+    roughly 10-60 rad/s; the simulated FC's in ``models/README.md``), ``zeta`` 0.3-1.5
+    (underdamped loops with 37 % overshoot down to well-damped ones; ``zeta >= 1`` is the
+    real-pole SOIPTD),
+    ``tau`` 2-40 ms (the FC's loop, ESC, the attitude stream's latency and the link's).
+    Time-scale-free coordinates ``(zeta, log tau wn)``.
+    """
+
+    wn_rad_s: tuple[float, float] = (8.0, 80.0)
+    zeta: tuple[float, float] = (0.3, 1.5)
+    tau_s: tuple[float, float] = (0.002, 0.04)
+    kind: str = "rate"
+
+    def __post_init__(self) -> None:
+        _check_ranges(self, ("wn_rad_s", "zeta", "tau_s"))
+
+    def sample(self, n: int, rng: np.random.Generator, *, log: bool = False) -> RateLoopBatch:
+        w, d = (_draw(rng, r, n, log) for r in (self.wn_rad_s, self.tau_s))
+        return RateLoopBatch.of(1.0, w, _draw(rng, self.zeta, n, False), d)
+
+    @staticmethod
+    def coordinates(p: RateLoopBatch) -> NDArray[np.float64]:
+        """Time-scale-free coordinates ``(zeta, log tau wn)``, shape ``(P, 2)``."""
+        return np.column_stack([p.zeta, np.log(p.tau * p.wn)])
+
+    @staticmethod
+    def table(p: RateLoopBatch) -> dict[str, list[float]]:
+        return {"wn_rad_s": p.wn.tolist(), "zeta": p.zeta.tolist(), "tau_s": p.tau.tolist()}
+
+    def corners(self) -> RateLoopBatch:
+        """Every corner of the box (for its range of MRFT periods)."""
+        g = np.array(np.meshgrid(self.wn_rad_s, self.zeta, self.tau_s)).reshape(3, -1)
+        return RateLoopBatch.of(1.0, g[0], g[1], g[2])
+
+
+Box = SoiptdBox | FoiptdBox | LateralBox | RateBox
+_BOXES: dict[str, type] = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox,
+                           "rate": RateBox}
 
 
 def _draw(rng: np.random.Generator, bounds: tuple[float, float], n: int, log: bool
@@ -335,7 +382,7 @@ def _greedy(cover: NDArray[np.bool_]) -> list[int]:
 
 
 def _concat(a, b):
-    names = ("K", "T1", "T2", "tau") if isinstance(a, SoiptdBatch) else ("K", "T", "tau")
+    names = [f.name for f in fields(a)]
     return type(a)(*(np.concatenate([getattr(a, n), getattr(b, n)]) for n in names))
 
 
@@ -421,10 +468,7 @@ def save_keyset(ks: KeySet, path: str | Path, config: KeySetConfig) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"pd_{k}": getattr(ks.pd, k) for k in ks.pd.__dataclass_fields__}
     p = ks.processes
-    if isinstance(p, SoiptdBatch):
-        arrays |= {"K": p.K, "T1": p.T1, "T2": p.T2, "tau": p.tau}
-    else:
-        arrays |= {"K": p.K, "T": p.T, "tau": p.tau}
+    arrays |= {f.name: getattr(p, f.name) for f in fields(p)}
     meta = {"format": _FORMAT_VERSION, "kind": ks.kind, "box": _box_mapping(ks.box),
             "beta": ks.beta, "coverage": ks.coverage, "build_s": ks.build_s,
             "config": json.loads(json.dumps(asdict(config), default=str))}
@@ -450,8 +494,10 @@ def load_keyset(path: str | Path) -> KeySet:
             raise ValueError(f"{path}: unknown key-set kind {meta.get('kind')!r}")
         box: Box = _BOXES[meta["kind"]](**boxd)
         if "T1" in data.files:
-            proc: SoiptdBatch | FoiptdBatch = SoiptdBatch.of(data["K"], data["T1"], data["T2"],
-                                                             data["tau"])
+            proc: SoiptdBatch | FoiptdBatch | RateLoopBatch = SoiptdBatch.of(
+                data["K"], data["T1"], data["T2"], data["tau"])
+        elif "wn" in data.files:
+            proc = RateLoopBatch.of(data["K"], data["wn"], data["zeta"], data["tau"])
         else:
             proc = FoiptdBatch.of(data["K"], data["T"], data["tau"])
         return KeySet(kind=meta["kind"], box=box, beta=float(meta["beta"]), processes=proc,

@@ -140,13 +140,15 @@ def identify_lateral_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftCo
                           input_bias: float | None = None,
                           classifier: Classifier | None = None,
                           config: IdentifyConfig = IdentifyConfig(),  # noqa: B008
-                          force_class: int | None = None) -> IdentifiedLateral:
+                          force_class: int | None = None,
+                          output_rate_hz: float | None = None) -> IdentifiedLateral:
     """Identify a lateral loop from one MRFT run on the tilt setpoint (module docstring).
 
     ``y``: measured position along the axis (m); ``u``: the relay's tilt setpoint (rad) as
     applied; ``gain_sign``: the loop's sign of ``K`` (:data:`GAIN_SIGN`; ``-1`` for ``x``),
     the relay having run on ``gain_sign * y``; ``sign``, ``input_bias``, ``config``,
-    ``force_class``: as :func:`~dynest.identification.identify.identify_loop`. Refusals are
+    ``force_class``, ``output_rate_hz`` (the position stream's rate when slower than the
+    relay's grid): as :func:`~dynest.identification.identify.identify_loop`. Refusals are
     :class:`~dynest.identification.classifier.IdentificationError` with the reason.
     """
     if gain_sign not in (1, -1):
@@ -161,7 +163,8 @@ def identify_lateral_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftCo
         raise IdentificationError(f"process output y is not numeric: {exc}") from exc
     _check_sign(y_eff, u, gain_sign)
     out = identify_loop(y_eff, u, dt_s, relay, sign=sign, input_bias=input_bias,
-                        classifier=clf, config=config, force_class=force_class)
+                        classifier=clf, config=config, force_class=force_class,
+                        output_rate_hz=output_rate_hz)
     m = out.model
     t_i, t = min(m.T_prop_s, m.T_drag_s), max(m.T_prop_s, m.T_drag_s)
     if not (math.isfinite(m.K) and m.K > 0):

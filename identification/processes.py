@@ -4,6 +4,9 @@
 
     SOIPTD  G(s) = K e^{-tau s} / ((T1 s + 1)(T2 s + 1) s)    attitude, altitude
     FOIPTD  G(s) = K e^{-tau s} / ((T s + 1) s)               lateral (outer loop)
+    rate    G(s) = K wn^2 e^{-tau s} / ((s^2 + 2 zeta wn s + wn^2) s)
+            an autopilot's closed body-rate loop (any damping) times the integrator to the
+            angle: the roll / pitch relay through body-rate setpoints
 
 Every class holds *arrays* of parameters (a batch axis, shape ``(P,)``) so that frequency
 responses and simulations run for many processes at once (training data, key-process sets).
@@ -41,6 +44,8 @@ __all__ = [
     "SoiptdBatch",
     "FoiptdBatch",
     "CascadeBatch",
+    "RateLoopBatch",
+    "RateLoopModel",
     "DiscreteBatch",
     "mrft_point",
     "simulate_open_loop",
@@ -208,6 +213,109 @@ class FoiptdBatch:
         return FoiptdBatch(*(a[np.asarray(idx)] for a in (self.K, self.T, self.tau)))
 
 
+@dataclass(frozen=True, slots=True)
+class RateLoopModel:
+    """A closed body-rate loop seen from its rate setpoint to the Euler angle::
+
+        G(s) = K wn^2 e^{-tau s} / ((s^2 + 2 zeta wn s + wn^2) s)
+
+    ``K`` the loop's DC gain (1 for a rate loop that tracks its setpoint; the angle per rate
+    setpoint integrates it), ``wn`` its natural frequency (rad/s), ``zeta`` its damping
+    (below 1: the overshoot of an underdamped loop), ``tau`` the link and loop delays."""
+
+    K: float  # noqa: N815
+    wn_rad_s: float
+    zeta: float
+    tau_s: float
+
+    @property
+    def overshoot(self) -> float:
+        """Step overshoot of the rate loop (fraction; 0 for ``zeta >= 1``)."""
+        z = self.zeta
+        return 0.0 if z >= 1 else float(np.exp(-np.pi * z / np.sqrt(1 - z * z)))
+
+
+@dataclass(frozen=True)
+class RateLoopBatch:
+    """A batch of :class:`RateLoopModel` processes (the ``rate`` form above)."""
+
+    K: FloatArray  # noqa: N815
+    wn: FloatArray
+    zeta: FloatArray
+    tau: FloatArray
+
+    @classmethod
+    def of(cls, K: ArrayLike, wn: ArrayLike, zeta: ArrayLike, tau: ArrayLike  # noqa: N803
+           ) -> RateLoopBatch:
+        k, w, z, d = _broadcast(K, wn, zeta, tau)
+        if np.any(~np.isfinite(k)) or np.any(k == 0):
+            raise ValueError("K must be finite and non-zero")
+        if np.any(~(w > 0)) or np.any(~(z > 0)) or np.any(~(d >= 0)):
+            raise ValueError("wn and zeta must be > 0 and delays >= 0")
+        return cls(k, w, z, d)
+
+    @classmethod
+    def from_models(cls, models: list[RateLoopModel]) -> RateLoopBatch:
+        return cls.of([m.K for m in models], [m.wn_rad_s for m in models],
+                      [m.zeta for m in models], [m.tau_s for m in models])
+
+    def models(self) -> list[RateLoopModel]:
+        return [RateLoopModel(float(k), float(w), float(z), float(d))
+                for k, w, z, d in zip(self.K, self.wn, self.zeta, self.tau, strict=True)]
+
+    def __len__(self) -> int:
+        return self.K.shape[0]
+
+    def frequency_response(self, w_rad_s: ArrayLike) -> NDArray[np.complex128]:
+        s = 1j * _arr(w_rad_s)[None, :]
+        k, wn, z, d = (a[:, None] for a in (self.K, self.wn, self.zeta, self.tau))
+        return k * wn ** 2 * np.exp(-d * s) / ((s * s + 2 * z * wn * s + wn ** 2) * s)
+
+    def phase(self, w_rad_s: ArrayLike) -> FloatArray:
+        """Unwrapped phase of ``|K|``-G (monotone decreasing in ``w``), rad, ``(P, W)``."""
+        w = _arr(w_rad_s)[None, :]
+        wn, z, d = (a[:, None] for a in (self.wn, self.zeta, self.tau))
+        return -np.pi / 2 - np.arctan2(2 * z * wn * w, wn ** 2 - w ** 2) - w * d
+
+    def state_space(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """States ``[angle, rate, d rate/dt]``; y = x0."""
+        p = len(self)
+        a = np.zeros((p, 3, 3))
+        a[:, 0, 1] = self.K
+        a[:, 1, 2] = 1.0
+        a[:, 2, 1] = -self.wn ** 2
+        a[:, 2, 2] = -2 * self.zeta * self.wn
+        b = np.zeros((p, 3))
+        b[:, 2] = self.wn ** 2
+        c = np.zeros((p, 3))
+        c[:, 0] = 1.0
+        return a, b, c
+
+    def rate_row(self) -> FloatArray:
+        r = np.zeros((len(self), 3))
+        r[:, 1] = self.K
+        return r
+
+    @property
+    def slowest_time_constant(self) -> FloatArray:
+        """The envelope's decay time ``1 / (zeta wn)`` (real poles: the slow one), or tau."""
+        z = self.zeta
+        slow = np.where(z < 1, 1 / (z * self.wn),
+                        1 / (self.wn * (z - np.sqrt(np.maximum(z * z - 1, 0.0)))))
+        return np.maximum(slow, self.tau)
+
+    def scaled(self, gain: ArrayLike = 1.0, time: ArrayLike = 1.0) -> RateLoopBatch:
+        """``gain * G(s * time)`` (see :meth:`SoiptdBatch.scaled`)."""
+        g, t = _arr(gain), _arr(time)
+        return RateLoopBatch.of(self.K * g / t, self.wn / t, self.zeta, self.tau * t)
+
+    def repeat(self, n: int) -> RateLoopBatch:
+        return RateLoopBatch(*(np.repeat(a, n) for a in (self.K, self.wn, self.zeta, self.tau)))
+
+    def take(self, idx: ArrayLike) -> RateLoopBatch:
+        return RateLoopBatch(*(a[np.asarray(idx)] for a in (self.K, self.wn, self.zeta, self.tau)))
+
+
 @dataclass(frozen=True)
 class CascadeBatch:
     """Lateral loop: FOIPTD ``outer`` driven by the closed inner loop.
@@ -285,6 +393,9 @@ def _diag_phase(process, w: FloatArray) -> FloatArray:
     if isinstance(process, SoiptdBatch):
         return (-np.pi / 2 - np.arctan(w * process.T1) - np.arctan(w * process.T2)
                 - w * process.tau)
+    if isinstance(process, RateLoopBatch):
+        wn, z = process.wn, process.zeta
+        return -np.pi / 2 - np.arctan2(2 * z * wn * w, wn ** 2 - w ** 2) - w * process.tau
     return -np.pi / 2 - np.arctan(w * process.T) - w * process.tau
 
 
@@ -296,6 +407,9 @@ def _diag_magnitude(process, w: FloatArray, mask: NDArray[np.bool_]) -> FloatArr
         return np.abs(k) / (w * np.hypot(1, w * t1) * np.hypot(1, w * t2))
     if isinstance(process, FoiptdBatch):
         return np.abs(process.K[mask]) / (w * np.hypot(1, w * process.T[mask]))
+    if isinstance(process, RateLoopBatch):
+        k, wn, z = process.K[mask], process.wn[mask], process.zeta[mask]
+        return np.abs(k) * wn ** 2 / (w * np.hypot(wn ** 2 - w ** 2, 2 * z * wn * w))
     idx = np.nonzero(mask)[0]
     return np.array([abs(_row(process, i).frequency_response(wi)[0, 0])
                      for i, wi in zip(idx, w, strict=True)])

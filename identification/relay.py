@@ -29,6 +29,7 @@ outputs 0 and keeps its :data:`ABORT_REASONS` code.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +45,7 @@ __all__ = [
     "MrftTrace",
     "ABORT_REASONS",
     "simulate_mrft",
+    "output_sample_ticks",
 ]
 
 ABORT_REASONS = ("", "error_envelope", "non_finite_error")
@@ -215,14 +217,41 @@ class MrftTrace:
     bias_estimate: NDArray[np.float64]
 
 
+def output_sample_ticks(n_samples: int, dt_s: float, output_rate_hz: float,
+                        phase: float = 0.0) -> NDArray[np.int64]:
+    """Grid ticks at which a stream of ``output_rate_hz`` delivers a new measurement:
+    sample ``m`` is taken at ``(m + phase) / output_rate_hz`` and lands on the last grid tick
+    at or before that time (``0 <= phase < 1``). Covers ``[0, n_samples)`` and one sample
+    beyond it (the ticks after the last sample within are processed with that one)."""
+    if not (math.isfinite(output_rate_hz) and 0 < output_rate_hz <= 1.0 / dt_s * (1 + 1e-9)):
+        raise ValueError(f"output_rate_hz must be in (0, 1/dt_s], got {output_rate_hz!r}")
+    if not 0 <= phase < 1:
+        raise ValueError(f"phase must be in [0, 1), got {phase!r}")
+    period = 1.0 / (output_rate_hz * dt_s)  # grid ticks per output sample
+    m = np.arange(int(math.ceil(n_samples / period)) + 2)
+    ticks = np.unique(np.floor((m + phase) * period + 1e-9).astype(np.int64))
+    last = int(np.searchsorted(ticks, n_samples - 1))  # first sample at or after the end
+    return ticks[:last + 1]
+
+
 def simulate_mrft(process, config: MrftConfig, dt_s: float, n_samples: int, *,
                   input_bias: ArrayLike = 0.0, noise_std: ArrayLike = 0.0,
-                  reference: float = 0.0, rng: np.random.Generator | None = None) -> MrftTrace:
+                  reference: float = 0.0, rng: np.random.Generator | None = None,
+                  output_rate_hz: float | None = None, output_phase: float = 0.0
+                  ) -> MrftTrace:
     """Run the MRFT in closed loop with a batch of processes (exact discrete simulation).
 
     ``input_bias`` is a constant disturbance added to the plant input (a trim error);
     ``noise_std`` white noise on the measured output (per process or scalar); ``y`` is
     the measured (noisy) output.
+
+    ``output_rate_hz`` (``None``: a measurement every grid tick): the output is measured at
+    that rate only (:func:`output_sample_ticks`) and the relay runs as the product's
+    fixed-rate relay does (``identification.experiment``, "Fixed-rate relay"): a measurement
+    advances every grid tick up to its own with its value, the relay steps each of those
+    ticks, and the plant receives the last tick's output from that measurement on (it holds
+    until the next one). The recorded ``y`` therefore repeats each measurement over the
+    ticks before it, as the experiment's record does.
     """
     sim = DiscreteBatch(process, dt_s)
     p = len(process)
@@ -232,15 +261,35 @@ def simulate_mrft(process, config: MrftConfig, dt_s: float, n_samples: int, *,
     noisy = bool(np.any(sd > 0))
     if noisy and rng is None:
         raise ValueError("noise_std > 0 needs an rng (determinism)")
-    noise = rng.standard_normal((p, n_samples)) * sd[:, None] if noisy else None
     y = np.empty((p, n_samples))
     u = np.empty((p, n_samples))
     sign = np.empty((p, n_samples), dtype=np.int8)
-    for k in range(n_samples):
-        yk = sim.output()
+    if output_rate_hz is None or output_rate_hz * dt_s >= 1.0 - 1e-9:
+        noise = rng.standard_normal((p, n_samples)) * sd[:, None] if noisy else None
+        for k in range(n_samples):
+            yk = sim.output()
+            if noise is not None:
+                yk = yk + noise[:, k]
+            uk = relay.step(reference - yk)
+            sim.advance(uk + bias)
+            y[:, k], u[:, k], sign[:, k] = yk, uk, relay.sign
+        return MrftTrace(dt_s, y, u, sign, relay.abort_reasons, relay.bias_estimate.copy())
+    ticks = output_sample_ticks(n_samples, dt_s, float(output_rate_hz), output_phase)
+    noise = rng.standard_normal((p, ticks.size)) * sd[:, None] if noisy else None
+    u_applied = np.zeros(p)
+    k = 0  # the plant's tick
+    first = 0  # first grid tick not yet processed by the relay
+    for m, tick in enumerate(ticks):
+        while k < tick:
+            sim.advance(u_applied + bias)
+            k += 1
+        ym = sim.output()
         if noise is not None:
-            yk = yk + noise[:, k]
-        uk = relay.step(reference - yk)
-        sim.advance(uk + bias)
-        y[:, k], u[:, k], sign[:, k] = yk, uk, relay.sign
+            ym = ym + noise[:, m]
+        e = reference - ym
+        for j in range(first, min(int(tick), n_samples - 1) + 1):
+            uj = relay.step(e)
+            y[:, j], u[:, j], sign[:, j] = ym, uj, relay.sign
+            u_applied = uj
+        first = int(tick) + 1
     return MrftTrace(dt_s, y, u, sign, relay.abort_reasons, relay.bias_estimate.copy())

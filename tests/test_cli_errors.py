@@ -37,6 +37,7 @@ BAD_BY_TYPE = {
     cli.positive_float: ["0", "-1", "inf", "nan", "ten"],
     cli.time_scale: ["-5", "1001", "nan", "fast"],
     cli.fraction: ["-0.1", "1", "2", "x"],
+    cli.stream_rate: ["0", "-5", "1001", "nan", "fast"],
     cli.nonneg_int: ["-1", "1.5", "x"],
     cli.positive_int: ["0", "-3", "2.5", "x"],
     cli.host_port: ["nonsense", "127.0.0.1:99999", "127.0.0.1:0", ":14550", "host:port"],

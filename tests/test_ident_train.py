@@ -126,8 +126,9 @@ def test_plan_by_kind_keeps_the_default_and_selects_the_lateral_box():
     assert plan.with_kind(None) == plan  # default unchanged: soiptd (+ the foiptd note)
     assert [b.kind for b in plan.boxes] == ["soiptd", "foiptd"]
     assert plan.with_kind("lateral").boxes == (LateralBox(),)
-    assert [b.kind for b in plan.with_kind("all").boxes] == ["soiptd", "foiptd", "lateral"]
-    assert set(KINDS) == {"soiptd", "foiptd", "lateral", "all"}
+    assert [b.kind for b in plan.with_kind("all").boxes] == ["soiptd", "foiptd", "lateral",
+                                                             "rate"]
+    assert set(KINDS) == {"soiptd", "foiptd", "lateral", "rate", "all"}
     lat = plan.data_for(LateralBox())
     assert lat.gain_range != plan.data.gain_range and lat.processes == plan.data.processes
     assert plan.data_for(SoiptdBox()) == plan.data == plan.data_for(FoiptdBox())
@@ -146,3 +147,40 @@ def test_lateral_training_data_come_from_the_cascade_box():
     assert keys.kind == "lateral" and isinstance(p, SoiptdBatch) and np.all(p.T1 <= p.T2)
     assert p.T1.min() >= 0.03 and p.T2.max() <= 0.6 and p.tau.max() <= 0.004
     assert data.x.shape[1:] == (2, 200) and len(data.x) >= 6
+
+
+def test_cli_kind_choices_are_the_training_kinds():
+    import argparse
+
+    from dynest.tools.cli import build_parser
+    from dynest.tools.train.run import KINDS
+
+    sub = next(a for a in build_parser()._actions
+               if isinstance(a, argparse._SubParsersAction)).choices["train"]
+    kind = next(a for a in sub._actions if "--kind" in a.option_strings)
+    assert tuple(kind.choices) == KINDS
+
+
+def test_training_runs_cover_held_output_streams():
+    """Given the default data settings, the runs are recorded at 100-1000 Hz output streams
+    held onto the 1 kHz grid; the rate box's data come from rate-loop processes."""
+    from dynest.identification.keyset import RateBox
+    from dynest.identification.processes import RateLoopBatch
+    from dynest.tools.train.run import TrainPlan
+
+    rates = DataConfig().output_rates()
+    assert rates[0] == pytest.approx(100.0) and rates[-1] == pytest.approx(1000.0)
+    plan = TrainPlan()
+    assert plan.data_for(RateBox()).output_rate_hz == (100.0, 1000.0)
+    from dynest.identification.keyset import LateralBox
+
+    assert plan.data_for(LateralBox()).output_rate_hz[0] <= 10.0  # position sources
+    box = RateBox(wn_rad_s=(20.0, 30.0), zeta=(0.4, 0.8), tau_s=(0.004, 0.008))
+    keys = build_keyset(box, KEYS_CFG)
+    cfg = DataConfig(processes=12, cycles_per_run=1, seed=3, rate_groups=3,
+                     output_rate_hz=(200.0, 1000.0))
+    data = _generate(keys, cfg)
+    assert isinstance(data.processes, RateLoopBatch)
+    got = np.unique(data.output_rate_hz)
+    assert np.all(np.min(np.abs(got[:, None] - cfg.output_rates()[None]), axis=1) < 1e-9)
+    assert got.size >= 2 and len(data.x) >= 8

@@ -56,6 +56,11 @@ def positive_float(text: str) -> float:
     return _number(text, float, "a number > 0", lambda v: v > 0.0)
 
 
+def stream_rate(text: str) -> float:
+    """A stream rate in Hz: a number in (0, 1000] (the relay's grid is 1 kHz)."""
+    return _number(text, float, "a rate in Hz in (0, 1000]", lambda v: 0.0 < v <= 1000.0)
+
+
 def fraction(text: str) -> float:
     """A number in [0, 1)."""
     return _number(text, float, "a number in [0, 1)", lambda v: 0.0 <= v < 1.0)
@@ -378,7 +383,7 @@ def _cmd_bench_identification(args: argparse.Namespace) -> int:
     from dynest.tools.bench.identification import bench_identification, format_report
 
     result = bench_identification(n=args.n, seed=args.seed, noise=args.noise,
-                                  workers=args.workers)
+                                  workers=args.workers, output_rate_hz=args.output_rate)
     parts = [format_report(result)]
     if not args.no_lateral:
         from dynest.tools.bench.identification_lateral import bench_lateral, format_lateral
@@ -567,6 +572,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "(default 0.02)")
     p_bid.add_argument("--workers", type=positive_int, default=1,
                        help="parallel processes (default 1; >1 contends the inference timing)")
+    p_bid.add_argument("--output-rate", dest="output_rate", type=stream_rate, default=None,
+                       help="SOIPTD box: the output streamed at this rate (Hz, <= 1000) and "
+                            "held onto the relay's 1 kHz grid (default: every grid tick)")
     p_bid.add_argument("--lateral-n", type=positive_int, default=None,
                        help="random lateral (cascade) processes (default: --n)")
     p_bid.add_argument("--no-lateral", action="store_true", help="skip the lateral box")
@@ -622,9 +630,11 @@ def build_parser() -> argparse.ArgumentParser:
                             "replacing the shipped classifiers")
     p_train.add_argument("--cache", metavar="DIR",
                          help="key-set cache (default ~/.cache/dynest/keysets)")
-    p_train.add_argument("--kind", choices=("soiptd", "foiptd", "lateral", "all"),
+    p_train.add_argument("--kind", choices=("soiptd", "foiptd", "lateral", "rate", "all"),
                          help="train one box only (default: soiptd, plus the degenerate "
-                              "foiptd note; lateral: the cascade with the closed inner loop)")
+                              "foiptd note; lateral: the cascade with the closed inner loop; "
+                              "rate: roll / pitch through body-rate setpoints, the closed "
+                              "rate loop)")
     p_train.set_defaults(func=_cmd_train)
     return parser
 

@@ -71,12 +71,13 @@ CHUNK = 50  # processes simulated per batch (sorted by period)
 _clf_cache: dict[str, Any] = {}
 
 
-def _classifier():
-    if "clf" not in _clf_cache:
+def _classifier(path: str | None = None):
+    key = f"clf:{path}"
+    if key not in _clf_cache:
         from dynest.identification.classifier import Classifier
 
-        _clf_cache["clf"] = Classifier.load()
-    return _clf_cache["clf"]
+        _clf_cache[key] = Classifier.load(path)
+    return _clf_cache[key]
 
 
 def _reason_key(message: str) -> str:
@@ -88,11 +89,12 @@ def _identify_one(task: tuple) -> dict:
     from dynest.identification.classifier import IdentificationError
     from dynest.identification.identify import identify_loop
 
-    i, y, u, sign, relay, dt = task
-    clf = _classifier()
+    i, y, u, sign, relay, dt, *rest = task
+    rate = rest[0] if rest else None
+    clf = _classifier(rest[1] if len(rest) > 1 else None)
     t0 = time.perf_counter()
     try:
-        out = identify_loop(y, u, dt, relay, sign=sign, classifier=clf)
+        out = identify_loop(y, u, dt, relay, sign=sign, classifier=clf, output_rate_hz=rate)
     except IdentificationError as exc:
         return {"i": i, "refused": str(exc), "wall_s": time.perf_counter() - t0}
     p = out.provenance
@@ -106,8 +108,10 @@ def _identify_one(task: tuple) -> dict:
 
 
 def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator,
-              gain_sign: np.ndarray | None = None):
-    """MRFT runs, as in training: yields ``(index, y, u, sign, relay, dt)`` per process.
+              gain_sign: np.ndarray | None = None, output_rate_hz: float | None = None):
+    """MRFT runs, as in training: yields ``(index, y, u, sign, relay, dt, output_rate_hz)``
+    per process; ``output_rate_hz``: the output measured at that rate and held onto the
+    relay's grid (``None``: every grid tick), the rate passed on to the identification.
 
     ``gain_sign`` (per process, +/-1): the relay ran on ``gain_sign * y`` (a loop with a
     negative gain, run with the relay sign flipped), so the measured output is that times
@@ -126,16 +130,19 @@ def _simulate(clf, unit, gain, h, bias_h, noise: float, rng: np.random.Generator
         idx = order[s:s + CHUNK]
         k_n = np.pi / (4.0 * mag[idx])  # unit relay -> describing-function amplitude 1
         proc = SoiptdBatch.of(k_n, unit.T1[idx], unit.T2[idx], unit.tau[idx])
-        n_samples = int(math.ceil(PERIODS * period[idx].max() / dt))
+        hold_s = 0.0 if output_rate_hz is None else 2.0 / output_rate_hz
+        n_samples = int(math.ceil(PERIODS * (period[idx].max() + hold_s) / dt))
         tr = simulate_mrft(proc, unit_relay, dt, n_samples, input_bias=bias_h[idx],
-                           noise_std=np.full(idx.size, noise / 2.0), rng=rng)
+                           noise_std=np.full(idx.size, noise / 2.0), rng=rng,
+                           output_rate_hz=output_rate_hz)
         scale = gain[idx] * h[idx] / k_n  # output units of the physical loop
         for r, i in enumerate(idx):
             relay = replace(unit_relay, h=float(h[i]), peak_noise_band=float(band * scale[r]))
             y = tr.y[r] * scale[r]
             if gain_sign is not None:
                 y = gain_sign[i] * y
-            yield (int(i), y, tr.u[r] * h[i], tr.sign[r].copy(), relay, dt)
+            yield (int(i), y, tr.u[r] * h[i], tr.sign[r].copy(), relay, dt, output_rate_hz,
+                   getattr(clf, "path", None))
 
 
 def j_identified_vs_true(ident, true, beta: float) -> np.ndarray:
@@ -182,22 +189,29 @@ def _say(msg: str) -> None:
 
 
 def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, workers: int = 1,
-                         progress: bool = True) -> dict[str, Any]:
-    """Run the benchmark (see the module docstring); one JSON-able dict."""
+                         progress: bool = True, output_rate_hz: float | None = None,
+                         classifier: str | None = None, box=None) -> dict[str, Any]:
+    """Run the benchmark (see the module docstring); one JSON-able dict. ``output_rate_hz``:
+    the process output streamed at that rate and held onto the relay's grid (as the
+    product's fixed-rate relay holds a 250 Hz attitude stream); ``None``: every grid tick."""
     from dynest.identification.keyset import SoiptdBox
     from dynest.identification.processes import SoiptdBatch
 
-    if n < 1 or workers < 1 or not 0.0 <= noise < 1.0:
+    if (n < 1 or workers < 1 or not 0.0 <= noise < 1.0
+            or not (output_rate_hz is None or 0 < output_rate_hz <= 1000.0)):
         from dynest.companion.errors import InputError
 
-        raise InputError("bench identification: n >= 1, workers >= 1 and 0 <= noise < 1 "
-                         f"required, got n={n}, workers={workers}, noise={noise}")
+        raise InputError("bench identification: n >= 1, workers >= 1, 0 <= noise < 1 and "
+                         "0 < output rate <= 1000 Hz required, got "
+                         f"n={n}, workers={workers}, noise={noise}, output rate={output_rate_hz}")
     say = _say if progress else (lambda _m: None)
     t_start = time.perf_counter()
-    clf = _classifier()
+    clf = _classifier(classifier)
+    clf.path = classifier
     tr = clf.manifest["training_ranges"]
     rng = np.random.default_rng(seed)
-    box = clf.box if isinstance(clf.box, SoiptdBox) else SoiptdBox()
+    if box is None:
+        box = clf.box if isinstance(clf.box, SoiptdBox) else SoiptdBox()
     unit = box.sample(n, rng)
     gain = np.exp(rng.uniform(*np.log(tr["gain"]), n))
     h = rng.uniform(*tr["h"], n)
@@ -205,7 +219,7 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
     sim_rng = np.random.default_rng([seed, 1])
 
     records: dict[int, dict] = {}
-    tasks = _simulate(clf, unit, gain, h, bias_h, noise, sim_rng)
+    tasks = _simulate(clf, unit, gain, h, bias_h, noise, sim_rng, output_rate_hz=output_rate_hz)
 
     def note(rec: dict) -> None:
         records[rec["i"]] = rec
@@ -268,6 +282,7 @@ def bench_identification(n: int = 500, seed: int = 0, noise: float = 0.02, worke
 
     result: dict[str, Any] = {
         "n": n, "seed": seed, "noise": noise, "workers": workers,
+        "output_rate_hz": output_rate_hz or clf.sample_rate_hz,
         "identified": len(ok),
         "refused": len(refused),
         "refused_fraction": len(refused) / n,

@@ -88,8 +88,8 @@ def bench_lateral(n: int = 500, seed: int = 0, noise: float = 0.02, *,
     bias_h = rng.uniform(-tr["bias_max_h"], tr["bias_max_h"], n)
     gain_sign = np.where(np.arange(n) % 2 == 0, -1, 1)  # x, y, x, ...
     records: dict[int, dict] = {}
-    for i, y, u, sg, relay, dt in _simulate(clf, unit, gain, h, bias_h, noise,
-                                            np.random.default_rng([seed, 1]), gain_sign):
+    for i, y, u, sg, relay, dt, *_ in _simulate(clf, unit, gain, h, bias_h, noise,
+                                                np.random.default_rng([seed, 1]), gain_sign):
         t0 = time.perf_counter()
         try:
             out = identify_lateral_loop(y, u, dt, relay, gain_sign=int(gain_sign[i]), sign=sg,

@@ -13,8 +13,13 @@ Numpy only (no torch). For one key-process set:
    features amplitude-normalised, so the drawn ``K`` and ``h`` only set units), with a
    constant input bias ``|b| <= bias_max h`` (two-sided; the relay's bias compensation on),
    white measurement noise (two-sided, ``2 sigma`` up to ``noise_max`` of the amplitude), the
-   relay's peak band at ``peak_band`` of the amplitude, and a sample-rate error: the loop
-   runs at ``dt (1 + jitter)`` while the features are computed with the nominal ``dt``. A
+   relay's peak band at ``peak_band`` of the amplitude, a sample-rate error (the loop
+   runs at ``dt (1 + jitter)`` while the features are computed with the nominal ``dt``), and
+   an output stream slower than the relay's grid: the output is measured at a rate of the
+   ``output_rate_hz`` range (``rate_groups`` rates, geometric) and held onto the grid as the
+   product's fixed-rate relay holds it (:func:`~dynest.identification.relay.simulate_mrft`,
+   ``output_rate_hz``; ArduPilot streams the attitude at 200-250 Hz, position sources come
+   at 10-120 Hz). A
    run whose steady period is off the ideal MRFT period by more than ``period_check`` (the
    relay locked onto a noise-driven chatter cycle) is dropped, never labelled;
 4. features: :func:`~dynest.identification.cycles.detect_steady_cycle` and
@@ -46,11 +51,12 @@ from dynest.identification.keyset import (
     FoiptdBox,
     KeySet,
     LateralBox,
+    RateBox,
     SoiptdBox,
     cross_cost,
     sorted_optimal_pd,
 )
-from dynest.identification.processes import FoiptdBatch, SoiptdBatch, mrft_point
+from dynest.identification.processes import FoiptdBatch, RateLoopBatch, SoiptdBatch, mrft_point
 from dynest.identification.relay import MrftConfig, simulate_mrft
 from dynest.identification.tuning import TuningConfig
 
@@ -82,23 +88,45 @@ class DataConfig:
     # MRFT under output noise locks onto a hold-off-driven chatter cycle (period ~ 2 holdoff):
     # 78 % of runs at 2 % noise; 0.2 keeps all runs at the MRFT period up to sigma = 2 %
     peak_band: float = 0.1
-    period_check: float = 0.25  # drop runs whose period is off the ideal MRFT's by more
+    # drop runs whose period is off the ideal MRFT's by more. The sampled relay's own lag
+    # (one sample, peak confirmation, peak band) lengthens the fastest box processes' period
+    # (T_prop 3 ms, tau 0.5 ms: 19 ms ideal) by up to ~1.4x at 1 kHz: those runs are what
+    # the product records and stay in; a chatter cycle (~2 hold-offs) of a slow one does not
+    period_check: float = 0.5
     dt_s: float = 0.001  # nominal sample time of the relay loop
     jitter: float = 0.02  # true sample time within dt (1 +/- jitter)
     jitter_groups: int = 4
+    # output stream rate (Hz): ``rate_groups`` rates spaced geometrically over the range
+    # (the top one the grid rate itself), each run measured at one, with a random phase
+    output_rate_hz: tuple[float, float] = (100.0, 1000.0)
+    rate_groups: int = 6
     cycles_per_run: int = 3  # steady cycles taken from each simulated run
     chunk: int = 500  # processes simulated together
     seed: int = 0
     features: CycleConfig = field(default_factory=default_features)
     # beta replaced by the key set's. Bias compensation on: an uncompensated duty cycle of
     # up to +/-0.5 h changes the cycle shape far more than the classes do
-    relay: MrftConfig = field(default_factory=lambda: MrftConfig(bias_compensation=True))
+    # Hold-off 10 ms, peak confirmation 3 samples (flight code: 20 ms, 5): a 20 ms hold-off
+    # bounds the period at ~40 ms and 5 samples at 1 kHz are ~90 deg of a 20 ms cycle, so the
+    # fast propulsion of small quads (MRFT periods 20-50 ms) would not oscillate at the MRFT
+    # phase; noise chatter is held off by the peak band (``peak_band``) instead
+    relay: MrftConfig = field(default_factory=lambda: MrftConfig(
+        bias_compensation=True, holdoff_s=0.01, peak_confirm_samples=3))
 
     def __post_init__(self) -> None:
         if self.processes < 2 or not 0 < self.holdout_fraction < 1:
             raise ValueError("processes >= 2 and 0 < holdout_fraction < 1 required")
         if not (0 <= self.bias_max < 1 and 0 <= self.noise_max < 1 and 0 <= self.jitter < 0.5):
             raise ValueError("bias_max, noise_max in [0, 1), jitter in [0, 0.5) required")
+        lo, hi = self.output_rate_hz
+        if not (0 < lo <= hi <= 1.0 / self.dt_s * (1 + 1e-9)) or self.rate_groups < 1:
+            raise ValueError("need 0 < output_rate_hz[0] <= output_rate_hz[1] <= 1 / dt_s and "
+                             "rate_groups >= 1")
+
+    def output_rates(self) -> NDArray[np.float64]:
+        """The output stream rates of the training runs (Hz), fastest last."""
+        lo, hi = self.output_rate_hz
+        return np.geomspace(lo, hi, self.rate_groups) if self.rate_groups > 1 else np.array([hi])
 
 
 @dataclass(frozen=True)
@@ -108,9 +136,10 @@ class CycleSet:
     x: NDArray[np.float32]
     process: NDArray[np.int64]  # which process each cycle came from
     period_s: NDArray[np.float64]  # measured period of each cycle (nominal sample time)
+    output_rate_hz: NDArray[np.float64]  # the output stream rate of each cycle's run
     j: NDArray[np.float64]  # J of every process to every key
     holdout: NDArray[np.bool_]  # per process
-    processes: SoiptdBatch | FoiptdBatch  # unit gain
+    processes: SoiptdBatch | FoiptdBatch | RateLoopBatch  # unit gain
     gain: NDArray[np.float64]  # per process
     failed: int  # runs that gave no steady cycle (dropped)
     seconds: float
@@ -144,6 +173,13 @@ def draw_processes(keys: KeySet, n: int, rng: np.random.Generator, cfg: DataConf
                               jiggle(kp.tau, box.tau_s))
         return SoiptdBatch(*(np.concatenate([getattr(uniform, a), getattr(near, a)])
                              for a in ("K", "T1", "T2", "tau")))
+    if isinstance(box, RateBox):  # wn is a rate (1 / time): the scale divides it
+        w = np.clip(kp.wn / scale * np.exp(rng.normal(0.0, cfg.near_key_spread, n_near)),
+                    *box.wn_rad_s)
+        z = np.clip(kp.zeta * np.exp(rng.normal(0.0, cfg.near_key_spread, n_near)), *box.zeta)
+        near = RateLoopBatch.of(1.0, w, z, jiggle(kp.tau, box.tau_s))
+        return RateLoopBatch(*(np.concatenate([getattr(uniform, a), getattr(near, a)])
+                               for a in ("K", "wn", "zeta", "tau")))
     assert isinstance(box, FoiptdBox)
     near = FoiptdBatch.of(1.0, jiggle(kp.T, box.T_s), jiggle(kp.tau, box.tau_s))
     return FoiptdBatch(*(np.concatenate([getattr(uniform, a), getattr(near, a)])
@@ -153,6 +189,8 @@ def draw_processes(keys: KeySet, n: int, rng: np.random.Generator, cfg: DataConf
 def _with_gain(p, gain: NDArray):
     if isinstance(p, SoiptdBatch):
         return SoiptdBatch.of(gain, p.T1, p.T2, p.tau)
+    if isinstance(p, RateLoopBatch):
+        return RateLoopBatch.of(gain, p.wn, p.zeta, p.tau)
     return FoiptdBatch.of(gain, p.T, p.tau)
 
 
@@ -191,8 +229,11 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
     h = rng.uniform(*cfg.h_range, n)
     bias = rng.uniform(-cfg.bias_max, cfg.bias_max, n) * h
     noise_frac = rng.uniform(0.0, cfg.noise_max, n) / 2.0  # sigma
-    group = rng.integers(0, max(cfg.jitter_groups, 1), n)
-    jit = rng.uniform(-cfg.jitter, cfg.jitter, max(cfg.jitter_groups, 1))
+    n_jit = max(cfg.jitter_groups, 1)
+    rates = cfg.output_rates()
+    group = rng.integers(0, n_jit * rates.size, n)  # (jitter, output rate) pairs
+    jit = rng.uniform(-cfg.jitter, cfg.jitter, n_jit)
+    phase = rng.uniform(0.0, 1.0, n_jit * rates.size)  # output samples vs the grid
     relay = MrftConfig(**{**_fields(cfg.relay), "beta": keys.beta, "h": 1.0,
                           "peak_noise_band": cfg.peak_band})
     w0, mag = mrft_point(procs, keys.beta)
@@ -207,22 +248,29 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
     xs: list[NDArray] = []
     owner: list[int] = []
     periods: list[float] = []
+    run_rates: list[float] = []
     failed = 0
     done = 0
     for g in np.unique(group):
         members = order[group[order] == g]
-        dt_true = cfg.dt_s * (1.0 + jit[g])
+        dt_true = cfg.dt_s * (1.0 + jit[g % n_jit])
+        rate = float(rates[g // n_jit])
+        held = rate * cfg.dt_s < 1.0 - 1e-9
         for s in range(0, members.size, cfg.chunk):
             idx = members[s:s + cfg.chunk]
-            n_samples = int(math.ceil(need * 1.3 * period[idx].max() / dt_true))
+            # a held output lengthens the period (up to ~2 output samples of extra lag)
+            cycle_s = 1.3 * period[idx].max() + (4.0 / rate if held else 0.0)
+            n_samples = int(math.ceil(need * cycle_s / dt_true))
             trace = simulate_mrft(phys_h.take(idx), relay, dt_true, n_samples,
                                   input_bias=bias[idx] / h[idx],
-                                  noise_std=noise_frac[idx] * a_df[idx], rng=rng)
+                                  noise_std=noise_frac[idx] * a_df[idx], rng=rng,
+                                  output_rate_hz=rate if held else None,
+                                  output_phase=float(phase[g]))
             for row, p in enumerate(idx):
                 try:
                     cyc = steady_cycles(trace.y[row], trace.sign[row], cfg.dt_s, cfg.features,
                                         cfg.cycles_per_run)
-                    ratio = cyc[0].period_s * (1.0 + jit[g]) / period[p]
+                    ratio = cyc[0].period_s * (1.0 + jit[g % n_jit]) / period[p]
                     if abs(ratio - 1.0) > cfg.period_check:
                         raise CycleError(f"period {ratio:.2f} x the MRFT's (relay chatter)")
                     feats = [network_input(trace.y[row], trace.u[row], cfg.dt_s, c, 1.0,
@@ -233,6 +281,7 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
                 xs.extend(feats)
                 owner.extend([int(p)] * len(feats))
                 periods.extend(c.period_s for c in cyc)
+                run_rates.extend([rate] * len(feats))
             done += idx.size
             say(f"[{keys.kind}] simulated {done}/{n} runs, {len(xs)} cycles, {failed} failed "
                 f"({time.perf_counter() - t0:.1f} s)")
@@ -240,6 +289,7 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
     holdout[rng.permutation(n)[: int(round(cfg.holdout_fraction * n))]] = True
     return CycleSet(x=np.asarray(xs, dtype=np.float32), process=np.asarray(owner, dtype=np.int64),
                     period_s=np.asarray(periods, dtype=float),
+                    output_rate_hz=np.asarray(run_rates, dtype=float),
                     j=j, holdout=holdout, processes=procs, gain=gain, failed=failed,
                     seconds=time.perf_counter() - t0)
 

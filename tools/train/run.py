@@ -3,11 +3,14 @@
 Boxes by kind (``run_training(kind=...)``, CLI ``--kind``): ``soiptd`` (attitude, altitude),
 ``foiptd`` (bare lateral FOIPTD: a degenerate one-class set, nothing shipped), ``lateral``
 (the FOIPTD behind the closed inner loop, :class:`~dynest.identification.keyset.LateralBox`),
-``all``. No kind: the plan's default boxes (``soiptd`` and ``foiptd``, as before).
+``rate`` (roll / pitch through body-rate setpoints: the autopilot's closed rate loop times
+the integrator, :class:`~dynest.identification.keyset.RateBox`), ``all``. No kind: the
+plan's default boxes (``soiptd`` and ``foiptd``, as before).
 
 Manifest ``kind`` is the transfer-function form of the classes, what the run-time
-classifier simulates (``soiptd`` for the SOIPTD and the SOIPTD-shaped lateral box);
-``box_kind`` names the box (``soiptd`` | ``lateral``), as do the file names
+classifier simulates (``soiptd`` for the SOIPTD and the SOIPTD-shaped lateral box,
+``rate_loop`` for :class:`~dynest.identification.processes.RateLoopBatch`);
+``box_kind`` names the box (``soiptd`` | ``lateral`` | ``rate``), as do the file names
 (``<box_kind>.onnx``, ``.yaml``, ``_heldout_sample.npz``, ``_keyset.npz``).
 """
 
@@ -29,11 +32,12 @@ from dynest.identification.keyset import (
     KeySet,
     KeySetConfig,
     LateralBox,
+    RateBox,
     SoiptdBox,
     build_keyset,
     save_keyset,
 )
-from dynest.identification.processes import SoiptdBatch
+from dynest.identification.processes import RateLoopBatch, SoiptdBatch
 from dynest.tools.train.data import CycleSet, DataConfig, generate
 from dynest.tools.train.model import NetConfig, evaluate, export_onnx, predict, soft_targets, train
 
@@ -43,12 +47,20 @@ __all__ = ["MANIFEST_FORMAT", "KINDS", "DEFAULT_OUT", "PACKAGE_MODELS", "TrainPl
 MANIFEST_FORMAT = "dynest-classifier/1"
 PACKAGE_MODELS = Path(__file__).resolve().parents[2] / "identification" / "models"
 DEFAULT_OUT = Path("dynest-models")  # relative to the working directory
-BOXES = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox}
+BOXES = {"soiptd": SoiptdBox, "foiptd": FoiptdBox, "lateral": LateralBox, "rate": RateBox}
 KINDS = (*BOXES, "all")  # the CLI's --kind choices
 # lateral: K = g T (m/s per rad, T 0.2-6 s); the relay commands a tilt angle of 0.05-0.2 rad
 # (position relays in flight configs: 0.1-0.2). Both only set units (the features are
 # amplitude-normalised), recorded in the manifest's training ranges
-_LATERAL_DATA = {"gain_range": (2.0, 60.0), "h_range": (0.05, 0.2)}
+# position sources stream at 10-120 Hz (motion capture up to a few hundred), held onto the
+# relay's 1 kHz grid
+_LATERAL_DATA = {"gain_range": (2.0, 60.0), "h_range": (0.05, 0.2),
+                 "output_rate_hz": (10.0, 1000.0), "rate_groups": 8}
+# rate: the closed rate loop's DC gain is 1 (the angle integrates the tracked rate; 0.5-2
+# allows a scale error of the autopilot's rate loop); the relay commands a body rate of
+# 0.2-1.0 rad/s (ArduCopter SITL: 0.5 rad/s settles, 1.0 did not under its input shaping);
+# the attitude streams at 100-1000 Hz
+_RATE_DATA = {"gain_range": (0.5, 2.0), "h_range": (0.2, 1.0)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +81,8 @@ class TrainPlan:
         """The data configuration of one box (lateral: its gain and relay ranges)."""
         if isinstance(box, LateralBox):
             return dataclasses.replace(self.data, **_LATERAL_DATA)
+        if isinstance(box, RateBox):
+            return dataclasses.replace(self.data, **_RATE_DATA)
         return self.data
 
     def with_kind(self, kind: str | None) -> TrainPlan:
@@ -96,6 +110,11 @@ def class_table(keys: KeySet) -> list[dict]:
                 extra = {"model_lateral": {"T_i_s": float(p.T1[i]), "T_s": float(p.T2[i]),
                                            "tau_s": float(p.tau[i])}}
             norm = {"T_prop": float(p.T1[i] * w[i]), "T_drag": float(p.T2[i] * w[i]),
+                    "tau": float(p.tau[i] * w[i])}
+        elif isinstance(p, RateLoopBatch):
+            model = {"wn_rad_s": float(p.wn[i]), "zeta": float(p.zeta[i]),
+                     "tau_s": float(p.tau[i])}
+            norm = {"wn": float(p.wn[i] / w[i]), "zeta": float(p.zeta[i]),
                     "tau": float(p.tau[i] * w[i])}
         else:
             model = {"T_s": float(p.T[i]), "tau_s": float(p.tau[i])}
@@ -178,7 +197,12 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
     prob_ho = predict(net, data.x[ho])
     metrics = {"train": evaluate(predict(net, data.x[tr]), jrows[tr], plan.keyset.j_max),
                "held_out": evaluate(prob_ho, jrows[ho], plan.keyset.j_max),
-               "held_out_per_run": _per_run(prob_ho, data.process[ho], data.j, plan.keyset.j_max)}
+               "held_out_per_run": _per_run(prob_ho, data.process[ho], data.j, plan.keyset.j_max),
+               "held_out_by_output_rate_hz": {
+                   f"{r:.0f}": evaluate(prob_ho[data.output_rate_hz[ho] == r],
+                                        jrows[ho][data.output_rate_hz[ho] == r],
+                                        plan.keyset.j_max)
+                   for r in np.unique(data.output_rate_hz[ho])}}
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = out_dir / f"{box.kind}.onnx"
     export_onnx(net, data.x.shape[1:], onnx_path)
@@ -187,7 +211,8 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
     np.savez_compressed(out_dir / f"{box.kind}_heldout_sample.npz", **held)
     save_keyset(keys, out_dir / f"{box.kind}_keyset.npz", plan.keyset)
     feats = data.features if hasattr(data, "features") else dcfg.features
-    form = "soiptd" if isinstance(keys.processes, SoiptdBatch) else "foiptd"
+    form = ("soiptd" if isinstance(keys.processes, SoiptdBatch)
+            else "rate_loop" if isinstance(keys.processes, RateLoopBatch) else "foiptd")
     manifest = {
         "format": MANIFEST_FORMAT, "kind": form, "box_kind": box.kind,
         "model_file": onnx_path.name,
@@ -204,7 +229,11 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
         "training_ranges": {"box": keys.summary()["box"],
                             "gain": list(dcfg.gain_range), "h": list(dcfg.h_range),
                             "bias_max_h": dcfg.bias_max, "noise_max": dcfg.noise_max,
-                            "sample_time_jitter": dcfg.jitter},
+                            "sample_time_jitter": dcfg.jitter,
+                            # output stream rates the cycles were recorded at (held onto
+                            # the grid at sample_rate_hz), the rates of the runs
+                            "output_rate_hz": list(dcfg.output_rate_hz),
+                            "output_rates_hz": [float(r) for r in dcfg.output_rates()]},
         "classes": class_table(keys),
         "keyset": {"classes": len(keys), "coverage": keys.coverage, "build_s": keys.build_s,
                    "j_keys": np.where(np.isfinite(keys.j_keys), keys.j_keys, 1e9).tolist()},

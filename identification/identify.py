@@ -455,9 +455,9 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
         if config.remove_drift:
             pairs = [remove_drift(y, cy, config.drift_samples) for cy in cycles]
             cycles = [cy for _, cy in pairs]
-            x = np.stack([clf.features(yd, u, dt_s, cy, relay.h) for yd, cy in pairs])
         else:
-            x = np.stack([clf.features(y, u, dt_s, cy, relay.h) for cy in cycles])
+            pairs = [(y, cy) for cy in cycles]
+        x = np.stack([clf.features(yd, u, dt_s, cy, relay.h) for yd, cy in pairs])
     except CycleError as exc:
         raise IdentificationError(str(exc)) from exc
     if len(cycles) < config.min_cycles:
@@ -476,7 +476,7 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
             "than the processes the classifier was trained on)")
 
     noise = (_noise(y[cycles[0].start:cycles[-1].stop], amp) if out_rate is None
-             else _noise_held(y, cycles))
+             else _noise_held(y[cycles[0].start:cycles[-1].stop], amp))
     if clf.noise_max > 0 and noise > config.noise_factor * clf.noise_max:
         raise IdentificationError(
             f"output noise too high: 2 sigma = {noise:.1%} of the oscillation amplitude, "
@@ -587,30 +587,23 @@ def _output_rate(output_rate_hz: float | None, grid_hz: float, clf: Classifier,
     return None if r >= grid_hz * (1 - 1e-6) else float(r)
 
 
-def _noise_held(y: NDArray, cycles: list[SteadyCycle], harmonics: int = 8) -> float:
-    """2 sigma of the output noise over the amplitude for a held (slower) output stream:
-    the distinct measurements of the steady cycles, folded over each cycle's phase and
-    normalised by its centre and amplitude, minus a periodic fit (Fourier series, at most
-    ``harmonics``). Second differences (:func:`_noise`) would read the oscillation itself
-    as noise at a few tens of samples per cycle."""
-    ph, v = [], []
-    for cy in cycles:
-        seg = y[cy.start:cy.stop]
-        new = np.r_[True, np.diff(seg) != 0]  # each measurement once (first grid tick)
-        idx = np.nonzero(new)[0]
-        ph.append(idx / (cy.stop - cy.start))
-        v.append((seg[idx] - cy.centre) / cy.amplitude)
-    phase, val = np.concatenate(ph), np.concatenate(v)
-    m = phase.size
-    h = int(min(harmonics, max((m // len(cycles) - 1) // 2, 1)))
-    cols = [np.ones(m)]
-    for k in range(1, h + 1):
-        cols += [np.cos(2 * np.pi * k * phase), np.sin(2 * np.pi * k * phase)]
-    a = np.column_stack(cols)
-    if m <= a.shape[1] + 2:
+def _noise_held(y: NDArray, amp: float, window: int = 7) -> float:
+    """2 sigma of the output noise over ``amp`` for a held (slower) output stream: the
+    distinct measurements (each once, at the last grid tick holding it: the record repeats
+    a measurement over the ticks before it) minus a local cubic fit (Savitzky-Golay over
+    ``window`` measurements; white noise keeps ``1 - c0`` of its variance, ``c0`` the centre
+    coefficient). Second differences (:func:`_noise`) would read the oscillation itself as
+    noise at a few tens of measurements per cycle."""
+    from scipy.signal import savgol_coeffs, savgol_filter
+
+    v = y[np.nonzero(np.r_[np.diff(y) != 0, True])[0]]
+    if v.size < 2 * window:
         return 0.0
-    res = val - a @ np.linalg.lstsq(a, val, rcond=None)[0]
-    return 2.0 * float(np.sqrt(res @ res / (m - a.shape[1])))
+    res = v - savgol_filter(v, window, 3)
+    c0 = float(savgol_coeffs(window, 3)[window // 2])
+    core = res[window:-window]  # the filter's ends are fitted differently
+    sigma = float(np.std(core)) / math.sqrt(1.0 - c0)
+    return 2.0 * sigma / amp
 
 
 def _noise(y: NDArray, amp: float) -> float:

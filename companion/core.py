@@ -370,6 +370,7 @@ class ServiceCore:
             self.s.identification, profile, self.fc.system_id, self.fc.component_id,
             position_stale_s=self.s.position.stale_timeout_s, journal=self.journal,
             write_results=self._write_results, fc_time_us=lambda: self.fc_clock.t_us)
+        self.ident.on_heartbeat(now, m.base_mode, m.custom_mode)  # armed / mode from the start
         self.decoder = EdgeDecoder(
             profile, OutputMap.uniform(self.s.pwm_min_us, self.s.pwm_max_us),
             self.s.position, self.fc_clock, self.timesync)

@@ -576,6 +576,9 @@ class IdentificationSession:
             return []
         self._say(now, "restoring autopilot parameters left by an interrupted test: "
                   + ", ".join(p[1] for p in pend), M.MAV_SEVERITY_WARNING)
+        # called as the autopilot (re)connects: it speaks now, whatever came before
+        self._last_hb_s = max(self._last_hb_s, now)
+        self._last_fc_s = max(self._last_fc_s, now)
         self._restore_params()
         self._to(now, "finishing")
         self._in_control = False

@@ -348,6 +348,7 @@ def test_a_crash_mid_test_is_restored_at_the_next_connection(tmp_path):
     assert journal.pending() == []
     assert loop.vlink.params.get("GUID_TIMEOUT") == pytest.approx(3.0)
     assert any("interrupted test" in t for _, t in core2.ident.events)
+    assert not any("ABORT" in t for _, t in core2.ident.events)  # a clean restore
 
 
 def test_px4_streams_setpoints_before_offboard_and_hands_back_to_hold(tmp_path):

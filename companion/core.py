@@ -25,6 +25,7 @@ the flight controller's clock, from the messages' own stamps. Input never raises
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -833,6 +834,11 @@ class ServiceCore:
             time.time(), vehicle_system_id=fc.system_id if fc else None,
             autopilot_profile=fc.profile.name if fc else None, loops=LoopsProvenance(**prov))
         kw = {lp: got[lp].model if lp in got else getattr(prev, lp) for lp in loops}
+        for lp in ("x", "y"):  # an unseen lateral drag: keep the stored one, not a stand-in
+            obs = getattr(getattr(got.get(lp), "identified", None), "observed", None) or {}
+            if lp in got and prev is not None and obs.get("T_s") is False:
+                m, t_prev = kw[lp], getattr(prev, lp).T_s
+                kw[lp] = dataclasses.replace(m, K=m.K / m.T_s * t_prev, T_s=t_prev)
         unseen = [f"{lp}: {', '.join(p.unobserved)}" for lp, p in prov.items() if p.unobserved]
         model = VehicleModel(**kw, hover_command=getattr(prev, "hover_command", None),
                              airframe_mode=getattr(prev, "airframe_mode", None),

@@ -445,3 +445,31 @@ def test_over_udp_the_daemon_identifies_and_writes_the_parameters(tmp_path):
     assert out["rates_hz"]["ATTITUDE_QUATERNION"] == pytest.approx(250, rel=0.1)
     assert not params.exists()  # no stored parameters: one loop cannot make a whole file
     assert any("results not written" in e for _, e in out["events"])
+
+
+def test_an_unseen_lateral_drag_keeps_the_stored_one(tmp_path):
+    from types import SimpleNamespace
+
+    from dynest.companion.core import ServiceCore
+    from dynest.companion.settings import service_from_mapping
+    from dynest.filters.config import FilterConfig
+    from dynest.identification.parameters import FoiptdModel
+    from dynest.identification.plan import LoopOutcome
+
+    from _service_harness import true_model
+    from dynest.tools.sim.world import World
+
+    truth = true_model(World(sim_config()))
+    s = service_from_mapping({"parameters_file": str(tmp_path / "p.yaml")})
+    core = ServiceCore(s, FilterConfig(), model=truth, load_model=False)
+    stand_in = FoiptdModel(-9.80665 * 6.0, 6.0, 0.05)  # K / T = g, T the stand-in
+    ident = SimpleNamespace(observed={"K_over_T": True, "T_s": False, "K": False},
+                            provenance=None)
+    core._write_results([LoopOutcome("x", "attitude", True, model=stand_in,
+                                     identified=ident, cycles=9)], {})
+    got = load_parameters(tmp_path / "p.yaml")
+    assert got.x.T_s == pytest.approx(truth.x.T_s)
+    assert got.x.K / got.x.T_s == pytest.approx(-9.80665)  # the seen part kept
+    assert got.x.tau_s == pytest.approx(0.05)
+    assert got.provenance.loops.x.unobserved == ("K", "T_s")
+    assert "not observed by the relay" in got.notes

@@ -60,6 +60,7 @@ from dynest.companion.samples import (
 from dynest.companion.settings import IdentificationSettings
 from dynest.filters.quat import euler_from_quat
 from dynest.identification.experiment import (
+    AltitudeHold,
     Hold,
     HoldTarget,
     MrftExperiment,
@@ -638,10 +639,25 @@ class IdentificationSession:
                               max_duration_s=s.max_loop_s, max_relay_amplitude=max(lim, plan.h),
                               max_sample_gap_s=min(gap, self.position_stale_s))
 
+    def _altitude_hold(self, plan: LoopPlan) -> dict[str, Any]:
+        """PX4 takes the collective with every attitude or rate setpoint: the service holds
+        the height itself with the identified altitude loop's controller (the paper's order
+        identifies altitude first for this). Raises ValueError when there is none."""
+        if self.profile.hold_thrust != "required" or plan.injection not in ("rate", "attitude"):
+            return {}
+        alt = next((o for o in self.outcomes if o.loop == "altitude" and o.ok), None)
+        ctrl = getattr(getattr(alt, "identified", None), "controller", None)
+        if ctrl is None:
+            raise ValueError(f"{self.profile.name} needs the collective with every attitude "
+                             "setpoint, and the altitude loop (whose controller holds the "
+                             "height) was not identified")
+        return {"altitude_hold": AltitudeHold.from_controller(ctrl)}
+
     def _start_experiment(self, now: float) -> None:
         plan = self.plan[self._k]
         try:
-            cfg = experiment_config(plan, envelope=self._envelope(plan))
+            cfg = experiment_config(plan, envelope=self._envelope(plan),
+                                    **self._altitude_hold(plan))
         except Exception as exc:  # noqa: BLE001 - a missing classifier is a loop failure
             self.outcomes.append(LoopOutcome(plan.loop, plan.injection, False,
                                              reason=f"cannot run: {exc}"))

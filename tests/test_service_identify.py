@@ -377,13 +377,31 @@ def test_px4_streams_setpoints_before_offboard_and_hands_back_to_hold(tmp_path):
     assert loop.world.mode == FlightMode.BRAKE  # the simulated PX4's AUTO.LOITER
 
 
-def test_px4_refuses_a_setpoint_without_thrust_before_sending_it(tmp_path):
+def test_px4_needs_the_altitude_loop_to_hold_the_height(tmp_path):
     loop = _loop(tmp_path, "px4", loops=("x",))
     _start(loop)
-    _run_until(loop, lambda: loop.core.ident.state == "aborted", 30.0)
-    assert "collective thrust" in loop.core.ident.reason
-    assert not loop.sent("SET_ATTITUDE_TARGET")
+    _run_until(loop, lambda: not loop.core.ident.active, 30.0)
+    (out,) = loop.core.ident.outcomes
+    assert not out.ok and "altitude loop" in out.reason and "not identified" in out.reason
+    assert not loop.sent("SET_ATTITUDE_TARGET")  # nothing without a collective went out
     assert math.isfinite(loop.world.t_us)
+
+
+def test_px4_holds_the_height_with_the_identified_altitude_controller():
+    from types import SimpleNamespace
+
+    from dynest.identification.experiment import AltitudeHold
+    from dynest.identification.plan import LoopOutcome, LoopPlan
+
+    s = IdentificationSession(IdentificationSettings(), PROFILES["px4"], 1, 1)
+    ctrl = SimpleNamespace(kc=0.3, td_s=0.2)
+    s.outcomes = [LoopOutcome("altitude", "thrust", True,
+                              identified=SimpleNamespace(controller=ctrl))]
+    kw = s._altitude_hold(LoopPlan("x", "attitude", 0.1))  # noqa: SLF001
+    assert kw["altitude_hold"] == AltitudeHold.from_controller(ctrl)
+    assert s._altitude_hold(LoopPlan("altitude", "thrust", 0.1)) == {}  # noqa: SLF001
+    ap = IdentificationSession(IdentificationSettings(), PROFILES["ardupilot"], 1, 1)
+    assert ap._altitude_hold(LoopPlan("x", "attitude", 0.1)) == {}  # noqa: SLF001 - 0.5 holds
 
 
 # ---------------------------------------------------------------------- reports

@@ -269,8 +269,10 @@ def format_summary(s: dict[str, Any]) -> str:
     for lp in idf["loops"]:
         if lp["ok"]:
             ident = lp["identified"]
-            cells = "  ".join(f"{k} {_g(ident.get(k))}/{_g(v)}" for k, v in lp["true"].items()
-                              if k in ident)
+            obs = lp.get("observed") or {}
+            cells = "  ".join(f"{k} {_g(ident.get(k))}/{_g(v)}"
+                              + ("(not observed)" if obs.get(k) is False else "")
+                              for k, v in lp["true"].items() if k in ident)
             lines.append(f"{lp['loop']:<9}{_g(lp['J']):>7}{_g(lp['J_normalised']):>8}  {cells}")
         else:
             lines.append(f"{lp['loop']:<9}{'-':>7}{'-':>8}  not identified: "

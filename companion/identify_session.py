@@ -455,7 +455,9 @@ class IdentificationSession:
                     if now - sent >= 0.5:
                         if sent > -math.inf and now - self._state_s > s.command_timeout_s:
                             self._abort(now, f"the autopilot does not answer for parameter "
-                                        f"{name}", command_mode=False)
+                                        f"{name} ({self.profile.name} profile; against "
+                                        "`dynest sim`'s loopback personality set "
+                                        "service.profile: loopback)", command_mode=False)
                             return
                         self._reads[name] = now
                         self._out.append(M.MAVLink_param_request_read_message(

@@ -200,7 +200,6 @@ class IdentificationSession:
         self._exp: MrftExperiment | None = None
         self._state_s = -math.inf  # when the state was entered
         self._start_s = -math.inf
-        self._start_hold: HoldTarget | None = None
         self._hold: HoldTarget | None = None
         self._ops: deque[_ParamOp] = deque()
         self._originals: dict[str, tuple[float, int]] = {}
@@ -224,7 +223,6 @@ class IdentificationSession:
         self._in_control = False
         self._handback_mode_sent = False
         self.abort_s: float | None = None  # when the last abort was decided
-        self.last_injection_s: float | None = None  # when relay output last went out
 
     # ------------------------------------------------------------------ operator
     @property
@@ -246,12 +244,11 @@ class IdentificationSession:
         self.result_file = ""
         self.reason = ""
         self.max_tilt_rad = self.max_altitude_excursion_m = 0.0
-        self.abort_s = self.last_injection_s = None
+        self.abort_s = None
         self._start_s = now
         p = self.trk.pos
         assert p is not None
-        self._start_hold = HoldTarget(tuple(float(c) for c in p.pos_ned_m), self.trk.yaw)
-        self._hold = self._start_hold
+        self._hold = HoldTarget(tuple(float(c) for c in p.pos_ned_m), self.trk.yaw)
         self._k = -1
         self._handback_mode_sent = False
         loops = ", ".join(lp.loop for lp in self.plan)
@@ -369,7 +366,7 @@ class IdentificationSession:
             if isinstance(sp, Release):
                 self._released(now, sp)
             elif isinstance(sp, Hold):  # the experiment's own settle: the autopilot holds
-                self._inject(now, self._hold, relay=False)
+                self._inject(now, self._hold)
             else:
                 sign = exp.relay_sign
                 self._inject(now, sp, urgent=sign != self._relay_sign)
@@ -487,7 +484,7 @@ class IdentificationSession:
                 return
             pre = self.profile.setpoint_prestream_s
             if pre > 0.0 or self._mode_sent > -math.inf:
-                self._inject(now, self._hold, relay=False)
+                self._inject(now, self._hold)
             if now - self._state_s < pre:
                 return
             if self._mode_sent == -math.inf or now - self._mode_sent > 1.0:
@@ -501,7 +498,7 @@ class IdentificationSession:
                 self._out.append(self.inj.set_mode(self.profile.control_mode))
             return
         if self.state == "settle":
-            self._inject(now, self._hold, relay=False)
+            self._inject(now, self._hold)
             if self._ops_pending(now):
                 return
             if now - self._state_s >= s.settle_s:
@@ -519,7 +516,7 @@ class IdentificationSession:
         if self.state == "experiment":
             return  # driven by the samples; the poll's checks above guard it
         if self.state == "hold":
-            self._inject(now, self._hold, relay=False)
+            self._inject(now, self._hold)
             if self._ops_pending(now):
                 return
             if self._waiting_job is None and now - self._state_s >= s.hold_after_s:
@@ -527,7 +524,7 @@ class IdentificationSession:
             return
         if self.state == "finishing":
             if self._in_control:
-                self._inject(now, self._hold, relay=False)
+                self._inject(now, self._hold)
             if self._ops_pending(now, aborting=True):
                 return
             self._finish(now)
@@ -679,7 +676,7 @@ class IdentificationSession:
             self._out.extend(self.inj.clear_override(fc_ms))
         self._hold = rel.hold or self._hold
         self.inj.reset()
-        self._inject(now, self._hold, relay=False)
+        self._inject(now, self._hold)
         try:
             rec = exp.record()
         except Exception:  # noqa: BLE001 - nothing recorded (aborted while settling)
@@ -724,7 +721,7 @@ class IdentificationSession:
         self._say(now, f"ABORT: {reason}"[:200], M.MAV_SEVERITY_WARNING)
         if command_mode and self._in_control:
             self.inj.reset()
-            self._inject(now, self._hold, relay=False)
+            self._inject(now, self._hold)
         else:
             self._in_control = False
         self._aborting = True
@@ -763,7 +760,7 @@ class IdentificationSession:
         t = self.fc_time_us()
         return int(t // 1000) & 0xFFFFFFFF if t is not None else 0
 
-    def _inject(self, now: float, sp: Any, relay: bool = True, urgent: bool = False) -> None:
+    def _inject(self, now: float, sp: Any, urgent: bool = False) -> None:
         if sp is None:
             return
         try:
@@ -771,8 +768,6 @@ class IdentificationSession:
         except InjectionError as exc:
             self._abort(now, f"setpoint refused by the profile: {exc}")
             return
-        if msgs and relay:
-            self.last_injection_s = now
         self._out.extend(msgs)
 
     def _track_excursions(self, exp: MrftExperiment) -> None:

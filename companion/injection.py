@@ -76,7 +76,6 @@ class Injector:
         self.thrust_as_thrust = False
         self._last_key: Any = None
         self._last_s = -math.inf
-        self.sent = 0
 
     def reset(self) -> None:
         """Forget the last message: the next one goes out whatever it holds."""
@@ -140,7 +139,6 @@ class Injector:
             return []
         self._last_key = key
         self._last_s = now
-        self.sent += 1
         return [build()]
 
     def clear_override(self, t_boot_ms: int) -> list[Any]:

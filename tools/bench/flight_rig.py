@@ -49,7 +49,11 @@ class FlightRig:
 
     def __init__(self, sim: SimConfig, service: dict | None = None, *,
                  model: VehicleModel | None = None, filters: FilterConfig | None = None,
-                 poll_s: float = 0.1, batch_ticks: int = 1) -> None:
+                 poll_s: float = 0.1, batch_ticks: int = 1, load_model: bool | None = None,
+                 recorder: Any = None, **endpoint_kw: Any) -> None:
+        """``model``: the vehicle model (None: the service loads its parameters file, unless
+        ``load_model`` is False); ``recorder``: a tlog recorder for the service;
+        ``endpoint_kw``: extra :class:`SimEndpoint` arguments."""
         self.sim_cfg = sim
         self.ep: SimEndpoint | None = None
         svc: dict[str, Any] = {"link": {"endpoint": "udpin:127.0.0.1:0"},
@@ -62,9 +66,11 @@ class FlightRig:
         self.settings = service_from_mapping(svc)
         self.filters = filters or FilterConfig()
         self.core = ServiceCore(self.settings, self.filters, model=model,
-                                load_model=model is None, clock=self.now)
+                                load_model=model is None if load_model is None else load_model,
+                                clock=self.now)
         self.service = Service(self.settings, self.filters, core=self.core, clock=self.now,
-                               poll_interval_s=None)
+                               recorder=recorder, poll_interval_s=None)
+        self._endpoint_kw = endpoint_kw
         self.poll_s = poll_s
         # physics ticks between the service's turns: what it sends reaches the vehicle at
         # the next batch (1: within a tick, as over a companion's UDP link; 5 is faster
@@ -96,7 +102,7 @@ class FlightRig:
         cfg = dataclasses.replace(self.sim_cfg, mavlink=dataclasses.replace(
             self.sim_cfg.mavlink, peer=f"127.0.0.1:{port}"))
         self.port = port
-        self.ep = SimEndpoint(cfg, paced=False)
+        self.ep = SimEndpoint(cfg, paced=False, **self._endpoint_kw)
         await self.ep.start()
         return self
 
@@ -106,6 +112,12 @@ class FlightRig:
             await asyncio.wait_for(self._task, 60)
         if self.ep is not None:
             await self.ep.stop()
+
+    def fused(self, message: str = "ODOMETRY") -> list[Any]:
+        """The vehicle's record of fused external positions of ``message``."""
+        assert self.ep is not None
+        return [e for e in self.ep.events if e.kind == "external_position_fused"
+                and e.detail.get("message") == message]
 
     async def run(self, seconds: float, until=None) -> None:
         """Advance the vehicle ``seconds`` (or until ``until()``) in lockstep."""

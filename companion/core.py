@@ -816,8 +816,10 @@ class ServiceCore:
             agree = float(getattr(pv, "agreement", math.nan))
             how = (f"class {pv.class_index}" if getattr(pv, "class_index", -1) >= 0
                    else f"{getattr(pv, 'method', 'fit')} (no class)")
-            common = {"model": "class", "cycles": max(1, int(getattr(pv, "cycles_used", 0)
-                                                              or o.cycles or 1)),
+            ref = getattr(o, "refined", None)
+            common = {"model": "class" if ref is None else "refined",
+                      "cycles": max(1, int((ref.cycles if ref is not None else 0)
+                                           or getattr(pv, "cycles_used", 0) or o.cycles or 1)),
                       "agreement": agree if math.isfinite(agree) else None,
                       "note": (f"{how}, period {pv.period_s:.3f} s, amplitude "
                                f"{pv.amplitude:.3g}, {o.injection} injection"
@@ -826,6 +828,10 @@ class ServiceCore:
                 obs = getattr(o.identified, "observed", None) or {}
                 seen = {k: bool(obs.get(k, k != "T_s")) for k in ("K", "T_s", "tau_s")}
                 prov[lp] = FoiptdLoopProvenance(observed=FoiptdObserved(**seen), **common)
+            elif ref is not None:  # what the fit's standard errors say it pinned
+                prov[lp] = SoiptdLoopProvenance(
+                    observed=SoiptdObserved(**{k: bool(v) for k, v in ref.observed.items()}),
+                    **common)
             else:  # a class pins K / T_drag and the response at the oscillation, not T_drag
                 prov[lp] = SoiptdLoopProvenance(observed=SoiptdObserved(T_drag_s=False),
                                                 **common)

@@ -14,10 +14,14 @@ Life cycle (STATUSTEXT ``dynest: ...`` at every transition)::
       settle: position hold at the start point for settle_s (ArduPilot altitude:
         GUID_OPTIONS bit 3 set first, cleared after) ──> experiment (MrftExperiment: its
         own settle, then the relay) ──release──> hold where the Release says for
-        hold_after_s while the record is identified (a job: ``take_jobs`` / ``job_done``,
-        so the daemon runs it off its event loop) ──> loop k + 1
-    ──last loop──> finishing: parameters restored, the profile's holding mode commanded,
-      results written (``write_results``) ──> done
+        hold_after_s while the record is classified (a job: ``take_jobs`` / ``job_done``,
+        so the daemon runs it off its event loop) ──> loop k + 1; the refinement of the
+        classified model (the slow fit, ``identification.plan.refine_outcome``) goes on as
+        a background job while the next loops fly
+    ──last loop──> finishing: parameters restored, the profile's holding mode commanded
+      ──> refining: the vehicle is the autopilot's again; waits for the background
+      refinements (at most refine_timeout_s; past it the class models are written)
+      ──> results written (``write_results``) ──> done
     any ──abort──> the hold sent at once (the override cleared first), parameters restored,
       holding mode commanded unless someone else changed the mode ──> aborted
 
@@ -39,11 +43,13 @@ connection (:meth:`restore_pending`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as M
@@ -70,9 +76,11 @@ from dynest.identification.experiment import (
 from dynest.identification.plan import (
     LoopOutcome,
     LoopPlan,
+    classify_record,
     experiment_config,
     flight_plan,
-    identify_record,
+    needs_refinement,
+    refine_outcome,
 )
 
 __all__ = ["IdentificationSession", "MemoryJournal", "Job", "STATES"]
@@ -80,7 +88,7 @@ __all__ = ["IdentificationSession", "MemoryJournal", "Job", "STATES"]
 log = logging.getLogger("dynest.identify")
 
 STATES = ("idle", "preparing", "entering", "settle", "experiment", "hold", "finishing",
-          "done", "aborted")
+          "refining", "done", "aborted")
 _THRUST_AS_THRUST_BIT = 8  # ArduCopter GUID_OPTIONS bit 3
 _PARAM_TRIES = 4
 _SETTLE_WAIT_S = 10.0  # after settle_s, the vehicle must be quiet within this
@@ -120,11 +128,13 @@ class MemoryJournal:
 @dataclass
 class Job:
     """Work to run off the event loop (identification of a record): ``fn()`` -> result,
-    handed back with :meth:`IdentificationSession.job_done`."""
+    handed back with :meth:`IdentificationSession.job_done`. ``background``: the sequence
+    does not wait for it (a refinement); only the results file does."""
 
     id: int
     loop: str
     fn: Callable[[], Any]
+    background: bool = False
 
 
 @dataclass
@@ -175,7 +185,8 @@ class IdentificationSession:
                  position_stale_s: float = 0.5,
                  journal: Any = None,
                  write_results: Callable[[list[LoopOutcome], dict[str, Any]], str] | None = None,
-                 identify: Callable[[LoopPlan, Any], LoopOutcome] = identify_record,
+                 identify: Callable[[LoopPlan, Any], LoopOutcome] = classify_record,
+                 refine: Callable[[LoopOutcome, Any], LoopOutcome] | None = refine_outcome,
                  fc_time_us: Callable[[], int | None] = lambda: None) -> None:
         self.s = settings
         self.profile = profile
@@ -184,6 +195,7 @@ class IdentificationSession:
         self.journal = journal if journal is not None else MemoryJournal()
         self.write_results = write_results
         self.identify = identify
+        self.refine = refine if settings.refine else None
         self.fc_time_us = fc_time_us
         self.inj = Injector(profile, target_system, target_component, refresh_s=settings.refresh_s)
         self.plan: tuple[LoopPlan, ...] = flight_plan(profile.actuator_override,
@@ -209,6 +221,8 @@ class IdentificationSession:
         self._jobs: list[Job] = []
         self._job_ids = 0
         self._waiting_job: int | None = None
+        self._refining: dict[int, Any] = {}  # background job id -> its loop's record
+        self._aborted_at_finish = False
         self.outcomes: list[LoopOutcome] = []
         self.records: dict[str, Any] = {}
         self.result_file = ""
@@ -227,7 +241,9 @@ class IdentificationSession:
     # ------------------------------------------------------------------ operator
     @property
     def active(self) -> bool:
-        return self.state not in ("idle", "done", "aborted")
+        """In flight: the test commands the vehicle, or is about to (not while refining: the
+        vehicle is the autopilot's again by then)."""
+        return self.state not in ("idle", "done", "aborted", "refining")
 
     def request(self, now: float, source: str = "operator") -> tuple[bool, str]:
         """Start if the preconditions hold; ``(accepted, reason)``."""
@@ -235,6 +251,9 @@ class IdentificationSession:
             return False, "identification is disabled (service.identification.enabled)"
         if self.active:
             return False, f"identification already running ({self._where()})"
+        if self.state == "refining":
+            return False, ("the last test's models are still being refined "
+                           f"({len(self._refining)} loop(s)); try again shortly")
         why = self._preconditions(now)
         if why:
             return False, why
@@ -258,6 +277,11 @@ class IdentificationSession:
         return True, f"identification started: {loops}"
 
     def abort(self, now: float, reason: str = "operator abort") -> tuple[bool, str]:
+        if self.state == "refining":
+            self._say(now, f"refinement cut short ({reason}): the class models are written "
+                      "for the loops not refined yet", M.MAV_SEVERITY_WARNING)
+            self._conclude(now)
+            return True, f"refinement cut short: {reason}"
         if not self.active:
             return False, "no identification running"
         self._abort(now, reason or "operator abort")
@@ -375,6 +399,15 @@ class IdentificationSession:
 
     # ------------------------------------------------------------------ periodic
     def poll(self, now: float) -> list[Any]:
+        if self.state == "refining":
+            if not self._refining:
+                self._conclude(now)
+            elif now - self._state_s > self.s.refine_timeout_s:
+                self._say(now, f"refinement not done within {self.s.refine_timeout_s:g} s: "
+                          "the class models are written for the loops not refined",
+                          M.MAV_SEVERITY_WARNING)
+                self._conclude(now)
+            return self.flush()
         if not self.active:
             return self.flush()
         s = self.s
@@ -397,9 +430,12 @@ class IdentificationSession:
         return self.flush()
 
     def shutdown(self, now: float) -> list[Any]:
-        """The service stops: abort and return what must still go out."""
+        """The service stops: abort and return what must still go out (the results of a
+        refinement still running are written with the class models)."""
         if self.active:
             self._abort(now, "service shutdown")
+        if self.state == "refining":
+            self._conclude(now)
         return self.flush()
 
     # ------------------------------------------------------------------ jobs
@@ -408,21 +444,59 @@ class IdentificationSession:
         return jobs
 
     def job_done(self, now: float, job_id: int, result: Any) -> list[Any]:
+        if job_id in self._refining:
+            self._refined(now, job_id, result)
+            return self.flush()
         if job_id != self._waiting_job:
             return self.flush()
         self._waiting_job = None
+        plan = self.plan[self._k]
         if isinstance(result, BaseException):
-            plan = self.plan[self._k]
             result = LoopOutcome(plan.loop, plan.injection, False,
                                  reason=f"identification failed: {result!r}")
         self.outcomes.append(result)
-        if result.ok:
+        record = self.records.get(result.loop)
+        if self.refine is not None and record is not None and needs_refinement(result):
+            self._say(now, f"{result.loop}: classified, refining in the background")
+            self._job_ids += 1
+            self._refining[self._job_ids] = record
+            self._jobs.append(Job(self._job_ids, result.loop,
+                                  partial(self.refine, result, record), background=True))
+        elif result.ok and result.model is None:  # a rate loop without its open-loop model
+            self.outcomes[-1] = dataclasses.replace(
+                result, ok=False, reason="closed rate loop classified, the open-loop model "
+                "not fitted (refinement off)")
+            self._say(now, f"{result.loop}: not identified: refinement off",
+                      M.MAV_SEVERITY_WARNING)
+        elif result.ok:
             self._say(now, f"{result.loop}: identified")
         else:
             self._say(now, f"{result.loop}: not identified: {result.reason}"[:200],
                       M.MAV_SEVERITY_WARNING)
         self._advance(now)
         return self.flush()
+
+    def _refined(self, now: float, job_id: int, result: Any) -> None:
+        """A background refinement came back: its outcome replaces the classified one."""
+        self._refining.pop(job_id)
+        if isinstance(result, BaseException):
+            self._say(now, f"refinement failed: {result!r}"[:200], M.MAV_SEVERITY_WARNING)
+            return
+        for i, o in enumerate(self.outcomes):
+            if o.loop == result.loop:
+                self.outcomes[i] = result
+                break
+        if result.ok and result.refined is not None:
+            seen = [k for k, v in result.refined.observed.items() if v]
+            self._say(now, f"{result.loop}: refined ({', '.join(seen) or 'nothing'} "
+                      "observed)")
+        elif not result.ok:
+            self._say(now, f"{result.loop}: not identified: {result.reason}"[:200],
+                      M.MAV_SEVERITY_WARNING)
+        else:
+            self._say(now, f"{result.loop}: class model kept: {result.refine_note}"[:200])
+        if self.state == "refining" and not self._refining:
+            self._conclude(now)
 
     # ------------------------------------------------------------------ the machine
     def _to(self, now: float, state: str) -> None:
@@ -697,8 +771,7 @@ class IdentificationSession:
         self._say(now, f"{plan.loop}: released after {rec.cycles} cycles, identifying")
         self._job_ids += 1
         self._waiting_job = self._job_ids
-        self._jobs.append(Job(self._job_ids, plan.loop,
-                              lambda p=plan, r=rec: self.identify(p, r)))
+        self._jobs.append(Job(self._job_ids, plan.loop, partial(self.identify, plan, rec)))
 
     def _abort(self, now: float, reason: str, *, command_mode: bool = True,
                already_released: bool = False) -> None:
@@ -743,6 +816,22 @@ class IdentificationSession:
         if recovering:
             self._to(now, "idle")
             return
+        self._aborted_at_finish = aborted
+        if self._refining:
+            self._to(now, "refining")
+            self._say(now, f"vehicle handed back; refining {len(self._refining)} loop(s)")
+            return
+        self._conclude(now)
+
+    def _conclude(self, now: float) -> None:
+        """Write the results (refined where the refinement came back) and end."""
+        aborted = self._aborted_at_finish
+        self._refining.clear()  # results of refinements still running are ignored
+        for i, o in enumerate(self.outcomes):
+            if o.ok and o.model is None:  # a rate loop whose open-loop fit never came back
+                self.outcomes[i] = dataclasses.replace(
+                    o, ok=False, reason="closed rate loop classified, the open-loop model "
+                    "not fitted in time")
         if self.write_results is not None and any(o.ok for o in self.outcomes):
             try:
                 self.result_file = self.write_results(self.outcomes, self.status())

@@ -326,6 +326,11 @@ class IdentificationSettings:
     guided_timeout_s: float = 0.4  # ArduPilot GUID_TIMEOUT during the test (restored after)
     refresh_s: float = 0.1  # setpoints re-sent at least this often
     command_timeout_s: float = 2.0  # mode switch / parameter set not confirmed: abort
+    # the refinement of each classified model (identification.refine: the slow fit for
+    # estimation-grade parameters) runs in the background while the next loops fly; after
+    # the hand-back the results wait for it at most this long (then: the class models)
+    refine: bool = True
+    refine_timeout_s: float = 120.0
 
     def __post_init__(self) -> None:
         if not self.loops or any(lp not in _LOOP_NAMES for lp in self.loops):
@@ -336,7 +341,7 @@ class IdentificationSettings:
         for name in ("max_speed_m_s", "max_flight_s", "max_loop_s", "max_tilt_deg",
                      "max_altitude_excursion_m", "max_lateral_excursion_m", "link_timeout_s",
                      "heartbeat_timeout_s", "stream_timeout_s", "refresh_s",
-                     "command_timeout_s"):
+                     "command_timeout_s", "refine_timeout_s"):
             _positive(name, getattr(self, name))
         for name in ("min_height_m", "settle_s", "hold_after_s"):
             _nonneg(name, getattr(self, name))

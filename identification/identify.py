@@ -63,7 +63,8 @@
 6. **Fit checks.** The model must reproduce the measured period within
    ``period_tolerance`` (the regression's period at the chosen scale, or the clipped one's)
    and the normalised cycle shape within ``shape_tolerance`` (RMS of the process-output
-   row, median over cycles). When the most probable class fails, the next ones (at most
+   row, median over cycles, beyond what a held output stream's staircase explains: the
+   row's RMS slope times the held samples' RMS age, ``1 / (fs sqrt 3)``). When the most probable class fails, the next ones (at most
    ``fallback_classes``, each with at least ``fallback_probability``) are fitted in turn; the
    first that passes is identified (``provenance.candidates`` lists those tried). When none
    passes, or on any refusal above, an
@@ -700,11 +701,23 @@ def _fit_class(clf: Classifier, c: int, m: _Measured, relay: MrftConfig, dt_s: f
             "outside the classifier's box or not a SOIPTD")
     ref = sim.rows[len(sim.rows) // 2].mean(axis=0)
     shape = float(np.median(np.sqrt(np.mean((m.x[:, 0] - ref[None]) ** 2, axis=1))))
-    if shape > config.shape_tolerance:
+    # a held output stream (attitude at 200-250 Hz on a 1 kHz grid) makes each cycle a
+    # staircase whose steps fall at another phase each cycle: a sample held for a uniform
+    # 0 .. 1/fs moves the row by its slope times that age, RMS slope / (fs sqrt 3) in time
+    # (the row has ref.size points per period); the test is on the measured deviation
+    # beyond it (no hold: spread 0, the plain RMS)
+    spread = 0.0
+    if output_rate_hz is not None:
+        slope = float(np.sqrt(np.mean(np.gradient(ref) ** 2))) * ref.size / period
+        spread = slope / (output_rate_hz * math.sqrt(3.0))
+    excess = math.sqrt(max(shape * shape - spread * spread, 0.0))
+    if excess > config.shape_tolerance:
+        held = (f", {spread:.3f} of it explained by the output stream's hold"
+                if spread > 1e-3 else "")
         raise IdentificationError(
             f"class {c} does not reproduce the measured cycle shape (RMS {shape:.3f} of the "
-            f"normalised output > {config.shape_tolerance:g}): not a SOIPTD of the box, "
-            "nonlinear, or too noisy")
+            f"normalised output{held}; beyond it {excess:.3f} > {config.shape_tolerance:g}): "
+            "not a SOIPTD of the box, nonlinear, or too noisy")
     if not (math.isfinite(gain) and gain > 0):
         raise IdentificationError(f"gain recovery failed (K = {gain!r})")
     return _Fit(c=c, time_scale=s, gain=gain, gain_df=gain_df, period_error=period_error,

@@ -45,6 +45,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from dynest.companion.errors import ConfigError
 
 __all__ = [
@@ -57,6 +59,9 @@ __all__ = [
     "experiment_config",
     "LoopOutcome",
     "identify_record",
+    "classify_record",
+    "refine_outcome",
+    "needs_refinement",
 ]
 
 #: the order of the paper: altitude, then attitude, then the outer (lateral) loops
@@ -200,19 +205,54 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
                                      peak_band_fraction=clf.peak_band_fraction, **kw)
 
 
+#: the refinement in flight (identification.refine): every cycle of the excitation past the
+#: start-up (not only the classifier's steady window: the time-domain fit models the gusts'
+#: drift, so it takes cycles whose period wanders by up to 10 %)
+FLIGHT_REFINE = {"window_only": False,
+                 "config": {"period_tolerance": 0.1, "skip_cycles": 2}}
+#: roll / pitch behind a closed rate loop: the relay identifies the closed loop (for control),
+#: the open-loop model for the filters is fitted from the motor outputs; its drag pole lies far
+#: below the oscillation (T_drag w0 >> 1), so where the cycles do not pin it T_drag is this
+#: stand-in (observed: false), K follows from the K / T_drag the cycles do pin (the filters
+#: are insensitive along that direction: filters/README.md, "Sensitivity")
+RATE_T_DRAG_PRIOR_S = 0.5
+#: the open-loop K / T_drag behind a rate loop is refused above this standard error (the
+#: model is then no better than none; the parameters file marks K as not observed anyway)
+RATE_GAIN_MAX_SE = 0.3
+_RATE_T_DRAG_HOLD_W0 = 100.0  # T_drag w0 where the drag pole's phase at w0 is 0.6 deg
+_REFINED_LOOPS = ("roll", "pitch", "altitude")
+
+
 @dataclass(frozen=True)
 class LoopOutcome:
     """One loop's result: the model for the parameters file (paper's conventions:
-    :mod:`dynest.identification.parameters`), or why there is none."""
+    :mod:`dynest.identification.parameters`), or why there is none.
+
+    ``model`` is the refined model where the refinement ran (the filters' model:
+    :mod:`dynest.identification.refine`), else the class model; ``class_model`` the
+    classifier's (control-grade, ``J``); ``refined`` the refinement (or ``None``, with the
+    reason in ``refine_note``)."""
 
     loop: str
     injection: str
     ok: bool
     reason: str = ""
     model: Any = None  # SoiptdModel (roll, pitch, altitude) | FoiptdModel (x, y)
-    identified: Any = None  # IdentifiedLoop | IdentifiedLateral: class, controller, provenance
+    # IdentifiedLoop | IdentifiedLateral | IdentifiedRateLoop: class, controller, provenance
+    identified: Any = None
     cycles: int = 0
     excite_s: float = 0.0
+    class_model: Any = None  # SoiptdModel in the loop's sign (roll, pitch, altitude)
+    refined: Any = None  # identification.refine.RefinedLoop (relay's positive-gain sign)
+    refine_note: str = ""
+
+    @property
+    def observed(self) -> dict[str, bool] | None:
+        """What the data pinned (``False``: a prior / stand-in), where known."""
+        if self.refined is not None:
+            return dict(self.refined.observed)
+        obs = getattr(self.identified, "observed", None)
+        return dict(obs) if obs is not None else None
 
     def summary(self) -> dict[str, Any]:
         """JSON-able: what the status and the parameters file's provenance carry."""
@@ -222,9 +262,15 @@ class LoopOutcome:
             out["reason"] = self.reason
         if self.model is not None:
             out["model"] = {k: float(getattr(self.model, k)) for k in self.model.__slots__}
-        obs = getattr(self.identified, "observed", None)
+            out["model_kind"] = "refined" if self.refined is not None else "class"
+        if self.class_model is not None and self.refined is not None:
+            out["class_model"] = {k: float(getattr(self.class_model, k))
+                                  for k in self.class_model.__slots__}
+        if self.refine_note:
+            out["refine_note"] = self.refine_note
+        obs = self.observed
         if obs is not None:  # a parameter the data did not pin is a stand-in, not measured
-            out["observed"] = dict(obs)
+            out["observed"] = obs
         pv = getattr(self.identified, "provenance", None)
         if pv is not None:
             agree = float(getattr(pv, "agreement", math.nan))
@@ -235,9 +281,94 @@ class LoopOutcome:
         return out
 
 
-def identify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
-    """Identify one loop's recorded experiment with the classifier its relay was matched to
-    (never raises on the data: a refusal is an outcome with the reason)."""
+def _output_rate_hz(record, clf) -> float | None:
+    """The output stream's measured rate where the classifier was trained on held streams
+    (``None``: a fresh sample per grid tick, as the older manifests assume)."""
+    lo, _ = clf.output_rate_range_hz
+    if lo >= clf.sample_rate_hz * (1 - 1e-6):
+        return None
+    out = np.asarray(getattr(record, "output_series", ()), dtype=float)
+    if out.ndim != 2 or out.shape[0] < 8:
+        return None
+    dt = np.diff(out[:, 0]) * 1e-6
+    dt = dt[dt > 0]
+    if dt.size < 4:
+        return None
+    return float(min(1.0 / np.median(dt), clf.sample_rate_hz))
+
+
+def _refine(record, class_model, priors=None, **config):
+    """The refinement of a record, or ``(None, reason)``; ``class_model`` positive-gain;
+    ``config`` overrides :data:`FLIGHT_REFINE`'s settings."""
+    from dynest.identification.refine import RefineConfig, RefineError, refine_loop
+
+    kw = dict(FLIGHT_REFINE)
+    kw["config"] = RefineConfig(**{**kw["config"], **config})
+    try:
+        return refine_loop(record, class_model, priors=priors, **kw), ""
+    except (RefineError, ValueError, np.linalg.LinAlgError) as exc:
+        return None, f"refinement not run: {exc}"
+
+
+def _refine_open_loop(record):
+    """The open-loop model behind a closed rate loop, from the motor outputs (the harmonic
+    fit alone: the input is no square wave, and on the simulated vehicles the time-domain
+    stage's per-cycle disturbance traded against the lag, K / T_drag off by 14 %): a free fit;
+    where its cycles do not pin the drag pole (``T_drag w0 >> 1``, the usual case), the fit
+    again with ``T_drag`` held at the free fit's value (so ``K`` carries ``K / T_drag``, what
+    the cycles pin, with its standard error), then re-expressed at the stand-in
+    :data:`RATE_T_DRAG_PRIOR_S` with the same ``K / T_drag``, lag and delay: the response at
+    the oscillation is the fitted one, ``K`` and ``T_drag`` apart are marked not observed.
+    ``(refined, "")`` or ``(None, reason)``."""
+    ref, note = _refine(record, None, time_domain=False)
+    if ref is None:
+        return None, note
+    if not ref.observed["T_drag_s"]:
+        # held where its pole is far below the cycles but off the fit's bound
+        t_hold = min(ref.model.T_drag_s, _RATE_T_DRAG_HOLD_W0 / ref.w0_rad_s)
+        ref, note = _refine(record, None, {"T_drag_s": t_hold}, time_domain=False)
+        if ref is None:
+            return None, note
+        if not ref.std_errors["K"] <= RATE_GAIN_MAX_SE:
+            return None, ("the motor outputs over its cycles do not pin the open-loop gain "
+                          f"(K / T_drag's standard error {ref.std_errors['K']:.0%} > "
+                          f"{RATE_GAIN_MAX_SE:.0%})")
+        m = ref.model
+        t = RATE_T_DRAG_PRIOR_S
+        ref = dataclasses.replace(
+            ref, model=type(m)(m.K * t / m.T_drag_s, m.T_prop_s, t, m.tau_s),
+            observed={**ref.observed, "K": False, "T_drag_s": False})
+    elif not ref.observed["K"]:
+        return None, ("the motor outputs over its cycles do not pin the open-loop gain (K's "
+                      f"standard error {ref.std_errors['K']:.0%})")
+    return ref, ""
+
+
+def identify_record(plan: LoopPlan, record, classifier=None, *,
+                    refine: bool = True) -> LoopOutcome:
+    """Identify one loop's recorded experiment: :func:`classify_record`, then (``refine``)
+    :func:`refine_outcome` on the same cycles. Never raises on the data: a refusal is an
+    outcome with the reason."""
+    out = classify_record(plan, record, classifier)
+    return refine_outcome(out, record) if refine else out
+
+
+def needs_refinement(outcome: LoopOutcome) -> bool:
+    """Whether :func:`refine_outcome` has work on this outcome (a classified roll / pitch /
+    altitude loop; x / y are fitted already)."""
+    return bool(outcome.ok and outcome.refined is None and outcome.loop in _REFINED_LOOPS
+                and not outcome.refine_note)
+
+
+def classify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
+    """The class model of one loop's record, with the classifier its relay was matched to
+    (the quick part, what control and the next loops need: the altitude class's controller
+    holds the height where the autopilot does not). x / y come out fitted and final.
+
+    Roll / pitch through body-rate setpoints (``rate``): the class is the closed rate loop's
+    (its controller, for control); the open-loop model the filters use (mixer command ->
+    angle) is :func:`refine_outcome`'s, from the motor outputs, so the outcome has no
+    ``model`` until then."""
     from dynest.companion.errors import InputError
     from dynest.identification.classifier import IdentificationError
     from dynest.identification.parameters import SoiptdModel
@@ -255,16 +386,51 @@ def identify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
 
             ident = identify_lateral_fit(record, beta=clf.beta)
             return LoopOutcome(ok=True, model=ident.model, identified=ident, **base)
+        from dynest.identification.identify import IdentifyConfig
+
+        cfg = IdentifyConfig(**_IDENTIFY_KW.get(plan.loop, {}))
+        rate = _output_rate_hz(record, clf)
         if plan.classifier_kind == "rate":
-            raise IdentificationError(
-                "the open-loop model behind the closed rate loop is not recovered yet "
-                "(roll / pitch through body-rate setpoints)")
-        from dynest.identification.identify import IdentifyConfig, identify_loop
+            from dynest.identification.rate_loop import identify_rate_loop
+
+            ident = identify_rate_loop(y, u, record.dt_s, record.relay, sign=sign,
+                                       classifier=clf, config=cfg, output_rate_hz=rate)
+            return LoopOutcome(ok=True, identified=ident, **base)
+        from dynest.identification.identify import identify_loop
 
         ident = identify_loop(y, u, record.dt_s, record.relay, sign=sign, classifier=clf,
-                              config=IdentifyConfig(**_IDENTIFY_KW.get(plan.loop, {})))
+                              config=cfg, output_rate_hz=rate)
         m = ident.model
-        model = SoiptdModel(record.loop_sign * m.K, m.T_prop_s, m.T_drag_s, m.tau_s)
-        return LoopOutcome(ok=True, model=model, identified=ident, **base)
+        cm = SoiptdModel(record.loop_sign * m.K, m.T_prop_s, m.T_drag_s, m.tau_s)
+        return LoopOutcome(ok=True, model=cm, identified=ident, class_model=cm, **base)
     except (IdentificationError, InputError, ConfigError, ValueError) as exc:
         return LoopOutcome(ok=False, reason=str(exc), **base)
+
+
+def refine_outcome(outcome: LoopOutcome, record) -> LoopOutcome:
+    """The outcome with the refined model fitted on its record's cycles
+    (:mod:`dynest.identification.refine`; the slow part, off the flight's critical path).
+    Where the refinement cannot run the class model stays (``refine_note`` says why); a rate
+    loop, which has no open-loop class model, is then not identified. Never raises on the
+    data."""
+    from dynest.identification.parameters import SoiptdModel
+
+    if not needs_refinement(outcome):
+        return outcome
+    sign = record.loop_sign
+    if outcome.injection == "rate":
+        ref, note = _refine_open_loop(record)
+        if ref is None:
+            return dataclasses.replace(
+                outcome, ok=False, refine_note=note,
+                reason=f"closed rate loop identified ({outcome.identified.model}), but not "
+                       f"the open-loop model the filters need: {note}")
+    else:
+        cm = outcome.class_model
+        ref, note = _refine(record, SoiptdModel(sign * cm.K, cm.T_prop_s, cm.T_drag_s,
+                                                cm.tau_s))
+        if ref is None:
+            return dataclasses.replace(outcome, refine_note=note)
+    m = ref.model
+    return dataclasses.replace(outcome, refined=ref, refine_note="", model=SoiptdModel(
+        sign * m.K, m.T_prop_s, m.T_drag_s, m.tau_s))

@@ -108,6 +108,10 @@ class RefineConfig:
     pre_s: float = 0.3  # ... input simulated before the first cycle (initial state)
     cycles_per_knot: int = 1  # ... input disturbance: piecewise linear, a knot every n cycles
     max_nfev: int = 40  # ... function evaluations per start
+    # stage (2), the time-domain output-error fit; False: the harmonic fit alone (for an
+    # input that is not the relay's square wave, e.g. the motor outputs behind a closed
+    # rate loop, where the per-cycle disturbance knots trade against the lag)
+    time_domain: bool = True
 
     def __post_init__(self) -> None:
         if self.max_harmonic < 1 or self.basis_harmonics < self.max_harmonic:
@@ -404,6 +408,25 @@ def _grid_starts(w, lg, sm, sp, cfg: RefineConfig) -> list[NDArray]:
     return [th[i] for i in best]
 
 
+def _tau_limit(w0_rad_s: float, config: RefineConfig) -> float:
+    """The delay's upper bound: ``tau_max_s``, and at most a quarter of the oscillation's
+    period (90 deg at w0), so that the phase cannot wrap a whole period into the delay."""
+    lim = config.tau_max_s
+    if w0_rad_s > 0:
+        lim = min(lim, 0.5 * math.pi / w0_rad_s)
+    return lim
+
+
+def _keep_high_frequency_gain(start: SoiptdModel, fixed: dict[str, float]) -> SoiptdModel:
+    """A start with ``T_drag`` fixed elsewhere keeps its ``K / T_drag`` (what the cycles pin
+    when the drag pole lies far below them), not its ``K``: a start 100x off in gain stalls
+    the fit on its bounds."""
+    if "T_drag_s" in fixed and "K" not in fixed and start.T_drag_s > 0:
+        t = float(fixed["T_drag_s"])
+        return SoiptdModel(start.K * t / start.T_drag_s, start.T_prop_s, t, start.tau_s)
+    return start
+
+
 def fit_soiptd(resp: HarmonicResponse, start: SoiptdModel | None = None, *,
                fixed: dict[str, float] | None = None,
                config: RefineConfig = RefineConfig()  # noqa: B008
@@ -422,13 +445,14 @@ def fit_soiptd(resp: HarmonicResponse, start: SoiptdModel | None = None, *,
         raise RefineError(f"{w.size} harmonic(s) cannot determine {len(free)} parameters")
     starts = _grid_starts(w, lg, sm, sp, config)
     if start is not None:
-        starts.append(_theta(start))
+        starts.append(_theta(_keep_high_frequency_gain(start, fixed)))
     base = starts[0].copy()
     for k, v in fixed.items():
         i = PARAMETERS.index(k)
         base[i] = v if k == "tau_s" else math.log(abs(v))
     lo = np.array([-np.inf, math.log(1e-4), math.log(1e-4), 0.0])[free]
-    hi = np.array([np.inf, math.log(100.0), math.log(100.0), config.tau_max_s])[free]
+    hi = np.array([np.inf, math.log(100.0), math.log(100.0),
+                   _tau_limit(resp.w0_rad_s, config)])[free]
 
     def full(x):
         th = base.copy()
@@ -578,9 +602,11 @@ def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
     variance times its correlation factor), the residual RMS and the correlation factor."""
     fixed = dict(fixed or {})
     free = [i for i, k in enumerate(PARAMETERS) if k not in fixed]
+    starts = [_keep_high_frequency_gain(st, fixed) for st in starts]
     lk = math.log(abs(starts[0].K))
+    w0 = 2 * math.pi / float(np.mean(np.diff(series.knots))) if series.knots.size > 1 else 0.0
     lo = np.array([lk - 3.0, math.log(1e-4), math.log(1e-4), 0.0])[free]
-    hi = np.array([lk + 3.0, math.log(100.0), math.log(100.0), config.tau_max_s])[free]
+    hi = np.array([lk + 3.0, math.log(100.0), math.log(100.0), _tau_limit(w0, config)])[free]
     base = _theta(starts[0])
     for k, v in fixed.items():
         base[PARAMETERS.index(k)] = v if k == "tau_s" else math.log(abs(v))
@@ -620,11 +646,24 @@ def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
     return model, se, float(np.sqrt(np.mean(res**2))), factor
 
 
-def _observed(se: dict[str, float], cfg: RefineConfig) -> dict[str, bool]:
+#: a time constant this close to the fit's bounds (1e-4 .. 100 s) is where the data left
+#: it, not a measurement (its standard error there is meaningless)
+_BOUND_MARGIN = 2.0
+
+
+def _observed(se: dict[str, float], cfg: RefineConfig,
+              model: SoiptdModel | None = None, fixed=()) -> dict[str, bool]:
     out = {}
     for k, v in se.items():
         lim = cfg.max_tau_se_s if k == "tau_s" else cfg.max_rel_se
         out[k] = bool(math.isfinite(v) and v <= lim)
+    if model is not None:
+        for k in ("T_prop_s", "T_drag_s"):
+            t = getattr(model, k)
+            if k not in fixed and not 1e-4 * _BOUND_MARGIN < t < 100.0 / _BOUND_MARGIN:
+                out[k] = False
+                if k == "T_drag_s":  # K moves with T_drag there: only K / T_drag is seen
+                    out["K"] = False
     return out
 
 
@@ -633,18 +672,22 @@ def refine_series(t_in_s: ArrayLike, u: ArrayLike, t_out_s: ArrayLike, y: ArrayL
                   input_hold: str = "samples", input_delay_s: float = 0.0,
                   output_delay_s: float = 0.0, output_derivative: bool = False,
                   input_name: str = "input", output_name: str = "output",
+                  priors: dict[str, float] | None = None,
                   config: RefineConfig = RefineConfig()  # noqa: B008
                   ) -> RefinedLoop:
     """The refined model from raw input and output series over the cycles ``bounds_s``
-    (:func:`harmonic_response`, :func:`fit_soiptd`; an unobserved parameter is fixed at the
-    class model's value and the rest refitted, module docstring). ``class_model``: the
-    identified class model (the start and the fallback of unobserved parameters), with
-    ``K > 0`` (the relay's positive-gain convention)."""
+    (:func:`harmonic_response`, :func:`fit_soiptd`; an unobserved parameter is fixed at its
+    prior and the rest refitted, module docstring). ``class_model``: the identified class
+    model (the start, and the prior of every parameter), with ``K > 0`` (the relay's
+    positive-gain convention). ``priors``: values for parameters the cycles may not pin where
+    there is no class model (e.g. the drag time constant behind a closed rate loop, whose
+    relay identifies no open-loop class); a parameter with neither is reported unobserved at
+    its fitted value."""
     resp = harmonic_response(t_in_s, u, t_out_s, y, bounds_s, input_hold=input_hold,
                              input_delay_s=input_delay_s, output_delay_s=output_delay_s,
                              output_derivative=output_derivative, config=config)
     fd = fit_soiptd(resp, class_model, config=config)
-    if output_derivative:  # the time-domain stage fits an angle / position output
+    if output_derivative or not config.time_domain:  # harmonic stage only
         series = None
     else:
         bounds = np.asarray(bounds_s, dtype=float)
@@ -653,6 +696,12 @@ def refine_series(t_in_s: ArrayLike, u: ArrayLike, t_out_s: ArrayLike, y: ArrayL
                               np.asarray(y, float), bounds, input_hold, config.sim_dt_s,
                               config.pre_s, config.cycles_per_knot)
     starts = [fd.model] + ([class_model] if class_model is not None else [])
+    prior = ({k: float(getattr(class_model, k)) for k in PARAMETERS}
+             if class_model is not None else {})
+    for k, v in (priors or {}).items():
+        if k not in PARAMETERS or not (math.isfinite(v) and (v >= 0 if k == "tau_s" else v > 0)):
+            raise ValueError(f"prior {k}={v!r}: not a parameter {PARAMETERS} or not positive")
+        prior.setdefault(k, float(v))
 
     def fit(fixed):
         if series is None:
@@ -662,20 +711,21 @@ def refine_series(t_in_s: ArrayLike, u: ArrayLike, t_out_s: ArrayLike, y: ArrayL
         return m, se_, rms
 
     model, se, rms = fit({})
-    observed = _observed(se, config)
+    observed = _observed(se, config, model)
     fixed: dict[str, float] = {}
-    while class_model is not None and not all(observed[k] for k in PARAMETERS
-                                              if k not in fixed):
-        # fix the worst-determined free parameter at the class value, refit the rest
-        worst = max((k for k in PARAMETERS if k not in fixed and not observed[k]),
-                    key=lambda k: se[k] / (config.max_tau_se_s if k == "tau_s"
-                                           else config.max_rel_se))
-        fixed[worst] = getattr(class_model, worst)
+    while True:
+        # fix the worst-determined free parameter that has a prior, refit the rest
+        open_ = [k for k in PARAMETERS if k not in fixed and not observed[k] and k in prior]
+        if not open_:
+            break
+        worst = max(open_, key=lambda k: se[k] / (config.max_tau_se_s if k == "tau_s"
+                                                  else config.max_rel_se))
+        fixed[worst] = prior[worst]
         if len(fixed) == len(PARAMETERS):
-            model = class_model
+            model = SoiptdModel(**fixed)
             break
         model, se_new, rms = fit(fixed)
-        now = _observed(se_new, config)
+        now = _observed(se_new, config, model, fixed)
         for k in PARAMETERS:
             if k in fixed:
                 observed[k] = False
@@ -694,6 +744,7 @@ _AXIS = {"roll": 2, "pitch": 3, "altitude": 1}  # command_series column of the l
 
 def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str = "auto",
                 command_delay_s: float = 0.0, window_only: bool = True,
+                priors: dict[str, float] | None = None,
                 config: RefineConfig = RefineConfig()  # noqa: B008
                 ) -> RefinedLoop:
     """The refined model of one :class:`~dynest.identification.experiment.ExperimentRecord`.
@@ -706,8 +757,9 @@ def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str =
     actuator and attitude injections, ``"command"`` otherwise. The output is the recorded
     output series (angle, height, position minus the reference) at its own stamps. The
     cycles are the relay's steady cycles from the record's identification window
-    (:func:`cycle_bounds_s`). The model is in the relay's positive-gain convention (``K >
-    0``; multiply by ``record.loop_sign`` for the loop's)."""
+    (:func:`cycle_bounds_s`; ``window_only=False``: every cycle of the excitation, the
+    start-up skipped). ``priors``: as :func:`refine_series`. The model is in the relay's
+    positive-gain convention (``K > 0``; multiply by ``record.loop_sign`` for the loop's)."""
     if source == "auto":
         source = "relay" if record.injection in ("actuator", "attitude") else "command"
     if source not in ("relay", "command"):
@@ -725,7 +777,7 @@ def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str =
         t_in = t_grid0 + np.arange(record.u.size) * record.dt_s
         return refine_series(t_in, record.u, t_out, y, bounds, class_model,
                              input_hold="zoh", input_name="relay output (grid)",
-                             output_name="output series", config=config)
+                             output_name="output series", priors=priors, config=config)
     if record.loop not in _AXIS:
         raise RefineError(f"no motor-output axis for loop {record.loop!r}")
     cmd = np.asarray(record.command_series, dtype=float)
@@ -736,4 +788,4 @@ def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str =
     return refine_series(cmd[:, 0] * 1e-6, u, t_out, y, bounds, class_model,
                          input_hold="samples", input_delay_s=command_delay_s,
                          input_name="motor outputs (unmixed)", output_name="output series",
-                         config=config)
+                         priors=priors, config=config)

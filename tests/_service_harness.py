@@ -108,12 +108,25 @@ class CoreLoop:
                 self.send(self.core.poll())
                 self.run_jobs()
 
+    #: background jobs (refinements) are held here instead of run, when not None: a test
+    #: releases them with ``run_held_jobs`` (the daemon runs them in a worker meanwhile)
+    held_jobs: list | None = None
+
     def run_jobs(self) -> None:
         """The identification's jobs, inline (the daemon runs them off its event loop)."""
         ident = self.core.ident
         if ident is None:
             return
         for job in ident.take_jobs():
+            if job.background and self.held_jobs is not None:
+                self.held_jobs.append(job)
+                continue
+            self.send(self.core.to_fc(ident.job_done(self.now(), job.id, job.fn())))
+
+    def run_held_jobs(self) -> None:
+        ident = self.core.ident
+        jobs, self.held_jobs = self.held_jobs or [], []
+        for job in jobs:
             self.send(self.core.to_fc(ident.job_done(self.now(), job.id, job.fn())))
 
     def sent(self, name: str) -> list[Any]:

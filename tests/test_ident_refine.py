@@ -84,3 +84,38 @@ def test_an_unseen_drag_pole_is_reported_and_keeps_the_class_value():
 def test_too_few_cycles_is_refused():
     with pytest.raises(RefineError, match="too few"):
         cycle_bounds_s([0.0, 0.2, 0.4], RefineConfig(skip_cycles=1))
+
+
+def test_without_a_class_a_drag_pole_at_the_fit_bound_is_not_observed():
+    """Behind a closed rate loop there is no open-loop class: a drag pole 1000 x slower than
+    the oscillation ends on the fit's bound, which is not a measurement (its standard error
+    there says nothing): T_drag and K are reported unobserved, K / T_drag is right."""
+    slow = SoiptdModel(146.2 * 4000, 0.03, 1000.0, 0.0035)
+    _, t, u, y, ups = _run(slow, n=3000, noise=0.0007, seed=4)
+    cfg = RefineConfig(skip_cycles=3, max_cycles=6)
+    r = refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), None,
+                      input_hold="zoh", config=cfg)
+    assert r.observed["T_drag_s"] is False and r.observed["K"] is False
+    assert r.model.accel_per_command == pytest.approx(slow.accel_per_command, rel=0.03)
+
+
+def test_a_drag_prior_far_from_the_fit_keeps_the_fitted_gain_per_drag():
+    """A prior T_drag 50 x off the free fit's: the start keeps K / T_drag, so the refit
+    (K, T_prop, tau free) lands on the data, not on the gain bounds of the old start."""
+    slow = SoiptdModel(146.2 * 40, 0.03, 10.0, 0.0035)
+    _, t, u, y, ups = _run(slow, n=3000, noise=0.0007, seed=3)
+    cfg = RefineConfig(skip_cycles=3, max_cycles=6)
+    r = refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), None,
+                      input_hold="zoh", priors={"T_drag_s": 2.0}, config=cfg)
+    assert r.observed["T_drag_s"] is False and r.model.T_drag_s == 2.0
+    assert r.observed["K"]
+    assert r.model.accel_per_command == pytest.approx(slow.accel_per_command, rel=0.05)
+    assert r.model.T_prop_s == pytest.approx(slow.T_prop_s, rel=0.15)
+
+
+def test_a_bad_prior_is_refused():
+    _, t, u, y, ups = _run(TRUE)
+    cfg = RefineConfig(skip_cycles=3, max_cycles=4)
+    with pytest.raises(ValueError, match="prior"):
+        refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), None,
+                      input_hold="zoh", priors={"T_drag_s": -1.0}, config=cfg)

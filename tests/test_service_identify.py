@@ -179,7 +179,8 @@ def test_loopback_identifies_and_estimates_on_the_result(tmp_path):
     assert [o["ok"] for o in st["outcomes"]] == [True], st
     assert st["max_tilt_deg"] < 10
     texts = [t for _, t in loop.core.ident.events]
-    for word in ("roll: settle", "roll: excite", "roll: released", "roll: identified",
+    for word in ("roll: settle", "roll: excite", "roll: released",
+                 "roll: classified, refining in the background", "roll: refined (",
                  "identification done: 1 of 1"):
         assert any(word in t for t in texts), (word, texts)
     sent = [m for m in loop.to_vehicle if m.get_type() == "STATUSTEXT"]
@@ -190,8 +191,13 @@ def test_loopback_identifies_and_estimates_on_the_result(tmp_path):
     assert model.roll.K == pytest.approx(st["outcomes"][0]["model"]["K"])
     prov = model.provenance  # where it came from, and what the relay could not see
     assert prov.autopilot_profile == "loopback" and prov.vehicle_system_id == 1
-    assert prov.loops.roll.model == "class" and prov.loops.roll.cycles >= 2
-    assert prov.loops.roll.unobserved == ("T_drag_s",)
+    # the refined model (the fit on the cycles), T_drag left at the class value: its pole
+    # lies far below the oscillation, the standard error says the cycles do not pin it
+    out = loop.core.ident.outcomes[0]
+    assert prov.loops.roll.model == "refined" and prov.loops.roll.cycles >= 2
+    assert "T_drag_s" in prov.loops.roll.unobserved and "K" not in prov.loops.roll.unobserved
+    assert out.refined is not None and out.model.T_drag_s == out.class_model.T_drag_s
+    assert st["outcomes"][0]["model_kind"] == "refined" and "class_model" in st["outcomes"][0]
     assert prov.loops.pitch is None  # not identified in this run: from the stored model
     # a restart with the stored parameters goes straight to estimation
     from dynest.companion.core import ServiceCore
@@ -199,10 +205,50 @@ def test_loopback_identifies_and_estimates_on_the_result(tmp_path):
     core2 = ServiceCore(loop.core.s, loop.core.filters, clock=loop.now)  # loads the file
     assert core2.model is not None and core2.model.roll == model.roll
     loop.core = core2
-    loop.run(1.5)
+    # the next heartbeat (1 Hz) names the autopilot, then the IMU rate window (1 s) fills
+    loop.run(2.5)
     assert core2.estimator is not None and core2.published["ODOMETRY"] > 0
     assert loop.world.mode == FlightMode.LOITER  # handed back: the loopback's hold mode
     assert not loop.vlink.events.of_kind("failsafe")  # commanded, not a setpoint timeout
+
+
+def test_refinement_runs_in_the_background_and_the_results_wait_for_it(tmp_path):
+    loop = _loop(tmp_path, loops=("roll", "pitch"))
+    loop.held_jobs = []  # the refinements "take long": held until released below
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "refining", 60.0)
+    ident = loop.core.ident
+    texts = [t for _, t in ident.events]
+    first = next(i for i, t in enumerate(texts) if "roll: classified, refining" in t)
+    assert any("pitch: settle" in t for t in texts[first:])  # the sequence did not wait
+    assert [j.loop for j in loop.held_jobs][:1] == ["roll"] and not ident.active  # handed back
+    assert loop.world.mode == FlightMode.LOITER
+    assert not (tmp_path / "parameters.yaml").exists()  # the results wait for the fits
+    ok, why = loop.core.request_identification("again")
+    assert not ok and "refined" in why
+    loop.run(1.0)
+    assert ident.state == "refining"  # polls do not end it while the fits run
+    loop.run_held_jobs()
+    assert ident.state == "done"
+    model = load_parameters(tmp_path / "parameters.yaml")
+    assert model.provenance.loops.roll.model == "refined"
+    assert model.roll.K == pytest.approx(ident.outcomes[0].model.K)
+
+
+def test_an_abort_while_refining_writes_the_class_models(tmp_path):
+    loop = _loop(tmp_path, loops=("roll",))
+    loop.held_jobs = []
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "refining", 60.0)
+    ok, why = loop.core.abort_identification("operator")
+    assert ok and "refinement cut short" in why
+    ident = loop.core.ident
+    assert ident.state == "done"
+    model = load_parameters(tmp_path / "parameters.yaml")
+    assert model.provenance.loops.roll.model == "class"
+    assert model.roll.K == pytest.approx(ident.outcomes[0].class_model.K)
+    loop.run_held_jobs()  # a fit that comes back late changes nothing
+    assert load_parameters(tmp_path / "parameters.yaml").provenance.loops.roll.model == "class"
 
 
 # ---------------------------------------------------------------------- aborts
@@ -326,6 +372,34 @@ def test_ardupilot_sets_and_restores_guided_parameters(tmp_path):
     assert all(not m.type_mask & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
                for m in loop.sent("SET_ATTITUDE_TARGET"))
     assert thr[-1] == 0.5 and min(thr) < 0.5
+
+
+def test_ardupilot_roll_through_body_rates_gets_the_open_loop_model_from_motor_outputs(
+        tmp_path):
+    """Stock ArduPilot takes no actuator override: the roll relay drives body-rate setpoints,
+    the class is the closed rate loop's, and the open-loop model the filters need (mixer
+    command -> angle) is fitted from SERVO_OUTPUT_RAW and the attitude over the same cycles;
+    K and T_drag apart are marked not observed. Its K / T_drag came out 16 % low here (the
+    measured fundamental leads the true model's by 15 deg; the same flight on the bench rig:
+    +1 %): the tolerance states what is achieved, companion/README.md the open question."""
+    from dynest.tools.sim.world import sim_lumped_parameters
+
+    loop = _loop(tmp_path, "ardupilot", loops=("roll",))
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "done", 60.0)
+    assert all(m.type_mask & M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+               for m in loop.sent("SET_ATTITUDE_TARGET")[5:12])  # rates, not an attitude
+    out = loop.core.ident.outcomes[0]
+    assert out.ok, out.reason
+    assert out.identified.model.wn_rad_s > 0 and out.class_model is None  # closed rate loop
+    true = sim_lumped_parameters(loop.sim_cfg)[0].roll
+    m = out.model
+    assert m.K / m.T_drag_s == pytest.approx(true.K / true.T_drag_s, rel=0.25)
+    assert m.T_prop_s == pytest.approx(true.T_prop_s, rel=0.3)
+    assert m.tau_s <= 0.5 * math.pi / out.refined.w0_rad_s  # no phase wrapped into the delay
+    assert out.observed["K"] is False and out.observed["T_drag_s"] is False
+    prov = load_parameters(tmp_path / "parameters.yaml", ).provenance.loops.roll
+    assert prov.model == "refined" and set(prov.unobserved) >= {"K", "T_drag_s"}
 
 
 def test_a_crash_mid_test_is_restored_at_the_next_connection(tmp_path):

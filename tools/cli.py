@@ -35,7 +35,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dynest.companion.errors import DynestError
+# One thread per numeric library unless the user says otherwise, set before numpy / scipy /
+# onnxruntime load their pools: the daemon's work is small matrices (filters, the
+# identification's fits), where a BLAS pool only spins; on a loaded 2-core machine OpenBLAS'
+# threads made one refinement fit 12x slower (22 s vs 1.9 s) and would starve the event loop
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+              "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+from dynest.companion.errors import DynestError  # noqa: E402
 
 DEFAULT_CONFIG = Path("config.yaml")
 DEFAULT_TRAIN_OUT = Path("dynest-models")  # = dynest.tools.train.run.DEFAULT_OUT

@@ -68,38 +68,69 @@ async def fly_identification(rig, limit_s: float = LIMIT_S) -> dict[str, Any]:
 
 def _loop_rows(outcomes, lumped, beta: float, planned=()) -> list[dict[str, Any]]:
     """One row per loop of the plan (``planned``: loop names; a loop the test never reached,
-    because an earlier abort ended it, is a row ``ok: False`` saying so)."""
+    because an earlier abort ended it, is a row ``ok: False`` saying so).
+
+    Roll / pitch / altitude rows carry the class model (``identified``, ``rel_errors``,
+    ``J``: for control) and the refined one (``refined``, ``refined_rel_errors``,
+    ``J_refined``: for the filters). Through body-rate setpoints the class is the closed rate
+    loop's (``closed_rate_loop``) and the open-loop model is the refinement's only, so its
+    ``J`` is the refined model's."""
     from dynest.identification.plan import LoopOutcome
-    from dynest.tools.bench.identification_vehicle import _identified, _j_pairs, _true_row
+    from dynest.tools.bench.identification_vehicle import (
+        _identified,
+        _j_pairs,
+        _refined_fields,
+        _true_row,
+    )
 
     outcomes = list(outcomes)
     seen = {o.loop for o in outcomes}
     outcomes += [LoopOutcome(lp, "", False, reason="not run (the test ended before it)")
                  for lp in planned if lp not in seen]
-    rows, pairs = [], []
+    rows, pairs, ref_pairs = [], [], []
     for o in outcomes:
         true = _true_row(lumped, o.loop)
         row: dict[str, Any] = {"loop": o.loop, "injection": o.injection, "ok": o.ok,
                                "reason": o.reason or None, "true": true, "identified": None,
                                "rel_errors": None, "J": None, "J_normalised": None,
+                               "refined": None, "refined_rel_errors": None, "J_refined": None,
                                "cycles": o.cycles, "excite_s": o.excite_s}
+        if o.refine_note:
+            row["refine_note"] = o.refine_note
         if o.ok and o.identified is not None:
             sign = -1 if o.loop == "x" else 1
 
             class _Rec:  # what _identified reads of a record
                 loop_sign = sign
 
-            fields, pair = _identified(o.identified, _Rec, o.loop, true)
-            row.update({k: fields[k] for k in ("identified", "rel_errors", "class_index",
-                                                "agreement", "period_s", "amplitude")})
-            if "observed" in fields:  # the lateral fit: a stand-in is not a measurement
-                row["observed"] = fields["observed"]
-            if pair is not None:
-                pairs.append((row, pair))
+            if o.injection == "rate":  # the class is the closed rate loop's
+                m = o.identified.model
+                row["closed_rate_loop"] = {"K": float(m.K), "wn_rad_s": float(m.wn_rad_s),
+                                           "zeta": float(m.zeta), "tau_s": float(m.tau_s)}
+                pv = o.identified.provenance
+                row.update(class_index=pv.class_index, agreement=pv.agreement,
+                           period_s=pv.period_s, amplitude=pv.amplitude)
+            else:
+                fields, pair = _identified(o.identified, _Rec, o.loop, true)
+                row.update({k: fields[k] for k in ("identified", "rel_errors", "class_index",
+                                                    "agreement", "period_s", "amplitude")})
+                if "observed" in fields:  # the lateral fit: a stand-in is not a measurement
+                    row["observed"] = fields["observed"]
+                if pair is not None:
+                    pairs.append((row, pair))
+            if o.refined is not None:
+                rf, rpair = _refined_fields(o.refined, o.loop, true)
+                row.update(rf)
+                ref_pairs.append((row, rpair))
         rows.append(row)
     for (row, _), (j, jn) in zip(pairs, _j_pairs([p for _, p in pairs], beta), strict=True):
         row["J"] = j if math.isfinite(j) else math.inf
         row["J_normalised"] = jn if math.isfinite(jn) else math.inf
+    for (row, _), (j, _jn) in zip(ref_pairs, _j_pairs([p for _, p in ref_pairs], beta),
+                                  strict=True):
+        row["J_refined"] = j if math.isfinite(j) else math.inf
+        if row["injection"] == "rate":  # no open-loop class: the refined model is the model
+            row["J"] = row["J_refined"]
     return rows
 
 
@@ -166,7 +197,8 @@ def bench_identify_flight(presets=("small_1kg", "heavy_4kg"), personalities=PERS
             for lp in r["loops"]:
                 if lp["loop"] not in loops:
                     continue
-                e = (lp["rel_errors"] or {}).get(key)
+                # the filters' model: the refined one where the refinement ran
+                e = (lp["refined_rel_errors"] or lp["rel_errors"] or {}).get(key)
                 vals.append(abs(e) if e is not None else inf)
             planned = {lp["loop"] for lp in r["loops"]}
             vals += [inf] * len([x for x in loops if x not in planned])
@@ -198,7 +230,10 @@ def bench_identify_flight(presets=("small_1kg", "heavy_4kg"), personalities=PERS
             "a loop not identified counts as inf in j_max, k_err_max, t_drag_err_max (null "
             "in the JSON: not finite)",
             "rates_hz: messages received per second of autopilot time during the test",
-            "errors are of the class model (the refinement fit is not in the flight path yet)",
+            "J: the class model's (control); k_err_max / t_drag_err_max: the refined model's "
+            "(the filters'; the class model's where the refinement did not run). Through "
+            "body-rate setpoints the class is the closed rate loop's and J is the refined "
+            "open-loop model's",
         ],
         "wall_seconds": time.perf_counter() - t0,
         "python": platform.python_version(),
@@ -238,7 +273,14 @@ def format_report(r: dict[str, Any]) -> str:
                 e = lp["rel_errors"] or {}
                 lines.append(f"    {lp['loop']:<8} {lp['injection']:<8} J {_g(lp['J'])} "
                              f"(normalised {_g(lp['J_normalised'])})  "
+                             + ("class " if lp.get("refined") else "")
                              + "  ".join(f"{k} {_pct(v)}" for k, v in e.items()))
+                if lp.get("refined_rel_errors"):
+                    obs = lp.get("refined_observed") or {}
+                    lines.append(
+                        f"    {'':<8} {'':<8} refined J {_g(lp['J_refined'])}  " + "  ".join(
+                            f"{k} {_pct(v)}{'' if obs.get(k, True) else ' (prior)'}"
+                            for k, v in lp["refined_rel_errors"].items()))
             else:
                 lines.append(f"    {lp['loop']:<8} {lp['injection']:<8} not identified: "
                              f"{(lp['reason'] or '')[:110]}")

@@ -124,6 +124,7 @@ class DynamicEstimator:
         self._r_pos = cfg.position_std_m**2
         self._t_us: int | None = None
         self._t_cmd_us: int | None = None
+        self._t_pos_us: int | None = None  # stamp of the last accepted fix (as received)
         self._attitude_initialised = False
         self._pos_initialised = False
         self._pending: deque[PositionSample] = deque()
@@ -214,9 +215,12 @@ class DynamicEstimator:
         ):
             self.rejections["position_non_finite"] += 1
             return
-        if self._pending and s.t_us <= self._pending[-1].t_us:
-            self.rejections["position_backwards"] += 1
+        t_last = self._t_pos_us  # the last accepted fix's stamp, fused or pending
+        if t_last is not None and s.t_us <= t_last:
+            self.rejections["position_duplicate" if s.t_us == t_last
+                            else "position_backwards"] += 1
             return
+        self._t_pos_us = s.t_us
         if self._pos_latency_us:
             s = PositionSample(s.t_us - self._pos_latency_us, s.pos_ned_m, s.std_m)
         self._pending.append(s)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
-from dynest.filters import DynamicEstimator
+from dynest.filters import DynamicEstimator, FilterConfig
 from test_filters_jacobians import MODEL
 
 G = 9.80665
@@ -110,8 +110,18 @@ def test_position_outlier_is_gated_and_recorded(est):
 
 
 def test_position_too_old_is_rejected(est):
-    est.push_position(PositionSample(est._t_us - 10_000_000, (0.0, 0.0, -1.5)))
+    # a fix newer than the last one but older than the TDEKF's history
+    t_last = est._t_pos_us
+    rng = np.random.default_rng(11)
+    for _ in range(int(est.config.history_s * 1e3) + 100):  # no fixes for longer than it
+        t = est._t_us + 1000
+        est.push_imu(ImuSample(t, tuple(rng.normal(0, 0.2, 3) + (0, 0, -G)), (0.0, 0.0, 0.0)))
+    t_fix = est._t_us - int(est.config.history_s * 1e6) - 50_000
+    assert t_fix > t_last
+    est.push_position(PositionSample(t_fix, (0.0, 0.0, -1.5)))
     assert est.rejections["position_too_old"] == 1
+    est.push_position(PositionSample(t_last - 10_000_000, (0.0, 0.0, -1.5)))
+    assert est.rejections["position_backwards"] == 1  # older than the last fix
 
 
 def test_status_records_are_filled(est):
@@ -178,3 +188,36 @@ def test_late_attitude_sample_is_carried_to_the_filter_time():
     st = e.status["attitude"]
     assert st.fused
     assert abs(st.innovation[2]) < 2e-3
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.004])
+@pytest.mark.parametrize("ahead_us", [0, 6_000], ids=["fused_at_once", "still_pending"])
+def test_duplicate_and_backwards_position_fixes_are_rejected(latency_s, ahead_us):
+    """Regression (issue 13, item 4): with ``position_latency_s`` set, the stamp check
+    compared the raw stamp with the latency-shifted pending one, so a repeated or older fix
+    was accepted (and fused twice). Given a running estimator, when a fix stamped ``t``
+    (arrival stamps: shifted by the latency) is pushed again, or one stamped before it, then
+    both are rejected by reason and the fix is fused once, whether the first one was already
+    fused or is still waiting for the filter to reach its time."""
+    e = DynamicEstimator(MODEL, FilterConfig(position_latency_s=latency_s))
+    _hover(e, 1000, 300)
+    st = e.status["position"]
+    n0 = st.n_fused
+    t_fix = e._t_us + ahead_us
+    fix = PositionSample(t_fix, (0.0, 0.0, -1.5))
+    e.push_position(fix)
+    e.push_position(fix)  # the same fix again (a repeated datagram)
+    e.push_position(PositionSample(t_fix - 1000, (0.0, 0.0, -1.5)))  # older than the last
+    assert e.rejections["position_duplicate"] == 1
+    assert e.rejections["position_backwards"] == 1
+    rng = np.random.default_rng(7)
+    for _ in range(10):  # the filter passes every stamp (no fixes of its own)
+        t = e._t_us + 1000
+        e.push_command(CommandSample(t, 0.474, 0.0, 0.0, 0.0))
+        e.push_imu(ImuSample(t, tuple(rng.normal(0, 0.2, 3) + (0, 0, -G)),
+                             tuple(rng.normal(0, 0.02, 3))))
+    assert st.n_fused - n0 == 1  # fused once
+    e.push_position(PositionSample(t_fix + 1000, (0.0, 0.0, -1.5)))  # a newer one is fine
+    assert st.n_fused - n0 == 2
+    assert e.rejections["position_duplicate"] == 1 and e.rejections["position_backwards"] == 1
+    _pd(e)

@@ -43,9 +43,9 @@ def true_model(cfg: SimConfig) -> VehicleModel:
 
 
 def filter_config(cfg: SimConfig, **kw) -> FilterConfig:
-    """Thrust delay = actuator + hold + IMU latency (the model's altitude tau also holds
-    the mocap latency, which the delayed position fusion handles itself)."""
-    thrust = true_model(cfg).altitude.tau_s - cfg.mocap.latency_s + cfg.imu.latency_s
+    """Thrust delay = actuator + hold (the model's altitude tau) + IMU latency: :func:`run`
+    stamps the IMU samples with their delivery time, the content is that much older."""
+    thrust = true_model(cfg).altitude.tau_s + cfg.imu.latency_s
     return FilterConfig(thrust_input_delay_s=thrust, **kw)
 
 

@@ -20,7 +20,9 @@ from dynest.tools.bench.identification import j_both_vs_true
 
 MODELS = Path(ident.__file__).parent / "models"
 DT = 0.001
-# the simulator's true altitude loops (dynest sim lumped): K, T_prop, T_drag, tau
+# the simulator's true altitude loops as the relay on the delivered height sees them (dynest
+# sim lumped's plant tau + the 4 ms motion-capture latency, relay_altitude_delay_s): K,
+# T_prop, T_drag, tau
 SMALL_1KG = (22.766, 0.02848, 0.58, 0.0065)
 HEAVY_4KG = (31.680, 0.08476, 0.90, 0.0075)
 

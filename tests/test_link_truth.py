@@ -53,7 +53,8 @@ def test_truth_written_and_loadable(tmp_path):
     assert meta["complete"] is True and meta["rows"] == n and meta["seed"] == 7
     assert meta["preset"] == "small_1kg"
     lumped = meta["true_lumped_parameters"]
-    assert lumped["roll"]["K"] > 0 and lumped["altitude"]["tau_s"] > lumped["roll"]["tau_s"]
+    # the altitude tau is the plant's (no mocap latency), the roll tau adds the IMU's 1 ms
+    assert lumped["roll"]["K"] > 0 and lumped["altitude"]["tau_s"] < lumped["roll"]["tau_s"]
     assert meta["sim"]["seed"] == 7 and meta["disturbances"]["wind"]["enabled"] is True
     assert meta["link_stats"]["tx_by_name"]["HIGHRES_IMU"] == 1000
 

@@ -416,8 +416,13 @@ def test_reports_count_a_loop_not_run_and_merge_truth_only_where_not_identified(
     roll = SoiptdModel(100.0, 0.02, 0.2, 0.003)
     outs = [LoopOutcome("altitude", "actuator", False, reason="aborted: no steady cycles"),
             LoopOutcome("roll", "actuator", True, model=roll)]
-    rows = _loop_rows(outs, lumped, -0.8, ("altitude", "roll", "pitch", "x", "y"))
+    rows = _loop_rows(outs, lumped, -0.8, ("altitude", "roll", "pitch", "x", "y"), 0.004)
     assert [r["loop"] for r in rows] == ["altitude", "roll", "pitch", "x", "y"]
+    # the altitude delay compared with the identified one is the relay's: plant + mocap
+    alt = rows[0]["true"]
+    assert alt["tau_s"] == pytest.approx(lumped.altitude.tau_s + 0.004)
+    assert alt["plant_tau_s"] == lumped.altitude.tau_s
+    assert rows[1]["true"]["tau_s"] == lumped.roll.tau_s
     assert [r["ok"] for r in rows] == [False, True, False, False, False]
     assert "not run" in rows[2]["reason"]
     model, source = _model_for_comparison(outs, lumped)

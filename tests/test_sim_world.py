@@ -9,7 +9,7 @@ import pytest
 
 from dynest.companion.config import ConfigError, from_mapping, to_mapping
 from dynest.tools.sim.config import SimConfig, load_sim_config
-from dynest.tools.sim.world import World
+from dynest.tools.sim.world import World, relay_altitude_delay_s, sim_lumped_parameters
 
 
 def _cfg(**kw) -> SimConfig:
@@ -32,8 +32,24 @@ def test_starts_hovering_armed_in_loiter():
     dot = abs(sum(a * b for a, b in zip(qa, qt, strict=True)))
     assert qa != qt and 2 * math.degrees(math.acos(min(1.0, dot))) < 2.0
     assert w.lumped.roll.tau_s == pytest.approx(0.002 + 0.001 + 0.0005)
-    assert w.lumped.altitude.tau_s == pytest.approx(0.002 + 0.004 + 0.0005)
+    assert w.lumped.altitude.tau_s == pytest.approx(0.002 + 0.0005)
     assert w.lumped.y.tau_s == pytest.approx(0.004)
+
+
+@pytest.mark.parametrize("mocap_latency_s", [0.0, 0.004, 0.03])
+def test_true_altitude_delay_holds_no_motion_capture_latency(mocap_latency_s):
+    """Regression (issue 13, item 4): the true altitude tau counted the motion-capture
+    latency, which the filters compensate as measurement latency (fixes fused at their
+    measurement time), so it was counted twice (the default thrust input delay is the
+    model's altitude tau). Given worlds differing only in the mocap latency, then the true
+    altitude tau is the plant's (actuator delay + zero-order hold) in all of them, and the
+    delay a relay on the delivered height sees is that plus the latency."""
+    cfg = _cfg(mocap=dataclasses.replace(SimConfig().mocap, latency_s=mocap_latency_s))
+    lumped, note = sim_lumped_parameters(cfg)
+    assert lumped.altitude.tau_s == pytest.approx(0.002 + 0.0005)
+    assert relay_altitude_delay_s(cfg) == pytest.approx(0.002 + 0.0005 + mocap_latency_s)
+    assert lumped.y.tau_s == pytest.approx(mocap_latency_s)  # the lateral relay's view
+    assert "altitude without the motion-capture latency" in note
 
 
 def test_auto_start_flies_the_trajectory():

@@ -165,7 +165,7 @@ def run_demo(preset: str = "small_1kg", personality: str = "loopback", seed: int
     from dynest.identification.plan import classifier_for
 
     rows = _loop_rows(idf["outcomes"], lumped, classifier_for("soiptd").beta,
-                      idf["status"].get("loops", ()))
+                      idf["status"].get("loops", ()), idf["sim"].mocap.latency_s)
     model, source = _model_for_comparison(idf["outcomes"], lumped)
     compare_params = out / "parameters_compared.yaml"
     save_parameters(model, compare_params)

@@ -33,7 +33,10 @@ default :func:`identify_lateral_record`, the dedicated lateral classifier
 (``identification/lateral.py``; the experiment then uses the relay settings of its
 manifest); ``None`` (CLI ``--soiptd-lateral``) fits the cascade with the SOIPTD classifier.
 
-Truth: :func:`~dynest.tools.sim.world.sim_lumped_parameters` (= ``dynest sim lumped``).
+Truth: :func:`~dynest.tools.sim.world.sim_lumped_parameters` (= ``dynest sim lumped``), the
+altitude ``tau`` as the relay sees it: the plant's plus the motion-capture delivery latency
+(the relay switches on the delivered height; the filters fuse the fixes at their measurement
+time and model the plant's alone, ``plant_tau_s`` in the row).
 Figures per loop: true and identified parameters, relative errors (x / y: ``K`` and ``T``
 only; the bare FOIPTD's ``tau`` is the position latency, the identified delay also holds the
 closed attitude loop's), ``J(identified, true)``
@@ -302,11 +305,19 @@ def _rel(a: float | None, b: float | None) -> float | None:
     return a / b - 1.0
 
 
-def _true_row(lumped, loop: str) -> dict[str, float]:
+def _true_row(lumped, loop: str, position_latency_s: float = 0.0) -> dict[str, float]:
+    """The true loop as the relay sees it. Altitude: ``tau_s`` is the plant's tau (what
+    the filters model: ``dynest sim lumped``) plus ``position_latency_s``, the delivery
+    latency of the height the relay switches on (what the MRFT identifies); the plant's
+    alone is ``plant_tau_s``."""
     t = getattr(lumped, loop)
     if loop in ("x", "y"):
         return {"K": t.K, "T_s": t.T_s, "tau_s": t.tau_s}
-    return {"K": t.K, "T_prop_s": t.T_prop_s, "T_drag_s": t.T_drag_s, "tau_s": t.tau_s}
+    row = {"K": t.K, "T_prop_s": t.T_prop_s, "T_drag_s": t.T_drag_s, "tau_s": t.tau_s}
+    if loop == "altitude":
+        row["tau_s"] = t.tau_s + position_latency_s
+        row["plant_tau_s"] = t.tau_s
+    return row
 
 
 def _identified_row(ident, loop: str, loop_sign: int) -> dict[str, float]:
@@ -355,7 +366,7 @@ def _refined_fields(ref, loop: str, true: dict[str, float]) -> tuple[dict, tuple
     m = ref.model
     ir = {"K": float(m.K), "T_prop_s": float(m.T_prop_s), "T_drag_s": float(m.T_drag_s),
           "tau_s": float(m.tau_s)}
-    errors = {k: _rel(ir[k], true[k]) for k in true}
+    errors = {k: _rel(ir[k], true[k]) for k in ir}
     errors["K_over_T_drag"] = _rel(ir["K"] / ir["T_drag_s"], true["K"] / true["T_drag_s"])
     fields = {"refined": ir, "refined_rel_errors": errors,
               "refined_observed": dict(ref.observed),
@@ -370,7 +381,8 @@ def _refined_fields(ref, loop: str, true: dict[str, float]) -> tuple[dict, tuple
 def _identified(ident, rec, loop: str, true: dict[str, float]) -> tuple[dict, tuple | None]:
     """Row fields of one identification and its ``(identified, true)`` SOIPTD pair for J."""
     ir = _identified_row(ident, loop, rec.loop_sign)
-    compared = ("K", "T_s") if loop in ("x", "y") else tuple(true)  # lateral tau: apart
+    compared = (("K", "T_s") if loop in ("x", "y")  # lateral tau: apart
+                else ("K", "T_prop_s", "T_drag_s", "tau_s"))
     errors = {k: _rel(ir.get(k), true[k]) for k in compared}
     pv = ident.provenance
     out: dict[str, Any] = {
@@ -435,7 +447,8 @@ def bench_vehicle_identification(presets: tuple[str, ...] | list[str] = PRESETS,
             rec = run.record
             row: dict[str, Any] = {
                 "preset": preset, "loop": loop, "h": amp[loop],
-                "true": _true_row(lumped, loop), "identified": None, "rel_errors": None,
+                "true": _true_row(lumped, loop, wcfg.mocap.latency_s),
+                "identified": None, "rel_errors": None,
                 "J": None, "phase": run.phase, "abort_reason": run.abort_reason or None,
                 "refusal_reason": None,
                 "relay_cycles": rec.cycles if rec else 0,

@@ -66,9 +66,12 @@ async def fly_identification(rig, limit_s: float = LIMIT_S) -> dict[str, Any]:
             "records": dict(ident.records)}
 
 
-def _loop_rows(outcomes, lumped, beta: float, planned=()) -> list[dict[str, Any]]:
+def _loop_rows(outcomes, lumped, beta: float, planned=(),
+               position_latency_s: float = 0.0) -> list[dict[str, Any]]:
     """One row per loop of the plan (``planned``: loop names; a loop the test never reached,
-    because an earlier abort ended it, is a row ``ok: False`` saying so)."""
+    because an earlier abort ended it, is a row ``ok: False`` saying so);
+    ``position_latency_s``: the height's delivery latency, in the altitude tau the relay sees
+    (:func:`~dynest.tools.bench.identification_vehicle._true_row`)."""
     from dynest.identification.plan import LoopOutcome
     from dynest.tools.bench.identification_vehicle import _identified, _j_pairs, _true_row
 
@@ -78,7 +81,7 @@ def _loop_rows(outcomes, lumped, beta: float, planned=()) -> list[dict[str, Any]
                  for lp in planned if lp not in seen]
     rows, pairs = [], []
     for o in outcomes:
-        true = _true_row(lumped, o.loop)
+        true = _true_row(lumped, o.loop, position_latency_s)
         row: dict[str, Any] = {"loop": o.loop, "injection": o.injection, "ok": o.ok,
                                "reason": o.reason or None, "true": true, "identified": None,
                                "rel_errors": None, "J": None, "J_normalised": None,
@@ -123,7 +126,7 @@ def _one(preset: str, personality: str, seed: int, calm: bool,
     wall = time.perf_counter() - t_wall
     st = fl.get("status") or {}
     rows = _loop_rows(fl.get("outcomes", []), lumped, classifier_for("soiptd").beta,
-                      st.get("loops", ()))
+                      st.get("loops", ()), cfg.mocap.latency_s)
     run = {
         "preset": preset, "personality": personality, "started": fl["started"],
         "reason": fl.get("reason") or None,

@@ -25,10 +25,16 @@ reaction (accel 0, alpha 0, specific force ``R^T (0, 0, -g)``), so a disarmed or
 vehicle rests and its IMU reads 1 g. Implemented with ``Quadrotor.set_state``.
 
 ``lumped``: the true lumped parameters (hover linearisation) with the measurement paths the
-product sees: attitude tau = actuator delay + IMU latency, altitude and lateral tau = actuator
-delay (altitude only) + motion-capture latency; each plus half a physics tick for the
-zero-order hold of the FC output, and the ring buffer's rounding of the actuator delay to
-whole ticks (see :attr:`World.lumped_note`).
+product sees: attitude tau = actuator delay + IMU latency (the FC's attitude estimate is
+made from IMU samples delivered that late), altitude tau = actuator delay only, lateral tau =
+motion-capture latency; roll / pitch / altitude plus half a physics tick for the zero-order
+hold of the FC output and the ring buffer's rounding of the actuator delay to whole ticks
+(see :attr:`World.lumped_note`). The altitude tau holds no motion-capture latency: the
+product stamps the fixes with their measurement time and the filters fuse them there (the
+latency compensated as measurement latency), so the command -> height delay they model is
+the plant's; counting the delivery latency in tau as well counted it twice. A relay
+switching on the delivered height sees that latency on top
+(:func:`relay_altitude_delay_s`: what the MRFT identifies).
 """
 
 from __future__ import annotations
@@ -60,7 +66,7 @@ from dynest.tools.sim.vehicle.lumped import (
 from dynest.tools.sim.vehicle.params import GRAVITY_M_S2
 from dynest.tools.sim.vehicle.presets import get_preset
 
-__all__ = ["World", "sim_lumped_parameters"]
+__all__ = ["World", "relay_altitude_delay_s", "sim_lumped_parameters"]
 
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -75,7 +81,7 @@ def sim_lumped_parameters(cfg) -> tuple[TrueLumpedParameters, str]:
     rounding = delay_ticks * dt_s - p.actuator_delay_s
     att = cfg.imu.latency_s + zoh + rounding
     mocap = cfg.mocap.latency_s
-    alt = mocap + zoh + rounding
+    alt = zoh + rounding  # no mocap latency: the fixes are fused at their measurement time
     lumped = true_lumped_parameters(
         p, cfg.vehicle.battery,
         attitude_latency_s=max(0.0, att),
@@ -86,11 +92,22 @@ def sim_lumped_parameters(cfg) -> tuple[TrueLumpedParameters, str]:
         f"tau = actuator delay {p.actuator_delay_s * 1e3:.3g} ms "
         f"(realised as {delay_ticks} ticks of {dt_s * 1e3:.3g} ms) "
         f"+ measurement latency: attitude {cfg.imu.latency_s * 1e3:.3g} ms (IMU -> FC "
-        f"attitude estimate), altitude/lateral {mocap * 1e3:.3g} ms (motion capture "
-        f"delivery); roll/pitch/altitude also + {zoh * 1e3:.3g} ms zero-order hold of the "
-        f"FC output; lateral x/y has no actuator in its path"
+        f"attitude estimate), lateral {mocap * 1e3:.3g} ms (motion capture delivery); "
+        f"roll/pitch/altitude also + {zoh * 1e3:.3g} ms zero-order hold of the FC output; "
+        f"altitude without the motion-capture latency (fixes are fused at their measurement "
+        f"time; a relay on the delivered height sees +{mocap * 1e3:.3g} ms); lateral x/y "
+        f"has no actuator in its path"
     )
     return lumped, note
+
+
+def relay_altitude_delay_s(cfg, lumped: TrueLumpedParameters | None = None) -> float:
+    """The altitude loop's delay as an MRFT relay switching on the delivered height sees it
+    (and identifies it): the plant's tau (:func:`sim_lumped_parameters`) plus the
+    motion-capture delivery latency."""
+    if lumped is None:
+        lumped, _ = sim_lumped_parameters(cfg)
+    return lumped.altitude.tau_s + cfg.mocap.latency_s
 
 
 class World:

@@ -80,6 +80,25 @@ def test_latency_handling_beats_fusing_fixes_as_if_current():
     assert good < 0.25 * naive  # 10 ms at ~3 m/s is ~3 cm if the latency is ignored
 
 
+def test_position_latency_option_fuses_arrival_stamped_fixes_at_their_measurement_time():
+    """Issue 13, item 4: the baseline had no ``position_latency_s`` (the dynest filters'
+    option for a source that stamps arrival, not capture). Given fixes stamped with their
+    arrival, 10 ms after the measurement, when the latency is configured, then the estimates
+    are those of the same fixes stamped with their measurement time (the same filter), and a
+    repeated arrival-stamped fix is rejected as out of order."""
+    ref = fly(KinematicEkf(config=cfg()))
+    ekf = KinematicEkf(config=cfg(position_latency_s=0.010))
+    got = fly(ekf, stamp_arrival=True)
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref, strict=True):
+        assert a.pos_ned_m == b.pos_ned_m and a.vel_ned_m_s == b.vel_ned_m_s
+    last = ekf._last_fix_t_us + 10_000  # the last fix as it was stamped (its arrival)
+    ekf.push_position(PositionSample(last, (0.0, 0.0, 0.0)))
+    assert ekf.status.reason == "out_of_order"
+    with pytest.raises(ValueError, match="position_latency_s"):
+        KinematicEkfConfig(position_latency_s=-0.001)
+
+
 def test_nan_backwards_duplicate_and_too_old_inputs_are_rejected():
     ekf = KinematicEkf(config=cfg(buffer_s=0.05))
     fly(ekf, seconds=1.0)

@@ -57,3 +57,11 @@ def test_combined_parameter_groups_keep_the_acceleration_per_command():
     assert s.altitude == m.altitude
     t = A._scaled_model(m, "attitude.T_drag_s", 0.8)
     assert t.roll.accel_per_command == pytest.approx(m.roll.accel_per_command / 0.8)
+
+
+def test_the_kinematic_baseline_gets_dynests_position_latency():
+    from dynest.tools.bench.accuracy import _baseline_factories
+
+    assert _baseline_factories()["kinematic_ekf"]().config.position_latency_s == 0.0
+    kin = _baseline_factories(position_latency_s=0.004)["kinematic_ekf"]()
+    assert kin.config.position_latency_s == 0.004

@@ -14,7 +14,9 @@ Prediction over ``dt`` with the accelerometer ``f`` rotated by the attitude sour
 with ``q_a`` the (isotropic, world-frame) acceleration noise PSD, which has to cover the
 accelerometer's vibration as well as its white noise, and ``q_b`` the bias random walk.
 
-Position fixes carry their measurement time (``t_us``); they are fused **at that time**:
+Position fixes carry their measurement time (``t_us``; or their arrival, with
+``position_latency_s`` set: the fix is then taken as measured that much earlier, as the
+dynest filters' option of the same name); they are fused **at that time**:
 every IMU step stores its input and posterior in a ring buffer (``buffer_s`` long); a fix at
 ``t_m`` restores the state of the last step at or before ``t_m``, predicts the remaining
 fraction of the next step, fuses, and re-propagates the stored inputs up to the newest IMU
@@ -83,6 +85,9 @@ class KinematicEkfConfig:
     gate_sigma: float = 5.0
     reset_after_s: float = 1.0
     buffer_s: float = 0.25  # longest position latency handled
+    # the dynest filters' FilterConfig.position_latency_s: a source stamping its fixes with
+    # their arrival, not their capture; each fix is fused at ``t_us - position_latency_s``
+    position_latency_s: float = 0.0
     max_dt_s: float = 0.05
     init_vel_std_m_s: float = 0.5
     init_bias_std_m_s2: float = 0.2
@@ -94,6 +99,10 @@ class KinematicEkfConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.position_latency_s)
+                and 0.0 <= self.position_latency_s < self.buffer_s):
+            raise ValueError("position_latency_s must be >= 0 and below buffer_s, got "
+                             f"{self.position_latency_s!r}")
         if not (math.isfinite(self.accel_bias_psd) and self.accel_bias_psd >= 0.0):
             raise ValueError(f"accel_bias_psd must be >= 0, got {self.accel_bias_psd!r}")
         if len(self.gyro_bias_frd_rad_s) != 3 or not all(
@@ -155,6 +164,7 @@ class KinematicEkf(BaselineInputs):
         self._fq: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._reject_since_us: int | None = None
         self._last_fix_t_us = -(1 << 62)
+        self._pos_latency_us = int(round(c.position_latency_s * 1e6))
         self.imu_rejected = 0
         self.imu_gaps = 0
 
@@ -165,6 +175,8 @@ class KinematicEkf(BaselineInputs):
         if not position_ok(s):
             st.reject("non_finite")
             return
+        if self._pos_latency_us:  # arrival stamp -> measurement time (all checks below)
+            s = PositionSample(s.t_us - self._pos_latency_us, s.pos_ned_m, s.std_m)
         if self.x is None:
             return self._init(s)
         if s.t_us <= self._last_fix_t_us or any(p.t_us >= s.t_us for p in self._pending):

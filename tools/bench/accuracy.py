@@ -6,7 +6,8 @@ recorded streams are replayed into every estimator:
 
 - ``dynest``: :class:`dynest.filters.estimator.DynamicEstimator` with the simulator's true
   lumped parameters (``VehicleModel.from_simulator_truth(sim_lumped_parameters(cfg))``);
-- ``raw``, ``lowpass``, ``kinematic_ekf``: :mod:`dynest.filters.baselines`.
+- ``raw``, ``lowpass``, ``kinematic_ekf``: :mod:`dynest.filters.baselines` (the kinematic
+  EKF with dynest's ``position_latency_s`` when ``filter_config`` sets one).
 
 The low-pass cut-offs (acceleration and rate) are matched to dynest's noise: on the
 reference scenario (figure-eight, 300 Hz) the cut-off is bisected until the raw sensor error
@@ -116,13 +117,22 @@ def dynest_factory(model, config=None) -> Callable[[], Any]:
     return make
 
 
-def _baseline_factories(lowpass_config=None) -> dict[str, Callable[[], Any]]:
-    from dynest.filters.baselines import KinematicEkf, LowPassBaseline, RawSensors
+def _baseline_factories(lowpass_config=None,
+                        position_latency_s: float = 0.0) -> dict[str, Callable[[], Any]]:
+    """``position_latency_s``: dynest's ``FilterConfig.position_latency_s``, given to the
+    kinematic EKF too (the same fixes, the same stamps: the same latency compensation)."""
+    from dynest.filters.baselines import (
+        KinematicEkf,
+        KinematicEkfConfig,
+        LowPassBaseline,
+        RawSensors,
+    )
 
+    kin_cfg = KinematicEkfConfig(position_latency_s=position_latency_s)
     return {
         "raw": RawSensors,
         "lowpass": lambda: LowPassBaseline(None, lowpass_config),
-        "kinematic_ekf": KinematicEkf,
+        "kinematic_ekf": lambda: KinematicEkf(None, kin_cfg),
     }
 
 
@@ -235,7 +245,8 @@ def bench_accuracy(
                                            "imu_noise": imu_noise}}
 
     runs: dict[tuple[str, float], dict[str, Any]] = {}
-    base = _baseline_factories()
+    base = _baseline_factories(
+        position_latency_s=getattr(filter_config, "position_latency_s", 0.0) or 0.0)
     for key, rec in records.items():
         fac: dict[str, Callable[[], Any]] = {"raw": base["raw"]}
         if include_dynest:

@@ -62,7 +62,9 @@ class Estimate:
     alpha_frd_rad_s2: tuple[float, float, float]  # z = 0.0 (not estimated)
     pos_ned_m: tuple[float, float, float]
     vel_ned_m_s: tuple[float, float, float]
-    accel_ned_m_s2: tuple[float, float, float]  # inertial dv/dt in NED (gravity included)
+    # inertial acceleration d^2p/dt^2 = dv/dt in NED: R a_bs + g, zero at hover (not the
+    # specific force, which is specific_force_frd_m_s2)
+    accel_ned_m_s2: tuple[float, float, float]
     specific_force_frd_m_s2: tuple[float, float, float]
     pos_var_ned_m2: tuple[float, float, float]
     vel_var_ned_m2_s2: tuple[float, float, float]

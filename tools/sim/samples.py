@@ -25,7 +25,9 @@ class VehicleTruth:
     t_us: int
     pos_ned_m: Vec3
     vel_ned_m_s: Vec3
-    accel_ned_m_s2: Vec3  # true inertial acceleration dv/dt in NED (gravity included)
+    # true inertial acceleration d^2p/dt^2 = dv/dt in NED (zero at hover; the specific
+    # force is specific_force_frd_m_s2)
+    accel_ned_m_s2: Vec3
     q_ned_from_body: Quat
     omega_frd_rad_s: Vec3
     alpha_frd_rad_s2: Vec3  # angular acceleration d(omega)/dt, body FRD

@@ -49,7 +49,7 @@ __all__ = ["TruthWriter", "load_truth", "TICK_FIELDS", "MOCAP_FIELDS"]
 TICK_FIELDS: tuple[tuple[str, int, str], ...] = (
     ("pos_ned_m", 3, "m, world NED"),
     ("vel_ned_m_s", 3, "m/s, world NED"),
-    ("accel_ned_m_s2", 3, "m/s^2, world NED, dv/dt (gravity included)"),
+    ("accel_ned_m_s2", 3, "m/s^2, world NED, d2p/dt2 = dv/dt (zero at hover)"),
     ("q_ned_from_body", 4, "w,x,y,z; rotates body FRD vectors into NED"),
     ("omega_frd_rad_s", 3, "rad/s, body FRD"),
     ("alpha_frd_rad_s2", 3, "rad/s^2, body FRD"),

@@ -90,7 +90,8 @@ def test_filterpy_and_dense_ekf_compute_the_tdekf_estimate(vehicle):
 
 KEYS = ("tick_us_median", "tick_us_p99", "rdekf_us_median", "rdekf_us_p99", "tdekf_us_median",
         "tdekf_us_p99", "filterpy_tdekf_us_median", "filterpy_ratio", "numpy_dense_us_median",
-        "machine", "targets", "note", "agreement")
+        "machine", "targets", "note", "agreement", "tick_us_mean_300hz", "tick_us_mean_10hz",
+        "fix_cost_ratio", "fix_cost")
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +108,20 @@ def test_bench_filters_returns_the_keys(result):
     m = result["machine"]
     for k in ("python", "numpy", "cpu_count", "blas_env", "filterpy"):
         assert k in m
-    assert result["targets"] == {"tick_us_median_max": 40.0, "filterpy_ratio_min": 2.0}
+    assert result["targets"] == {"tick_us_median_max": 40.0, "filterpy_ratio_min": 2.0,
+                                 "fix_cost_ratio_max": 1.25}
+    # the fix cost: the same flight with every fix and with every 30th, all pushes timed
+    fc = result["fix_cost"]
+    n300, n10 = fc["fixes_fused"]["300hz"], fc["fixes_fused"]["10hz"]
+    assert n10 >= 2 and n300 >= 20 * n10  # 300 Hz against 10 Hz (short run: edge effects)
+    for k in ("tick_us_mean_300hz", "tick_us_mean_10hz"):
+        assert isinstance(result[k], float) and result[k] > 0.0, k
+    by = fc["us_per_imu_sample_by_call"]
+    assert by["300hz"]["position"] > by["10hz"]["position"] > 0.0
+    assert result["tick_us_mean_300hz"] == pytest.approx(sum(by["300hz"].values()), abs=2e-3)
+    assert result["fix_cost_ratio"] == pytest.approx(
+        result["tick_us_mean_300hz"] / result["tick_us_mean_10hz"], rel=1e-3)
+    assert fc["timed_imu_samples"] >= 300 and len(fc["runs_us"]["300hz"]) == 3
     ag = result["agreement"]  # same inputs, same model: the estimates agree in the run too
     assert ag["ticks_compared"] > 0
     assert ag["filterpy_x"] < 1e-9 and ag["filterpy_P"] < 1e-9

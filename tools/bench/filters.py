@@ -34,6 +34,16 @@ each timed on its own with ``time.perf_counter_ns``:
     The textbook dense EKF in plain numpy on the same model (``F P F^T + Q``, ``S^-1``,
     Joseph form), plus the same ``model_prep``: orientation only.
 
+``tick_us_mean_300hz``, ``tick_us_mean_10hz``, ``fix_cost_ratio`` (issue 13, item 3)
+    The mean CPU time per IMU sample of a :class:`DynamicEstimator` fed the whole replay,
+    every ``push_*`` call counted (IMU, commands, attitude, and the position fixes with their
+    delayed fusion), over the timed IMU samples after the warm-up: once with the 300 Hz
+    motion capture of the recording, once with every 30th fix of it (the same flight at
+    10 Hz, the same latency). Thread CPU time (``time.thread_time_ns``) around each call,
+    so a loaded machine's preemption does not count; the runs alternate between the two
+    rates (``fix_cost_repeats`` each) and the median of the runs' means is reported.
+    ``fix_cost_ratio`` = 300 Hz / 10 Hz: what 300 Hz fixes add to the tick (target 1.25).
+
 The TDEKF, filterpy and the dense EKF compute the same estimate (``tests/test_bench_filters``
 checks state and covariance to 1e-9; the TDEKF's block/sequential scalar updates equal the
 batch update for the diagonal accelerometer R); ``agreement`` reports how far they ended
@@ -60,10 +70,12 @@ import numpy as np
 __all__ = ["TARGETS", "TdekfModelFunctions", "bench_filters", "format_report",
            "lumped_vehicle_model"]
 
-TARGETS = {  # issue 3, "Benchmarks"
+TARGETS = {  # issue 3, "Benchmarks"; issue 13, item 3
     "tick_us_median_max": 40.0,  # both filters, median per tick, CI machine class
     "filterpy_ratio_min": 2.0,  # filterpy EKF median / dynest TDEKF median
+    "fix_cost_ratio_max": 1.25,  # mean CPU per IMU sample, 300 Hz fixes / 10 Hz fixes
 }
+FIX_DECIMATION = 30  # every 30th fix of the 300 Hz recording: the 10 Hz run
 NOTE = ("microseconds per tick of a 1 kHz IMU stream, CPython, one thread, "
         "time.perf_counter_ns around each tick's calls; median / p99 over the timed ticks "
         "after the warm-up")
@@ -219,8 +231,74 @@ def _agreement(kf, dense: DenseEkf, trans) -> dict[str, float]:
             "numpy_x": _rel(dense.x, trans.x), "numpy_P": _rel(dense.P, trans.P)}
 
 
+def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 3,
+             decimation: int = FIX_DECIMATION) -> dict[str, Any]:
+    """Mean CPU per IMU sample with every fix and with every ``decimation``-th one (see the
+    module docstring); ``streams`` = (imu, command, attitude, position) sample lists,
+    ``kinds``/``idx`` their arrival order."""
+    from dynest.filters.estimator import DynamicEstimator
+
+    n_imu = len(streams[0])
+    timed = n_imu - warmup - 1
+    if timed < 1:
+        raise ValueError(f"no IMU sample to time after {warmup} warm-up samples")
+    t_from = streams[0][warmup + 1].t_us
+    events = {d: [(k, streams[k][i]) for k, i in zip(kinds, idx, strict=True)
+                  if k != 3 or i % d == 0] for d in (1, decimation)}
+    clock = time.thread_time_ns
+
+    def run(d: int) -> tuple[float, dict[str, float], int]:
+        est = DynamicEstimator(model, cfg)
+        push = (est.push_imu, est.push_command, est.push_attitude, est.push_position)
+        spent = [0, 0, 0, 0]
+        on = False
+        gc.collect()
+        for k, s in events[d]:
+            if k == 0 and not on and s.t_us >= t_from:
+                on = True
+            t0 = clock()
+            push[k](s)
+            t1 = clock()
+            if on:
+                spent[k] += t1 - t0
+        per = {name: spent[i] * 1e-3 / timed
+               for i, name in enumerate(("imu", "command", "attitude", "position"))}
+        return sum(per.values()), per, est.status["position"].n_fused
+
+    runs: dict[int, list[tuple[float, dict[str, float], int]]] = {1: [], decimation: []}
+    for _ in range(repeats):
+        for d in (1, decimation):
+            runs[d].append(run(d))
+
+    def summary(d: int) -> tuple[float, dict[str, float], int]:
+        rs = sorted(runs[d], key=lambda r: r[0])
+        return rs[len(rs) // 2]
+
+    (m300, per300, n300), (m10, per10, n10) = summary(1), summary(decimation)
+    return {
+        "tick_us_mean_300hz": round(m300, 3),
+        "tick_us_mean_10hz": round(m10, 3),
+        "fix_cost_ratio": round(m300 / m10, 4) if m10 > 0 else None,
+        "fix_cost": {
+            "what": "mean thread CPU per IMU sample of DynamicEstimator over the whole replay "
+                    "(push_imu, push_command, push_attitude, push_position), after the warm-up;"
+                    f" 300 Hz: the recording's fixes, 10 Hz: every {decimation}th of them; "
+                    f"median of {repeats} alternating runs",
+            "timed_imu_samples": timed,
+            "fixes_fused": {"300hz": n300, "10hz": n10},
+            "us_per_imu_sample_by_call": {
+                "300hz": {k: round(v, 3) for k, v in per300.items()},
+                "10hz": {k: round(v, 3) for k, v in per10.items()}},
+            "us_per_fix": (round((m300 - m10) * timed / (n300 - n10), 2)
+                           if n300 > n10 else None),
+            "runs_us": {"300hz": [round(r[0], 3) for r in runs[1]],
+                        "10hz": [round(r[0], 3) for r in runs[decimation]]},
+        },
+    }
+
+
 def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
-                  synthetic_check: bool = True) -> dict[str, Any]:
+                  synthetic_check: bool = True, fix_cost_repeats: int = 3) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns a JSON-ready dict."""
     from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
     from dynest.filters.config import FilterConfig
@@ -367,6 +445,7 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
             ns["model_prep"].append(t5 - t4)
             ns["filterpy_calls"].append(t6 - t5)
             ns["numpy_calls"].append(t7 - t6)
+    fc = fix_cost(streams, kinds, idx, model, cfg, warmup=warmup, repeats=fix_cost_repeats)
     prep = np.asarray(ns["model_prep"])
     ns["filterpy_tdekf"] = (prep + np.asarray(ns["filterpy_calls"])).tolist()
     ns["numpy_dense"] = (prep + np.asarray(ns["numpy_calls"])).tolist()
@@ -407,6 +486,8 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
         "numpy_dense_us_p99": st["numpy_dense"]["p99_us"],
         "numpy_ratio": (round(st["numpy_dense"]["median_us"] / tdekf_med, 3)
                         if tdekf_med > 0 else None),
+        **{k: fc[k] for k in ("tick_us_mean_300hz", "tick_us_mean_10hz", "fix_cost_ratio")},
+        "fix_cost": fc["fix_cost"],
         "stats_us": st,
         "agreement": {
             "what": "max |a - b| / max |b|, b = dynest TDEKF, after the last tick (warm-up "
@@ -424,6 +505,8 @@ def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
             "tick_us_median": st["both"]["median_us"] <= TARGETS["tick_us_median_max"],
             "filterpy_ratio": (fp_med / tdekf_med >= TARGETS["filterpy_ratio_min"]
                                if tdekf_med > 0 else False),
+            "fix_cost_ratio": (fc["fix_cost_ratio"] is not None
+                               and fc["fix_cost_ratio"] <= TARGETS["fix_cost_ratio_max"]),
         },
         "machine": machine_info(),
     }
@@ -464,9 +547,14 @@ def format_report(result: dict[str, Any]) -> str:
         f"filterpy / TDEKF          {result['filterpy_ratio']:.2f}x "
         f"(calls only, model prep excluded: {result['filterpy_ratio_calls_only']:.2f}x); "
         f"numpy dense / TDEKF {result['numpy_ratio']:.2f}x",
+        f"with fixes (mean CPU per IMU sample, all pushes): 300 Hz "
+        f"{result['tick_us_mean_300hz']:.1f} us, 10 Hz {result['tick_us_mean_10hz']:.1f} us, "
+        f"ratio {result['fix_cost_ratio']:.3f}; {result['fix_cost']['us_per_fix']} us per fix",
         f"targets                   both <= {tg['tick_us_median_max']:g} us median: "
         f"{'met' if me['tick_us_median'] else 'MISSED'}; filterpy ratio >= "
-        f"{tg['filterpy_ratio_min']:g}: {'met' if me['filterpy_ratio'] else 'MISSED'}",
+        f"{tg['filterpy_ratio_min']:g}: {'met' if me['filterpy_ratio'] else 'MISSED'}; "
+        f"fix cost ratio <= {tg['fix_cost_ratio_max']:g}: "
+        f"{'met' if me['fix_cost_ratio'] else 'MISSED'}",
     ]
     ag = result["agreement"]
     lines.append(f"agreement with the TDEKF   filterpy x {ag['filterpy_x']:.1e}, "

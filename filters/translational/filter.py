@@ -31,6 +31,7 @@ from dynest.identification.parameters import VehicleModel
 __all__ = ["TranslationalFilter"]
 
 _V0, _V1 = Trans.VEL.start, Trans.VEL.stop
+_POS_BUFFERS = 4  # pending delayed-fix corrections (a 300 Hz source with 4 ms latency: 1-2)
 
 
 class TranslationalFilter:
@@ -68,13 +69,22 @@ class TranslationalFilter:
         self.ring_Kt = np.zeros((nr, 3, n))
         self.ring_Hb = np.zeros((nr, 3, n))
         # delayed position fusion (.position): H^T = [I; tau I; 0] (tau on the view
-        # pos_Ht_tau), the chain [C_k; -nu^T] per slot, scratch
+        # pos_Ht_tau), the chain [C_k; -nu^T] per slot, [W_k; -w^T] = that L^-T, the past
+        # slots' column updates, scratch
         self.pos_Ht = np.zeros((n, 3))
         self.pos_Ht[:3] = np.eye(3)
         self.pos_D = np.zeros((nr, n + 1, 3))
+        # the corrections [W_k; -w^T] of the last fixes, applied to a past slot when a later
+        # fix reads it (.position: [buffer, first slot, its time, last slot's time, time of
+        # the newest slot corrected]); a few buffers, the oldest applied whole if all in use
+        self.pos_E = np.zeros((_POS_BUFFERS, nr, n + 1, 3))
+        self.pos_pending: list[list[int]] = []
+        self.pos_free = list(range(_POS_BUFFERS))
+        self.pos_u = np.zeros((n + 1, n))
         self.pos_t3 = np.zeros((3, 3))
         self.pos_t13 = np.zeros((n, 3))
-        self.pos_work = np.zeros((nr, n, n))
+        self.pos_negnu = np.zeros(3)
+        self.pos_linv_t = np.zeros((3, 3))
         # step_model's source rows: [[I 0] (constant); F_v (3x11)] then the 9 H entries
         nc = n + 1 - _V0
         self.rows_buf = np.zeros(6 * nc + 9)
@@ -137,6 +147,16 @@ class TranslationalFilter:
         self.ring_x = self.ring_Px[:, n]
         self.ring_P = self.ring_Px[:, :n]
         self.pos_Ht_tau = self.pos_Ht.reshape(-1)[9:18:4]  # entries (3, 0), (4, 1), (5, 2)
+        self.pos_D2 = self.pos_D.reshape(-1, 3)  # the slots' rows stacked (one product)
+        self.pos_E2 = [e.reshape(-1, 3) for e in self.pos_E]
+        self.ring_Px_k = list(self.ring_Px)
+        self.pos_linv_t_flat = self.pos_linv_t.reshape(-1)
+        # per-slot views, made once (indexing a list is cheaper than slicing an array; the
+        # delayed fusion's chain visits a few slots per fix)
+        self.ring_F_k = list(self.ring_F)
+        self.ring_Hb_k = list(self.ring_Hb)
+        self.ring_K_k = [kt.T for kt in self.ring_Kt]  # K = (K^T)^T, 13 x 3
+        self.pos_C_k = [d[:n] for d in self.pos_D]  # C_k in the chain buffer
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -217,6 +237,15 @@ class TranslationalFilter:
         """Ring slot of the newest stored posterior at or before ``t_us`` (None: too old)."""
         k = self.head
         n = self.ring_len
+        rt = self.ring_t
+        dt = self.dt_us
+        back = (rt[k] - t_us + dt - 1) // dt  # ticks back on a regular grid (a guess)
+        if 0 < back < self.count:
+            j = k - back
+            if j < 0:
+                j += n
+            if rt[j] <= t_us < rt[j + 1 if j + 1 < n else 0]:
+                return j
         for _ in range(self.count):
             if self.ring_t[k] <= t_us:
                 return k
@@ -235,6 +264,8 @@ class TranslationalFilter:
         P[Trans.POS, Trans.POS] = var * np.eye(3)
         self.ring_Px[self.head] = self.Px
         self.count = 1
+        self.pos_free.extend(e[0] for e in self.pos_pending)
+        self.pos_pending.clear()
 
     def reset_position_by(
         self, delta: tuple[float, float, float], var: float,
@@ -262,6 +293,8 @@ class TranslationalFilter:
             P[i, i] += idv
         self.ring_Px[self.head] = self.Px
         self.count = 1
+        self.pos_free.extend(e[0] for e in self.pos_pending)
+        self.pos_pending.clear()
 
     def symmetrise(self) -> None:
         """``P <- (P + P^T) / 2`` (bit-exact symmetry; the predict calls it periodically)."""

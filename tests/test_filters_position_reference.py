@@ -126,3 +126,17 @@ def test_fuse_position_matches_the_reference_on_every_slot(sequence):
                                        rtol=1e-11, atol=1e-14)
             np.testing.assert_array_equal(a.ring_Px[a.head], a.Px)  # the head slot: all
             assert not np.array_equal(settled.ring_Px, before)  # it did move the state
+
+
+def test_a_fix_older_than_the_previous_one_is_refused_untouched():
+    """The lazy correction of past slots relies on fixes in stamp order (the estimator
+    rejects the others before): called directly out of order, the filter refuses."""
+    f, rng, _ = _run(4, 60)
+    t = f.t_us - 10_000
+    z = tuple(f.ring_x[f.history_index(t)][Trans.POS].tolist())
+    assert fuse_position(f, t, z, 1e-4) is None
+    before = f.ring_Px.copy(), f.Px.copy()
+    assert fuse_position(f, t - 2_000, z, 1e-4) == "backwards"
+    np.testing.assert_array_equal(f.ring_Px, before[0])
+    np.testing.assert_array_equal(f.Px, before[1])
+    assert fuse_position(f, t, z, 1e-4) is None  # the same time again: a second fix, fused

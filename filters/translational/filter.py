@@ -80,6 +80,7 @@ class TranslationalFilter:
         self.pos_E = np.zeros((_POS_BUFFERS, nr, n + 1, 3))
         self.pos_pending: list[list[int]] = []
         self.pos_free = list(range(_POS_BUFFERS))
+        self.pos_t_last_us = -(1 << 62)  # the last fix's measurement time (stamp order)
         self.pos_u = np.zeros((n + 1, n))
         self.pos_t3 = np.zeros((3, 3))
         self.pos_t13 = np.zeros((n, 3))

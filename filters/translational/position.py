@@ -124,14 +124,18 @@ def settle_history(f: TranslationalFilter) -> None:
 def fuse_position(
     f: TranslationalFilter, t_meas_us: int, z: tuple[float, float, float], r: float
 ) -> str | None:
-    """Fuse a fix measured at ``t_meas_us`` (not after the filter's time).
+    """Fuse a fix measured at ``t_meas_us`` (not after the filter's time, not before the
+    previous fix's: the lazy history correction relies on the stamp order).
 
-    Returns None when fused, else the reason (``"too_old"``, ``"gate"``, or ``"reset"``
-    when a gate lock-out reset the position to this fix).
+    Returns None when fused, else the reason (``"too_old"``, ``"backwards"``, ``"gate"``,
+    or ``"reset"`` when a gate lock-out reset the position to this fix).
     """
+    if t_meas_us < f.pos_t_last_us:
+        return "backwards"
     m = f.history_index(t_meas_us)
     if m is None:
         return "too_old"
+    f.pos_t_last_us = t_meas_us
     if f.pos_pending:
         _correct_slot(f, m)  # what this fix reads of the slot, with the earlier fixes
     # [C; (H x_m)^T] = [P_m; x_m^T] H^T (C = P_m H^T) in the chain buffer's first slot, one

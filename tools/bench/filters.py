@@ -40,9 +40,11 @@ each timed on its own with ``time.perf_counter_ns``:
     delayed fusion), over the timed IMU samples after the warm-up: once with the 300 Hz
     motion capture of the recording, once with every 30th fix of it (the same flight at
     10 Hz, the same latency). Thread CPU time (``time.thread_time_ns``) around each call,
-    so a loaded machine's preemption does not count; the runs alternate between the two
-    rates (``fix_cost_repeats`` each) and the median of the runs' means is reported.
-    ``fix_cost_ratio`` = 300 Hz / 10 Hz: what 300 Hz fixes add to the tick (target 1.25).
+    so a loaded machine's preemption does not count; ``fix_cost_repeats`` pairs of runs
+    (one at each rate, back to back, the order alternating) and the median of the runs'
+    means per rate is reported. ``fix_cost_ratio``: the median over the pairs of 300 Hz /
+    10 Hz, what 300 Hz fixes add to the tick (target 1.25; a pair shares the machine's
+    load, which the two rates' medians need not).
 
 The TDEKF, filterpy and the dense EKF compute the same estimate (``tests/test_bench_filters``
 checks state and covariance to 1e-9; the TDEKF's block/sequential scalar updates equal the
@@ -231,7 +233,7 @@ def _agreement(kf, dense: DenseEkf, trans) -> dict[str, float]:
             "numpy_x": _rel(dense.x, trans.x), "numpy_P": _rel(dense.P, trans.P)}
 
 
-def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 3,
+def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 5,
              decimation: int = FIX_DECIMATION) -> dict[str, Any]:
     """Mean CPU per IMU sample with every fix and with every ``decimation``-th one (see the
     module docstring); ``streams`` = (imu, command, attitude, position) sample lists,
@@ -266,9 +268,10 @@ def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 3,
         return sum(per.values()), per, est.status["position"].n_fused
 
     runs: dict[int, list[tuple[float, dict[str, float], int]]] = {1: [], decimation: []}
-    for _ in range(repeats):
-        for d in (1, decimation):
+    for rep in range(repeats):  # pairs, in alternating order (a load change hits both)
+        for d in ((1, decimation) if rep % 2 == 0 else (decimation, 1)):
             runs[d].append(run(d))
+    ratios = sorted(a[0] / b[0] for a, b in zip(runs[1], runs[decimation], strict=True))
 
     def summary(d: int) -> tuple[float, dict[str, float], int]:
         rs = sorted(runs[d], key=lambda r: r[0])
@@ -278,12 +281,13 @@ def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 3,
     return {
         "tick_us_mean_300hz": round(m300, 3),
         "tick_us_mean_10hz": round(m10, 3),
-        "fix_cost_ratio": round(m300 / m10, 4) if m10 > 0 else None,
+        "fix_cost_ratio": round(ratios[len(ratios) // 2], 4),
         "fix_cost": {
             "what": "mean thread CPU per IMU sample of DynamicEstimator over the whole replay "
                     "(push_imu, push_command, push_attitude, push_position), after the warm-up;"
                     f" 300 Hz: the recording's fixes, 10 Hz: every {decimation}th of them; "
-                    f"median of {repeats} alternating runs",
+                    f"medians of {repeats} back-to-back pairs of runs; the ratio: the median "
+                    f"of the pairs' ratios",
             "timed_imu_samples": timed,
             "fixes_fused": {"300hz": n300, "10hz": n10},
             "us_per_imu_sample_by_call": {
@@ -293,12 +297,13 @@ def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 3,
                            if n300 > n10 else None),
             "runs_us": {"300hz": [round(r[0], 3) for r in runs[1]],
                         "10hz": [round(r[0], 3) for r in runs[decimation]]},
+            "pair_ratios": [round(r, 4) for r in ratios],
         },
     }
 
 
 def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
-                  synthetic_check: bool = True, fix_cost_repeats: int = 3) -> dict[str, Any]:
+                  synthetic_check: bool = True, fix_cost_repeats: int = 5) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns a JSON-ready dict."""
     from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
     from dynest.filters.config import FilterConfig

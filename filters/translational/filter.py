@@ -149,6 +149,7 @@ class TranslationalFilter:
         self.ring_P = self.ring_Px[:, :n]
         self.pos_Ht_tau = self.pos_Ht.reshape(-1)[9:18:4]  # entries (3, 0), (4, 1), (5, 2)
         self.pos_D2 = self.pos_D.reshape(-1, 3)  # the slots' rows stacked (one product)
+        self.pos_E_k = list(self.pos_E)
         self.pos_E2 = [e.reshape(-1, 3) for e in self.pos_E]
         self.ring_Px_k = list(self.ring_Px)
         self.pos_linv_t_flat = self.pos_linv_t.reshape(-1)

@@ -76,23 +76,18 @@ def _locked_out(f: TranslationalFilter, st: AidSourceStatus, t_meas_us: int) -> 
 def _correct_slot(f: TranslationalFilter, m: int) -> None:
     """Apply to ring slot ``m`` the pending corrections of earlier fixes that cover it
     (``[P_m; x_m^T] -= [W_m; -w^T] W_m^T`` each), once; forget the corrections whose slots
-    all lie before it (fixes come in stamp order: nothing reads those slots again)."""
+    all lie before it (fixes come in stamp order: nothing reads those slots again; the
+    pending ones are in that order too, so those are at the front)."""
     t_m = f.ring_t[m]
     pend = f.pos_pending
-    dead = False
+    while pend and t_m > pend[0][3]:
+        f.pos_free.append(pend.pop(0)[0])
     for e in pend:
-        b, m0, t0, t1, done = e
-        if t_m > t1:
-            dead = True
-        elif t_m > done:
-            Ek = f.pos_E[b][(m - m0) % f.ring_len]
+        if t_m > e[4]:
+            Ek = f.pos_E_k[e[0]][(m - e[1]) % f.ring_len]
             np.dot(Ek, Ek[:_N].T, out=f.pos_u)
             f.ring_Px_k[m] -= f.pos_u
             e[4] = t_m
-    if dead:
-        keep = [e for e in pend if t_m <= e[3]]
-        f.pos_free.extend(e[0] for e in pend if t_m > e[3])
-        pend[:] = keep
 
 
 def _flush_oldest(f: TranslationalFilter) -> None:

@@ -211,9 +211,10 @@ class DynamicEstimator:
 
     def push_position(self, s: PositionSample) -> None:
         """A position fix; ``t_us`` is its measurement time (fused there, delayed)."""
-        p = s.pos_ned_m
-        if not all(_isfinite(v) for v in p) or (
-            s.std_m is not None and not (_isfinite(s.std_m) and s.std_m > 0.0)
+        p0, p1, p2 = s.pos_ned_m
+        std = s.std_m
+        if not (_isfinite(p0) and _isfinite(p1) and _isfinite(p2)) or (
+            std is not None and not (_isfinite(std) and std > 0.0)
         ):
             self.rejections["position_non_finite"] += 1
             return
@@ -223,8 +224,17 @@ class DynamicEstimator:
                             else "position_backwards"] += 1
             return
         self._t_pos_us = s.t_us
+        t_now = self._t_us
+        t_meas = s.t_us - self._pos_latency_us
+        if (t_now is not None and t_meas <= t_now and not self._pending
+                and self._pos_initialised):  # due now, nothing queued: fused at once
+            reason = self.trans.fuse_position(
+                t_meas, s.pos_ned_m, self._r_pos if std is None else std * std)
+            if reason is not None:
+                self.rejections[f"position_{reason}"] += 1
+            return
         if self._pos_latency_us:
-            s = PositionSample(s.t_us - self._pos_latency_us, s.pos_ned_m, s.std_m)
+            s = PositionSample(t_meas, s.pos_ned_m, std)
         self._pending.append(s)
         if len(self._pending) > 64:
             self._pending.popleft()

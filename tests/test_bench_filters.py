@@ -120,8 +120,8 @@ def test_bench_filters_returns_the_keys(result):
     assert by["300hz"]["position"] > by["10hz"]["position"] > 0.0
     assert result["tick_us_mean_300hz"] == pytest.approx(sum(by["300hz"].values()), abs=2e-3)
     ratios = [a / b for a, b in zip(fc["runs_us"]["300hz"], fc["runs_us"]["10hz"], strict=True)]
-    assert result["fix_cost_ratio"] == pytest.approx(sorted(ratios)[2], rel=1e-3)
-    assert fc["timed_imu_samples"] >= 300 and len(fc["runs_us"]["300hz"]) == 5
+    assert result["fix_cost_ratio"] == pytest.approx(sorted(ratios)[1], rel=1e-3)
+    assert fc["timed_imu_samples"] >= 300 and len(fc["runs_us"]["300hz"]) == 3
     ag = result["agreement"]  # same inputs, same model: the estimates agree in the run too
     assert ag["ticks_compared"] > 0
     assert ag["filterpy_x"] < 1e-9 and ag["filterpy_P"] < 1e-9

@@ -40,11 +40,11 @@ each timed on its own with ``time.perf_counter_ns``:
     delayed fusion), over the timed IMU samples after the warm-up: once with the 300 Hz
     motion capture of the recording, once with every 30th fix of it (the same flight at
     10 Hz, the same latency). Thread CPU time (``time.thread_time_ns``) around each call,
-    so a loaded machine's preemption does not count; ``fix_cost_repeats`` pairs of runs
-    (one at each rate, back to back, the order alternating) and the median of the runs'
-    means per rate is reported. ``fix_cost_ratio``: the median over the pairs of 300 Hz /
-    10 Hz, what 300 Hz fixes add to the tick (target 1.25; a pair shares the machine's
-    load, which the two rates' medians need not).
+    so a loaded machine's preemption does not count. ``fix_cost_repeats`` passes, each with
+    two fresh estimators (one per rate) run through the flight in lockstep, 100 IMU samples
+    at a time in alternating order, so that both see the same machine load; the medians
+    over the passes are reported. ``fix_cost_ratio``: the median of the passes' 300 Hz /
+    10 Hz, what 300 Hz fixes add to the tick (target 1.25).
 
 The TDEKF, filterpy and the dense EKF compute the same estimate (``tests/test_bench_filters``
 checks state and covariance to 1e-9; the TDEKF's block/sequential scalar updates equal the
@@ -233,48 +233,64 @@ def _agreement(kf, dense: DenseEkf, trans) -> dict[str, float]:
             "numpy_x": _rel(dense.x, trans.x), "numpy_P": _rel(dense.P, trans.P)}
 
 
-def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 5,
-             decimation: int = FIX_DECIMATION) -> dict[str, Any]:
+def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 3,
+             decimation: int = FIX_DECIMATION, chunk: int = 100) -> dict[str, Any]:
     """Mean CPU per IMU sample with every fix and with every ``decimation``-th one (see the
     module docstring); ``streams`` = (imu, command, attitude, position) sample lists,
-    ``kinds``/``idx`` their arrival order."""
+    ``kinds``/``idx`` their arrival order. Each pass runs two fresh estimators through the
+    flight in lockstep, ``chunk`` IMU samples at a time, alternating which goes first, so
+    that both see the same machine load."""
     from dynest.filters.estimator import DynamicEstimator
 
     n_imu = len(streams[0])
     timed = n_imu - warmup - 1
     if timed < 1:
         raise ValueError(f"no IMU sample to time after {warmup} warm-up samples")
-    t_from = streams[0][warmup + 1].t_us
-    events = {d: [(k, streams[k][i]) for k, i in zip(kinds, idx, strict=True)
-                  if k != 3 or i % d == 0] for d in (1, decimation)}
+    rates = (1, decimation)
+    events = {d: [(k, streams[k][i], i) for k, i in zip(kinds, idx, strict=True)
+                  if k != 3 or i % d == 0] for d in rates}
+    # chunk boundaries: the event index of every chunk-th IMU sample, per rate
+    bounds = {}
+    for d in rates:
+        b = [0]
+        for j, (k, _, i) in enumerate(events[d]):
+            if k == 0 and i > 0 and i % chunk == 0:
+                b.append(j)
+        b.append(len(events[d]))
+        bounds[d] = b
+    n_chunks = len(bounds[1]) - 1
+    on = {d: next(j for j, (k, _, i) in enumerate(events[d]) if k == 0 and i == warmup + 1)
+          for d in rates}
     clock = time.thread_time_ns
 
-    def run(d: int) -> tuple[float, dict[str, float], int]:
-        est = DynamicEstimator(model, cfg)
-        push = (est.push_imu, est.push_command, est.push_attitude, est.push_position)
-        spent = [0, 0, 0, 0]
-        on = False
+    def one_pass(order: int) -> dict[int, tuple[float, dict[str, float], int]]:
+        ests = {d: DynamicEstimator(model, cfg) for d in rates}
+        push = {d: (e.push_imu, e.push_command, e.push_attitude, e.push_position)
+                for d, e in ests.items()}
+        spent = {d: [0, 0, 0, 0] for d in rates}
         gc.collect()
-        for k, s in events[d]:
-            if k == 0 and not on and s.t_us >= t_from:
-                on = True
-            t0 = clock()
-            push[k](s)
-            t1 = clock()
-            if on:
-                spent[k] += t1 - t0
-        per = {name: spent[i] * 1e-3 / timed
-               for i, name in enumerate(("imu", "command", "attitude", "position"))}
-        return sum(per.values()), per, est.status["position"].n_fused
+        for c in range(n_chunks):
+            for d in (rates if (c + order) % 2 == 0 else rates[::-1]):
+                ev, pu, sp = events[d], push[d], spent[d]
+                for j in range(bounds[d][c], bounds[d][c + 1]):
+                    k, smp, i = ev[j]
+                    t0 = clock()
+                    pu[k](smp)
+                    t1 = clock()
+                    if j >= on[d]:  # from the first IMU sample after the warm-up on
+                        sp[k] += t1 - t0
+        out = {}
+        for d in rates:
+            per = {name: spent[d][i] * 1e-3 / timed
+                   for i, name in enumerate(("imu", "command", "attitude", "position"))}
+            out[d] = (sum(per.values()), per, ests[d].status["position"].n_fused)
+        return out
 
-    runs: dict[int, list[tuple[float, dict[str, float], int]]] = {1: [], decimation: []}
-    for rep in range(repeats):  # pairs, in alternating order (a load change hits both)
-        for d in ((1, decimation) if rep % 2 == 0 else (decimation, 1)):
-            runs[d].append(run(d))
-    ratios = sorted(a[0] / b[0] for a, b in zip(runs[1], runs[decimation], strict=True))
+    passes = [one_pass(r % 2) for r in range(repeats)]
+    ratios = sorted(p[1][0] / p[decimation][0] for p in passes)
 
     def summary(d: int) -> tuple[float, dict[str, float], int]:
-        rs = sorted(runs[d], key=lambda r: r[0])
+        rs = sorted((p[d] for p in passes), key=lambda r: r[0])
         return rs[len(rs) // 2]
 
     (m300, per300, n300), (m10, per10, n10) = summary(1), summary(decimation)
@@ -286,8 +302,9 @@ def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 5,
             "what": "mean thread CPU per IMU sample of DynamicEstimator over the whole replay "
                     "(push_imu, push_command, push_attitude, push_position), after the warm-up;"
                     f" 300 Hz: the recording's fixes, 10 Hz: every {decimation}th of them; "
-                    f"medians of {repeats} back-to-back pairs of runs; the ratio: the median "
-                    f"of the pairs' ratios",
+                    f"{repeats} passes, each running both estimators in lockstep, {chunk} IMU "
+                    "samples at a time in alternating order (the same machine load for both);"
+                    " medians over the passes, the ratio the median of the passes' ratios",
             "timed_imu_samples": timed,
             "fixes_fused": {"300hz": n300, "10hz": n10},
             "us_per_imu_sample_by_call": {
@@ -295,15 +312,15 @@ def fix_cost(streams, kinds, idx, model, cfg, *, warmup: int, repeats: int = 5,
                 "10hz": {k: round(v, 3) for k, v in per10.items()}},
             "us_per_fix": (round((m300 - m10) * timed / (n300 - n10), 2)
                            if n300 > n10 else None),
-            "runs_us": {"300hz": [round(r[0], 3) for r in runs[1]],
-                        "10hz": [round(r[0], 3) for r in runs[decimation]]},
-            "pair_ratios": [round(r, 4) for r in ratios],
+            "runs_us": {"300hz": [round(p[1][0], 3) for p in passes],
+                        "10hz": [round(p[decimation][0], 3) for p in passes]},
+            "pass_ratios": [round(r, 4) for r in ratios],
         },
     }
 
 
 def bench_filters(ticks: int = 20000, seed: int = 0, *, warmup: int = 1000,
-                  synthetic_check: bool = True, fix_cost_repeats: int = 5) -> dict[str, Any]:
+                  synthetic_check: bool = True, fix_cost_repeats: int = 3) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns a JSON-ready dict."""
     from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, PositionSample
     from dynest.filters.config import FilterConfig

@@ -62,7 +62,9 @@ class Estimate:
     alpha_frd_rad_s2: tuple[float, float, float]  # z = 0.0 (not estimated)
     pos_ned_m: tuple[float, float, float]
     vel_ned_m_s: tuple[float, float, float]
-    accel_ned_m_s2: tuple[float, float, float]  # inertial dv/dt in NED (gravity included)
+    # inertial acceleration d^2p/dt^2 = dv/dt in NED: R a_bs + g, zero at hover (not the
+    # specific force, which is specific_force_frd_m_s2)
+    accel_ned_m_s2: tuple[float, float, float]
     specific_force_frd_m_s2: tuple[float, float, float]
     pos_var_ned_m2: tuple[float, float, float]
     vel_var_ned_m2_s2: tuple[float, float, float]
@@ -124,6 +126,7 @@ class DynamicEstimator:
         self._r_pos = cfg.position_std_m**2
         self._t_us: int | None = None
         self._t_cmd_us: int | None = None
+        self._t_pos_us: int | None = None  # stamp of the last accepted fix (as received)
         self._attitude_initialised = False
         self._pos_initialised = False
         self._pending: deque[PositionSample] = deque()
@@ -208,17 +211,30 @@ class DynamicEstimator:
 
     def push_position(self, s: PositionSample) -> None:
         """A position fix; ``t_us`` is its measurement time (fused there, delayed)."""
-        p = s.pos_ned_m
-        if not all(_isfinite(v) for v in p) or (
-            s.std_m is not None and not (_isfinite(s.std_m) and s.std_m > 0.0)
+        p0, p1, p2 = s.pos_ned_m
+        std = s.std_m
+        if not (_isfinite(p0) and _isfinite(p1) and _isfinite(p2)) or (
+            std is not None and not (_isfinite(std) and std > 0.0)
         ):
             self.rejections["position_non_finite"] += 1
             return
-        if self._pending and s.t_us <= self._pending[-1].t_us:
-            self.rejections["position_backwards"] += 1
+        t_last = self._t_pos_us  # the last accepted fix's stamp, fused or pending
+        if t_last is not None and s.t_us <= t_last:
+            self.rejections["position_duplicate" if s.t_us == t_last
+                            else "position_backwards"] += 1
+            return
+        self._t_pos_us = s.t_us
+        t_now = self._t_us
+        t_meas = s.t_us - self._pos_latency_us
+        if (t_now is not None and t_meas <= t_now and not self._pending
+                and self._pos_initialised):  # due now, nothing queued: fused at once
+            reason = self.trans.fuse_position(
+                t_meas, s.pos_ned_m, self._r_pos if std is None else std * std)
+            if reason is not None:
+                self.rejections[f"position_{reason}"] += 1
             return
         if self._pos_latency_us:
-            s = PositionSample(s.t_us - self._pos_latency_us, s.pos_ned_m, s.std_m)
+            s = PositionSample(t_meas, s.pos_ned_m, std)
         self._pending.append(s)
         if len(self._pending) > 64:
             self._pending.popleft()

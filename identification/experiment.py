@@ -244,6 +244,11 @@ class ExperimentConfig:
     off_axis_kd: float = 1.5  # (m/s^2) per m/s
     off_axis_max_rad: float = 0.1
     velocity_tc_s: float = 0.05  # low-pass of the position differences (off-axis hold)
+    # roll / pitch through body-rate setpoints: the other two axes get a rate from their
+    # angle error (rad/s per rad; ArduCopter's ATC_ANG_*_P default 4.5), the other tilt's
+    # reference from the same slow PD position hold: a zero rate there holds no angle, and
+    # gusts would tilt the vehicle away
+    off_axis_att_kp: float = 4.5
     # first-order low-pass of the loop's output before the relay (0 = off); it becomes part
     # of the identified loop (about tc more delay), see the module docstring
     output_lpf_tc_s: float = 0.0
@@ -302,7 +307,8 @@ class ExperimentConfig:
             raise ConfigError("experiment: 0 <= peak_band_fraction < 1, band_noise_factor >= 0")
         if not 0 <= self.max_bias_compensation <= 1:
             raise ConfigError("experiment.max_bias_compensation must be in [0, 1]")
-        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "output_lpf_tc_s",
+        for name in ("off_axis_kp", "off_axis_kd", "off_axis_max_rad", "off_axis_att_kp",
+                     "output_lpf_tc_s",
                      "drift_hold_kp", "drift_hold_kd", "drift_hold_max_rad", "release_stop_s",
                      "drift_hold_tc_s", "excite_budget_s", "disturbance_ff_bw_rad_s",
                      "disturbance_ff_max_rad", "tilt_command_margin_rad"):
@@ -1017,8 +1023,7 @@ class MrftExperiment:
         v = self.trim + self.loop_sign * u
         inj = self.injection
         if inj == "rate":
-            return RateSetpoint((v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0),
-                                self._hold_thrust())
+            return RateSetpoint(self._rates_with_held_axes(v), self._hold_thrust())
         if inj == "thrust":
             # attitude held, plus the same slow PD position hold as the lateral loops' other
             # axis on both horizontal axes (with the attitude commanded the autopilot's
@@ -1065,6 +1070,24 @@ class MrftExperiment:
         lim = max(0.0, c.envelope.max_angle_rad - c.tilt_command_margin_rad)
         v = self.trim + self.loop_sign * u + self._ff
         return lim if v > lim else (-lim if v < -lim else v)
+
+    def _rates_with_held_axes(self, v: float) -> tuple[float, float, float]:
+        """Body rates (FRD): ``v`` on the relay axis; the other tilt and the heading held by
+        a P on their angle error (``off_axis_att_kp``), the other tilt's reference shifted by
+        the slow position hold of its horizontal axis (small angles: body rate ~ Euler rate)."""
+        kp = self.config.off_axis_att_kp
+        att = self._att
+        if att is None or kp <= 0:
+            return (v, 0.0, 0.0) if self.loop == "roll" else (0.0, v, 0.0)
+        roll0, pitch0, yaw0 = self._hold_angles
+        amax = self.config.envelope.max_angle_rad
+        dyaw = (yaw0 - att[2] + math.pi) % (2 * math.pi) - math.pi
+        r_yaw = kp * dyaw
+        if self.loop == "roll":
+            ref = min(amax, max(-amax, pitch0 - self._hold_acc(0) / _G))  # +pitch: -x
+            return (v, kp * (ref - att[1]), r_yaw)
+        ref = min(amax, max(-amax, roll0 + self._hold_acc(1) / _G))  # +roll: +y
+        return (kp * (ref - att[0]), v, r_yaw)
 
     def _hold_acc(self, i: int) -> float:
         """Wanted acceleration (m/s^2, NED axis ``i``) of the slow PD position hold back to

@@ -338,8 +338,29 @@ def test_rate_injection_commands_body_rates_with_zero_trim():
     assert isinstance(out, RateSetpoint)
     assert exp.trim == 0.0
     p, q, r = out.body_rates_frd_rad_s
-    assert p == 0.0 and r == 0.0 and q == pytest.approx(0.3)
+    assert p == pytest.approx(0.0, abs=1e-9) and r == pytest.approx(0.0, abs=1e-9)
+    assert q == pytest.approx(0.3)  # level at the start angles: nothing on the other axes
     assert out.thrust is None
+
+
+def test_rate_injection_holds_the_other_tilt_and_the_heading():
+    """A zero body rate holds no angle: through body-rate setpoints the pitch loop's relay
+    leaves roll and yaw to a P on their angle error (the start's angles), so a gust's tilt
+    is brought back instead of integrated."""
+    from dynest.identification.experiment import RateSetpoint
+
+    exp = MrftExperiment(_config("pitch", h=0.3, injection="rate", trim=None))
+    t = 0
+    while exp.phase == Phase.SETTLE:
+        exp.step(_att(t))
+        t += 1000
+    kp = exp.config.off_axis_att_kp
+    out = exp.step(AttitudeSample(t, quat_from_euler(0.05, 0.0, 0.3 + 0.02)))
+    assert isinstance(out, RateSetpoint)
+    p, q, r = out.body_rates_frd_rad_s
+    assert p == pytest.approx(-kp * 0.05, rel=1e-6)  # rolled right: roll back left
+    assert r == pytest.approx(-kp * 0.02, rel=1e-6)  # yawed: back to the start heading
+    assert abs(q) == pytest.approx(0.3)  # the relay itself untouched
 
 
 def test_thrust_injection_holds_attitude_and_takes_the_autopilots_thrust_as_trim():

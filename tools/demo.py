@@ -268,12 +268,17 @@ def format_summary(s: dict[str, Any]) -> str:
     ]
     for lp in idf["loops"]:
         if lp["ok"]:
-            ident = lp["identified"]
-            obs = lp.get("observed") or {}
+            # the refined model (what the filters use) where the refinement ran, with what
+            # its fit did not pin; the class model's J (control) either way
+            ref = lp.get("refined")
+            ident = ref or lp["identified"] or {}
+            obs = (lp.get("refined_observed") if ref else lp.get("observed")) or {}
             cells = "  ".join(f"{k} {_g(ident.get(k))}/{_g(v)}"
                               + ("(not observed)" if obs.get(k) is False else "")
                               for k, v in lp["true"].items() if k in ident)
-            lines.append(f"{lp['loop']:<9}{_g(lp['J']):>7}{_g(lp['J_normalised']):>8}  {cells}")
+            kind = "refined" if ref else ("fit" if lp["loop"] in ("x", "y") else "class")
+            lines.append(f"{lp['loop']:<9}{_g(lp['J']):>7}{_g(lp['J_normalised']):>8}  "
+                         f"{kind}: {cells}")
         else:
             lines.append(f"{lp['loop']:<9}{'-':>7}{'-':>8}  not identified: "
                          f"{(lp['reason'] or '')[:90]}")

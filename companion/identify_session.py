@@ -714,17 +714,18 @@ class IdentificationSession:
 
     def _altitude_hold(self, plan: LoopPlan) -> dict[str, Any]:
         """PX4 takes the collective with every attitude or rate setpoint: the service holds
-        the height itself with the identified altitude loop's controller (the paper's order
-        identifies altitude first for this). Raises ValueError when there is none."""
+        the height itself with a gentle PD on the identified altitude model (the paper's
+        order identifies altitude first for this; :meth:`AltitudeHold.from_model`). Raises
+        ValueError when there is none."""
         if self.profile.hold_thrust != "required" or plan.injection not in ("rate", "attitude"):
             return {}
         alt = next((o for o in self.outcomes if o.loop == "altitude" and o.ok), None)
-        ctrl = getattr(getattr(alt, "identified", None), "controller", None)
-        if ctrl is None:
+        model = getattr(alt, "model", None)
+        if model is None:
             raise ValueError(f"{self.profile.name} needs the collective with every attitude "
-                             "setpoint, and the altitude loop (whose controller holds the "
+                             "setpoint, and the altitude loop (whose model holds the "
                              "height) was not identified")
-        return {"altitude_hold": AltitudeHold.from_controller(ctrl)}
+        return {"altitude_hold": AltitudeHold.from_model(model)}
 
     def _start_experiment(self, now: float) -> None:
         plan = self.plan[self._k]

@@ -196,8 +196,7 @@ class AltitudeHold:
 
     ``c = cos(roll) cos(pitch)`` (``c0`` at the start): the vertical share of the thrust kept
     as the vehicle tilts. ``|i + PD| <= max_correction``. ``kc`` (collective per m) and
-    ``td_s`` come from :meth:`from_controller` (``IdentifiedLoop.controller`` of the altitude
-    loop, the class's optimal PD)."""
+    ``td_s`` come from :meth:`from_model` (the identified altitude model)."""
 
     kc: float  # normalised collective per m of height error
     td_s: float
@@ -214,10 +213,24 @@ class AltitudeHold:
             raise ConfigError(f"altitude_hold.td_s must be finite and >= 0, got {self.td_s!r}")
 
     @classmethod
-    def from_controller(cls, controller, **kw) -> AltitudeHold:
-        """From the altitude loop's PD (:class:`~dynest.identification.identify.PdController`,
-        ``kc`` in collective per m, ``td_s``), e.g. ``IdentifiedLoop.controller``."""
-        return cls(kc=float(controller.kc), td_s=float(controller.td_s), **kw)
+    def from_model(cls, model, bandwidth_rad_s: float = 3.0, **kw) -> AltitudeHold:
+        """A gentle PD for the identified altitude model (a SOIPTD, collective -> height:
+        paper eq. siso_altitude): crossover at ``bandwidth_rad_s``, the derivative time
+        ``1.5 / bandwidth`` (56 deg of lead there), ``kc`` from the model's gain at the
+        crossover. Not the class's optimal PD: that one is tuned for the relay's fast loop
+        (the simulated vehicles': kc 12.8 collective per m, phase margin 12 deg) and, closed
+        on a position source with its latency, it oscillated bang-bang at the correction
+        limit on PX4, which kept the roll / pitch relays from steady cycles. At 3 rad/s a
+        factor-2 gain error moves the crossover by 1.4x, far below the loop's delays."""
+        w = float(bandwidth_rad_s)
+        if not (math.isfinite(w) and w > 0):
+            raise ConfigError(f"bandwidth_rad_s must be finite and > 0, got {w!r}")
+        k = abs(float(model.K))
+        if not (math.isfinite(k) and k > 0):
+            raise ConfigError(f"the altitude model's gain must be finite and non-zero: {k!r}")
+        td = 1.5 / w
+        mag = k / (w * math.hypot(1.0, w * model.T_drag_s) * math.hypot(1.0, w * model.T_prop_s))
+        return cls(kc=1.0 / (mag * math.hypot(1.0, w * td)), td_s=td, **kw)
 
 
 @dataclass(frozen=True, slots=True)

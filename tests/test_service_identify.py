@@ -468,11 +468,18 @@ def test_px4_holds_the_height_with_the_identified_altitude_controller():
     from dynest.identification.plan import LoopOutcome, LoopPlan
 
     s = IdentificationSession(IdentificationSettings(), PROFILES["px4"], 1, 1)
-    ctrl = SimpleNamespace(kc=0.3, td_s=0.2)
-    s.outcomes = [LoopOutcome("altitude", "thrust", True,
-                              identified=SimpleNamespace(controller=ctrl))]
+    from dynest.identification.parameters import SoiptdModel
+
+    model = SoiptdModel(22.0, 0.03, 0.57, 0.002)
+    s.outcomes = [LoopOutcome("altitude", "thrust", True, model=model)]
     kw = s._altitude_hold(LoopPlan("x", "attitude", 0.1))  # noqa: SLF001
-    assert kw["altitude_hold"] == AltitudeHold.from_controller(ctrl)
+    hold = kw["altitude_hold"]
+    assert hold == AltitudeHold.from_model(model)
+    # the loop gain of the PD on the model is 1 at the 3 rad/s crossover
+    w = 3.0
+    g = model.K / (1j * w * (1j * w * model.T_drag_s + 1) * (1j * w * model.T_prop_s + 1))
+    assert abs(hold.kc * (1 + 1j * w * hold.td_s) * g) == pytest.approx(1.0)
+    assert hold.kc < 0.5  # not the relay class's aggressive PD (kc ~13 collective per m)
     assert s._altitude_hold(LoopPlan("altitude", "thrust", 0.1)) == {}  # noqa: SLF001
     ap = IdentificationSession(IdentificationSettings(), PROFILES["ardupilot"], 1, 1)
     assert ap._altitude_hold(LoopPlan("x", "attitude", 0.1)) == {}  # noqa: SLF001 - 0.5 holds

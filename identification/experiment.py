@@ -269,9 +269,11 @@ class ExperimentConfig:
     # relay drives it): a slow PD on the position moves the relay's reference angle, at most
     # drift_hold_max_rad; its bandwidth (~sqrt(kp) rad/s) is far below the oscillation's, so
     # the identification sees a slow drift of the reference only. kp = 0: off
+    # (kp 0.5 / kd 1.0 / 0.1 rad let the heavy preset's pitch drift 1.5 m in gusts with the
+    # shift saturated: 2.0 / 2.4 / 0.2 identified it, the shift inside the tilt envelope)
     drift_hold_kp: float = 2.0  # (m/s^2) per m
     drift_hold_kd: float = 2.4  # (m/s^2) per m/s
-    drift_hold_max_rad: float = 0.1
+    drift_hold_max_rad: float = 0.2
     drift_hold_tc_s: float = 0.5  # low-pass of the reference shift (keeps position noise out)
     # the service holds the altitude (thrust of Rate/AttitudeSetpoint) where the autopilot
     # does not: None = thrust None (the autopilot holds the height)

@@ -94,15 +94,6 @@ _PARAM_TRIES = 4
 _SETTLE_WAIT_S = 10.0  # after settle_s, the vehicle must be quiet within this
 
 
-_SAFETY_WORDS = ("envelope", "non-finite", "backwards", "gap", "missing", "mode change",
-                 "not a unit quaternion", "bad timestamp")
-
-
-def _is_safety(reason: str) -> bool:
-    """An experiment abort that ends the whole test (envelope breach, untrustworthy data),
-    as opposed to a loop that did not oscillate steadily (the next loop still runs)."""
-    r = reason.lower()
-    return any(w in r for w in _SAFETY_WORDS)
 
 
 class MemoryJournal:
@@ -764,7 +755,7 @@ class IdentificationSession:
                                              cycles=rec.cycles if rec else 0))
             self._say(now, f"{plan.loop}: released, aborted: {rel.reason}"[:200],
                       M.MAV_SEVERITY_WARNING)
-            if _is_safety(rel.reason):
+            if rel.safety:
                 # the vehicle left its safe state, or the data cannot be trusted: the whole
                 # test ends (the other loops' results are kept)
                 self._abort(now, f"{plan.loop}: {rel.reason}", already_released=True)

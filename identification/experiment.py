@@ -417,11 +417,15 @@ class Release:
 
     What the caller must send, so that no caller improvises it: ``clear_override`` (an
     actuator override was injected: send one with every channel NaN), then a position hold
-    at ``hold`` (None: no position is known, level the attitude and hold the height)."""
+    at ``hold`` (None: no position is known, level the attitude and hold the height).
+    ``safety``: the abort ends the whole test (an envelope breach, a mode change, data that
+    cannot be trusted), not just this loop (no steady oscillation, no quiet start, the
+    duration spent: the next loop may still run)."""
 
     reason: str = ""
     clear_override: bool = False
     hold: HoldTarget | None = None
+    safety: bool = False
 
 
 Setpoint = ActuatorSetpoint | RateSetpoint | AttitudeSetpoint | Hold | Release
@@ -585,7 +589,7 @@ class MrftExperiment:
 
     def abort(self, reason: str = "operator abort") -> Release:
         """Abort at once (operator); returns the release."""
-        return self._abort(reason or "operator abort")
+        return self._abort(reason or "operator abort", safety=False)
 
     def report_mode(self, guided: bool, mode: str = "") -> Setpoint:
         """The caller reports the autopilot mode; leaving the external-control mode aborts."""
@@ -638,7 +642,8 @@ class MrftExperiment:
         if self._t_first is None:
             self._t_first = t
         elif (t - self._t_first) * 1e-6 > self.config.envelope.max_duration_s:
-            self._abort(f"max duration {self.config.envelope.max_duration_s:g} s exceeded")
+            self._abort(f"max duration {self.config.envelope.max_duration_s:g} s exceeded",
+                        safety=False)
             return False
         return True
 
@@ -841,7 +846,7 @@ class MrftExperiment:
         if elapsed > c.max_settle_s:
             return self._abort(f"no quiet start within {c.max_settle_s:g} s (output "
                                f"peak-to-peak {np.ptp(ys):.3g} > {c.quiet_band:g} over "
-                               f"{c.settle_min_s:g} s)")
+                               f"{c.settle_min_s:g} s)", safety=False)
         return self._out
 
     def _start_ready(self) -> bool:
@@ -870,7 +875,7 @@ class MrftExperiment:
                 trim = float(np.mean(cmd))
             elif self.loop == "altitude":
                 self._abort("no command samples to learn the hover collective (trim); "
-                            "give experiment.trim")
+                            "give experiment.trim", safety=False)
                 return
             else:
                 trim = 0.0
@@ -882,11 +887,11 @@ class MrftExperiment:
                 tt = [v for t, v in self._coll if t >= t_lo] or [v for _, v in self._coll]
             if not tt:
                 self._abort("altitude hold: no thrust target or command samples to learn "
-                            "the hover collective in the settle phase")
+                            "the hover collective in the settle phase", safety=False)
                 return
             self._hover = float(np.mean(tt))
             if self._pos is None:
-                self._abort("altitude hold: no position samples")
+                self._abort("altitude hold: no position samples", safety=False)
                 return
         # attitude: the mean angle over the quiet window (the lean the autopilot holds, so
         # the relay does not start the vehicle drifting); position: the last sample
@@ -959,7 +964,8 @@ class MrftExperiment:
             return self._end_on_budget()  # no cycle end came within half the budget more
         if self._cycles_seen >= c.max_excite_cycles:
             return self._abort(f"no {c.cycles_after_steady + 1} steady cycles in a row after "
-                               f"{self._cycles_seen} relay cycles (disturbed or not periodic)")
+                               f"{self._cycles_seen} relay cycles (disturbed or not periodic)",
+                               safety=False)
         return self._out
 
     def _on_up_switch(self) -> None:
@@ -1119,7 +1125,7 @@ class MrftExperiment:
         """The relay's current level (+1 / -1; 0 before the excitation)."""
         return self._sign[-1] if self._sign else 0
 
-    def _release(self, reason: str) -> Release:
+    def _release(self, reason: str, safety: bool = False) -> Release:
         hold = None
         if self._pos is not None:
             yaw = self._att[2] if self._att is not None else 0.0
@@ -1128,13 +1134,15 @@ class MrftExperiment:
             hold = HoldTarget(stop, float(yaw), (float(v[0]), float(v[1]), float(v[2])), p)
         # an override was sent once the excitation produced its first output
         return Release(reason, clear_override=self.injection == "actuator" and bool(self._u),
-                       hold=hold)
+                       hold=hold, safety=safety)
 
-    def _abort(self, reason: str) -> Release:
+    def _abort(self, reason: str, safety: bool = True) -> Release:
+        """Abort; ``safety`` (the default: an envelope breach, a mode change, data that cannot
+        be trusted) ends the whole test, not only this loop (:attr:`Release.safety`)."""
         if self.active:
             self.phase = Phase.ABORTED
             self.reason = reason
-            self._out = self._release(reason)
+            self._out = self._release(reason, safety)
         return self._out  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ the result

@@ -115,6 +115,7 @@ def test_sample_beyond_envelope_aborts_and_releases_at_once():
     assert isinstance(exp.step(_att(t, roll=0.01)), ActuatorSetpoint)
     out = exp.step(_att(t + 1000, roll=0.01, pitch=0.25))  # tilt beyond 0.2 rad
     assert isinstance(out, Release) and "tilt" in out.reason
+    assert out.safety  # an envelope breach ends the whole test, not just this loop
     assert exp.phase == Phase.ABORTED
     assert isinstance(exp.step(_att(t + 2000)), Release)  # stays released
 
@@ -130,7 +131,7 @@ def test_position_envelopes_abort():
                 exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
             t += 1000
         out = exp.step(PositionSample(t, pos))
-        assert isinstance(out, Release) and word in out.reason
+        assert isinstance(out, Release) and word in out.reason and out.safety
 
 
 @pytest.mark.parametrize("bias", [-0.04, 0.04])
@@ -163,6 +164,7 @@ def test_operator_abort_releases():
     t = _to_excite(exp)
     out = exp.abort()
     assert isinstance(out, Release) and out.reason == "operator abort"
+    assert not out.safety  # the caller decides what an operator's abort ends
     assert isinstance(exp.step(_att(t)), Release)
 
 
@@ -172,6 +174,7 @@ def test_mode_change_aborts():
     assert isinstance(exp.report_mode(True, "GUIDED"), ActuatorSetpoint)
     out = exp.report_mode(False, "LOITER")
     assert isinstance(out, Release) and "mode change" in out.reason and "LOITER" in out.reason
+    assert out.safety
 
 
 @pytest.mark.parametrize("bad, word", [
@@ -185,6 +188,7 @@ def test_bad_samples_abort(bad, word):
     t = _to_excite(exp)
     out = exp.step(bad(t))
     assert isinstance(out, Release) and word in out.reason
+    assert out.safety  # data that cannot be trusted
     assert exp.phase == Phase.ABORTED
 
 
@@ -200,6 +204,7 @@ def test_missing_position_stream_aborts_a_lateral_loop():
     for k in range(60):  # attitude keeps coming, position stops
         out = exp.step(_att(t + 1000 * k))
     assert isinstance(out, Release) and "position samples missing" in out.reason
+    assert out.safety
 
 
 def test_altitude_without_trim_or_commands_aborts_clearly():
@@ -210,6 +215,7 @@ def test_altitude_without_trim_or_commands_aborts_clearly():
         exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
         t += 2000
     assert exp.phase == Phase.ABORTED and "hover collective" in exp.reason
+    assert not exp.setpoint.safety  # this loop cannot run; the next one may
 
 
 def test_trim_learned_from_commands_and_lateral_sign():

@@ -158,6 +158,31 @@ class Classifier:
             raise IdentificationError(f"{p}: cannot load the classifier: {exc}") from exc
         return cls(manifest, model, str(p))
 
+    @classmethod
+    def load_box(cls, box_kind: str, path: str | Path | None = None,
+                 form: str | None = None) -> Classifier:
+        """The classifier of one key-process box: the shipped ``models/<box_kind>.yaml``
+        (package data) or the manifest at ``path`` (``.yaml``, or the ``.onnx`` next to it).
+        Refuses a manifest of another box (and, with ``form``, of another transfer-function
+        form), naming both."""
+        if path is None:
+            try:
+                manifest = yaml.safe_load(_resource(f"{box_kind}.yaml").read_text(
+                    encoding="utf-8"))
+                model = _resource(manifest["model_file"]).read_bytes()
+            except (OSError, KeyError, TypeError, yaml.YAMLError) as exc:
+                raise IdentificationError(f"cannot load the shipped {box_kind} classifier: "
+                                          f"{exc}") from exc
+            clf = cls(manifest, model, f"<package>/models/{box_kind}.yaml")
+        else:
+            p = Path(path)
+            clf = cls.load(p.with_suffix(".yaml") if p.suffix == ".onnx" else p)
+        box = clf.manifest.get("box_kind", clf.manifest["training_ranges"]["box"].get("kind"))
+        if box != box_kind or (form is not None and clf.form != form):
+            raise IdentificationError(f"{clf.source}: not a {box_kind} classifier (box "
+                                      f"{box!r}, kind {clf.form!r})")
+        return clf
+
     # ------------------------------------------------------------------ classes
     def class_model(self, c: int, time_scale: float = 1.0, gain: float = 1.0
                     ) -> SoiptdModel | RateLoopModel:

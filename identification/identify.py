@@ -64,7 +64,8 @@
    ``period_tolerance`` (the regression's period at the chosen scale, or the clipped one's)
    and the normalised cycle shape within ``shape_tolerance`` (RMS of the process-output
    row, median over cycles, beyond what a held output stream's staircase explains: the
-   row's RMS slope times the held samples' RMS age, ``1 / (fs sqrt 3)``). When the most probable class fails, the next ones (at most
+   row's RMS slope times the held samples' RMS age, ``1 / (fs sqrt 3)``). When the most
+   probable class fails, the next ones (at most
    ``fallback_classes``, each with at least ``fallback_probability``) are fitted in turn; the
    first that passes is identified (``provenance.candidates`` lists those tried). When none
    passes, or on any refusal above, an

@@ -34,11 +34,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
-import yaml
 from numpy.typing import ArrayLike
 
 from dynest.identification.classifier import Classifier, IdentificationError
@@ -78,24 +76,8 @@ _PACKAGE = "dynest.identification"
 
 def load_lateral_classifier(path: str | Path | None = None) -> Classifier:
     """The lateral classifier: the shipped one (package data) or the manifest at ``path``
-    (``.yaml``, or the ``.onnx`` next to it). Refuses a manifest of another box."""
-    if path is None:
-        res = resources.files(_PACKAGE).joinpath("models", f"{BOX_KIND}.yaml")
-        try:
-            manifest = yaml.safe_load(res.read_text(encoding="utf-8"))
-            model = resources.files(_PACKAGE).joinpath("models",
-                                                       manifest["model_file"]).read_bytes()
-        except (OSError, KeyError, TypeError, yaml.YAMLError) as exc:
-            raise IdentificationError(f"cannot load the shipped lateral classifier: {exc}"
-                                      ) from exc
-        clf = Classifier(manifest, model, f"<package>/models/{BOX_KIND}.yaml")
-    else:
-        p = Path(path)
-        clf = Classifier.load(p.with_suffix(".yaml") if p.suffix == ".onnx" else p)
-    box = clf.manifest.get("box_kind", clf.manifest["training_ranges"]["box"].get("kind"))
-    if box != BOX_KIND:
-        raise IdentificationError(f"{clf.source}: not a lateral classifier (box {box!r})")
-    return clf
+    (:meth:`Classifier.load_box`). Refuses a manifest of another box."""
+    return Classifier.load_box(BOX_KIND, path)
 
 
 def _check_sign(y_eff: np.ndarray, u: ArrayLike, gain_sign: int) -> None:

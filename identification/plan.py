@@ -171,21 +171,12 @@ def classifier_for(kind: str):
 
 def _packaged_classifier(box_kind: str):
     """The classifier shipped as ``identification/models/<box_kind>.yaml`` (package data)."""
-    from importlib import resources
+    from dynest.identification.classifier import Classifier, IdentificationError
 
-    import yaml
-
-    from dynest.identification.classifier import Classifier
-
-    models = resources.files("dynest.identification").joinpath("models")
     try:
-        manifest = yaml.safe_load(models.joinpath(f"{box_kind}.yaml").read_text(encoding="utf-8"))
-        model = models.joinpath(manifest["model_file"]).read_bytes()
-    except (OSError, KeyError, TypeError, yaml.YAMLError) as exc:
-        raise ConfigError(f"cannot load the shipped {box_kind} classifier: {exc}") from exc
-    if manifest.get("box_kind") != box_kind:
-        raise ConfigError(f"models/{box_kind}.yaml is a {manifest.get('box_kind')!r} classifier")
-    return Classifier(manifest, model, f"<package>/models/{box_kind}.yaml")
+        return Classifier.load_box(box_kind)
+    except IdentificationError as exc:
+        raise ConfigError(str(exc)) from exc
 
 
 def experiment_config(plan: LoopPlan, classifier=None, **kw):

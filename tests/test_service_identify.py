@@ -461,9 +461,7 @@ def test_px4_needs_the_altitude_loop_to_hold_the_height(tmp_path):
     assert math.isfinite(loop.world.t_us)
 
 
-def test_px4_holds_the_height_with_the_identified_altitude_controller():
-    from types import SimpleNamespace
-
+def test_px4_holds_the_height_with_a_gentle_pd_on_the_identified_altitude_model():
     from dynest.identification.experiment import AltitudeHold
     from dynest.identification.plan import LoopOutcome, LoopPlan
 

@@ -31,7 +31,7 @@ import math
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from dynest.companion.clock import HELD, FcClock, TimeSync
 from dynest.companion.decode import POSITION_MESSAGES, EdgeDecoder
+from dynest.companion.estimation import EstimationPath
 from dynest.companion.errors import ConfigError
 from dynest.companion.fc_protocol import ParamReader, StreamRequest, StreamRequester
 from dynest.companion.profiles import (
@@ -49,11 +50,10 @@ from dynest.companion.profiles import (
 )
 from dynest.companion.publish import OdometryBuilder, OdometryState
 from dynest.companion.identify_session import IdentificationSession
-from dynest.companion.samples import TargetSample, make_command_sample
+from dynest.companion.samples import TargetSample
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
 from dynest.filters.estimator import DynamicEstimator, Estimate
-from dynest.filters.mixer import unmix
 from dynest.identification.parameters import VehicleModel, load_parameters
 
 __all__ = ["ServiceCore", "FcIdentity", "Outgoing"]
@@ -86,32 +86,6 @@ class FcIdentity:
     profile: AutopilotProfile
 
 
-class _RateMeter:
-    """Mean rate of a stamped stream over the last ``window_us`` of its own time."""
-
-    __slots__ = ("_t", "window_us")
-
-    def __init__(self, window_s: float) -> None:
-        self._t: deque[int] = deque()
-        self.window_us = int(window_s * 1e6)
-
-    def add(self, t_us: int) -> None:
-        q = self._t
-        q.append(t_us)
-        lim = t_us - self.window_us
-        while q[0] < lim:
-            q.popleft()
-
-    def rate_hz(self) -> float | None:
-        q = self._t
-        if len(q) < 3 or q[-1] - q[0] < 0.9 * self.window_us:
-            return None
-        return (len(q) - 1) * 1e6 / (q[-1] - q[0])
-
-    def reset(self) -> None:
-        self._t.clear()
-
-
 class ServiceCore:
     """See the module docstring."""
 
@@ -132,24 +106,21 @@ class ServiceCore:
         self.connected = False
         self.fc_clock = FcClock()
         self.timesync = TimeSync()
-        self.model = model
+        # decoded samples -> the filters: the one path the service and replay share
+        self.path = EstimationPath(filters, rate_window_s=settings.streams.rate_window_s,
+                                   min_imu_hz=settings.streams.min_imu_hz, model=model,
+                                   log=log)
+        self.path.outputs_ready = False
         self.model_error: str | None = None
         self._model_path = Path(settings.parameters_file)
         self._model_checked = -math.inf
         if model is None and load_model:
             self._try_load_model(startup=True)
         self.decoder: EdgeDecoder | None = None
-        self.outputs_ready = False
         self.params: ParamReader | None = None
         self.streams: StreamRequester | None = None
-        self.estimator: DynamicEstimator | None = None
-        self.estimator_rate_hz: float | None = None
-        self.imu_rate = _RateMeter(settings.streams.rate_window_s)
-        self.rate_error: str | None = None
-        self._rate_changing = False
         self.builder: OdometryBuilder | None = None
         self.odom = OdometryState()
-        self._reset_base = 0
         self._returns = 0
         self._last_msg_s = -math.inf
         self._last_hb_in = -math.inf
@@ -167,7 +138,6 @@ class ServiceCore:
         acc_hz = settings.publish.accel_rate_hz or settings.publish.rate_hz
         self._acc_us = int(round(1e6 / acc_hz))
         self._last_fix_us: int | None = None
-        self._est_has_fix = False
         self._clock_mismatch = 0
         self.position_stale = False
         self._pos_msg = POSITION_MESSAGES.get(settings.position.source)
@@ -187,6 +157,39 @@ class ServiceCore:
         self.ident: IdentificationSession | None = None
         self.journal: Any = None  # the parameter-restore journal (None: in memory)
         self._queued: Outgoing = []  # produced outside handle / poll (operator requests)
+
+    # -- the estimation path's state, as the service shows it ---------------------------
+    @property
+    def model(self) -> VehicleModel | None:
+        return self.path.model
+
+    @model.setter
+    def model(self, value: VehicleModel | None) -> None:
+        self.path.model = value
+
+    @property
+    def outputs_ready(self) -> bool:
+        return self.path.outputs_ready
+
+    @outputs_ready.setter
+    def outputs_ready(self, value: bool) -> None:
+        self.path.outputs_ready = value
+
+    @property
+    def estimator(self) -> DynamicEstimator | None:
+        return self.path.estimator
+
+    @property
+    def estimator_rate_hz(self) -> float | None:
+        return self.path.rate_hz
+
+    @property
+    def rate_error(self) -> str | None:
+        return self.path.rate_error
+
+    @property
+    def imu_rate(self):
+        return self.path.imu_rate
 
     # -- model -------------------------------------------------------------------------
     def _try_load_model(self, startup: bool = False) -> None:
@@ -470,9 +473,7 @@ class ServiceCore:
         self.counters["fc_reboot"] += 1
         log.warning("flight controller rebooted (its clock went back): filters reset, "
                     "streams requested again")
-        self._drop_estimator()
-        self.imu_rate.reset()
-        self._rate_changing = False
+        self.path.reset()
         self._last_fix_us = None
         self._next_pub_us = self._next_acc_us = 0  # the schedule is on the FC clock
         self.timesync.reset()  # its offset was to the old boot's clock
@@ -480,10 +481,7 @@ class ServiceCore:
             self.decoder.reset()
 
     def _drop_estimator(self) -> None:
-        if self.estimator is not None:
-            self._reset_base += 1 + self.estimator.reset_counter
-        self.estimator = None
-        self.estimator_rate_hz = None
+        self.path.drop()
 
     def _origin(self, now: float) -> Outgoing:
         fc = self.fc
@@ -522,78 +520,20 @@ class ServiceCore:
                 return None
             self._reboot()
             return self._start_session(now)
-        self.imu_rate.add(s.t_us)
         ident = self.ident
         if ident is not None and ident.state == "experiment":
             self._queued.extend(self.to_fc(ident.on_sample(now, s)))
         if not self.ready:
             self.ready = True
             log.info("flight controller streams flowing")
-        est = self.estimator
-        if est is None:
-            if not self._ensure_estimator():
-                return None
-            est = self.estimator
-        else:
-            self._check_rate()
-            est = self.estimator  # rebuilt (or dropped: rate too low) by the check
-            if est is None:
-                return None
-        e = est.push_imu(s)
+        path = self.path
+        e = path.imu(s)
         if e is None:
             return None
         self.last_estimate = e
         if e.t_us >= self._next_pub_us or e.t_us >= self._next_acc_us:
-            return self._publish(e, est)
+            return self._publish(e, path.estimator)
         return None
-
-    def _check_rate(self) -> None:
-        """A rate off by more than 25 % starts a fresh measurement window (the old filters
-        run on meanwhile); the filters are rebuilt at the rate that window measures."""
-        r = self.imu_rate.rate_hz()
-        cfg = self.estimator_rate_hz
-        if r is None or cfg is None:
-            return
-        if self._rate_changing:
-            self._rate_changing = False
-            if abs(r - cfg) > 0.1 * cfg:
-                log.warning("IMU rate changed: %.0f Hz -> %.0f Hz: filters rebuilt", cfg, r)
-                self._drop_estimator()
-                self._ensure_estimator()
-        elif abs(r - cfg) > 0.25 * cfg:
-            self._rate_changing = True
-            self.imu_rate.reset()
-
-    def _ensure_estimator(self) -> bool:
-        if self.model is None or not self.outputs_ready:
-            return False
-        r = self.imu_rate.rate_hz()
-        if r is None:
-            return False
-        mn = self.s.streams.min_imu_hz
-        if r < mn:
-            msg = (f"IMU at {r:.0f} Hz, below service.streams.min_imu_hz {mn:g}: not "
-                   "estimating (raise the autopilot's IMU stream rate)")
-            if self.rate_error is None:
-                log.error(msg)
-            self.rate_error = msg
-            return False
-        if self.rate_error is not None:
-            log.info("IMU at %.0f Hz: estimating", r)
-        self.rate_error = None
-        try:
-            cfg = replace(self.filters, imu_rate_hz=round(r, 1))
-            self.estimator = DynamicEstimator(self.model, cfg)
-        except (ValueError, ConfigError) as exc:
-            msg = f"filters cannot run at {r:.0f} Hz: {exc}"
-            if self.rate_error != msg:
-                log.error(msg)
-            self.rate_error = msg
-            return False
-        self.estimator_rate_hz = r
-        self._est_has_fix = False
-        log.info("filters started at the achieved IMU rate %.1f Hz", r)
-        return True
 
     def _attitude(self, m: Any, now: float) -> None:
         dec = self.decoder
@@ -603,8 +543,7 @@ class ServiceCore:
             s = dec.attitude(m)
         if s is None:
             return None
-        if self.estimator is not None:
-            self.estimator.push_attitude(s)
+        self.path.attitude(s)
         if self.ident is not None:
             return self.to_fc(self.ident.on_sample(now, s))
         return None
@@ -620,10 +559,7 @@ class ServiceCore:
         ident = self.ident
         if self.estimator is None and (ident is None or ident.state != "experiment"):
             return None
-        t, r, p, y = unmix(s.outputs)
-        c = make_command_sample(s.t_us, t, r, p, y)
-        if self.estimator is not None:
-            self.estimator.push_command(c)
+        c = self.path.command(s)
         if ident is not None and ident.state == "experiment":
             return self.to_fc(ident.on_sample(now, c))
         return None
@@ -663,9 +599,7 @@ class ServiceCore:
                         self._reset_counter())
         # freshness is when a fix arrives (on the FC clock), whatever its own stamp says
         self._last_fix_us = fc_now if fc_now is not None else s.t_us
-        if self.estimator is not None:
-            self.estimator.push_position(s)
-            self._est_has_fix = True
+        self.path.position(s)
         if self.ident is not None:
             self._queued.extend(self.to_fc(self.ident.on_sample(self.clock(), s)))
 
@@ -871,8 +805,7 @@ class ServiceCore:
 
     # -- publishing --------------------------------------------------------------------
     def _reset_counter(self) -> int:
-        est = self.estimator
-        return self._reset_base + self._returns + (est.reset_counter if est else 0)
+        return self.path.reset_counter + self._returns
 
     def _publish(self, e: Estimate, est: DynamicEstimator) -> Outgoing:
         out: Outgoing = []
@@ -882,7 +815,7 @@ class ServiceCore:
         cov = None  # DynamicEstimator.covariances(), symmetrised copies: idempotent
         if t >= self._next_pub_us:
             self._next_pub_us = max(self._next_pub_us + self._pub_us, t + self._pub_us // 2)
-            if self._last_fix_us is None or not self._est_has_fix:
+            if self._last_fix_us is None or not self.path.has_fix:
                 self.counters["publish_no_fix"] += 1
             elif t - self._last_fix_us > self.s.position.stale_timeout_s * 1e6:
                 if not self.position_stale:
@@ -906,7 +839,7 @@ class ServiceCore:
                     self.published["ODOMETRY"] += 1
         # before the first fix the position and velocity it carries are unconstrained
         if pub.accel and t >= self._next_acc_us and (
-                self._est_has_fix or self.s.position.source == "none"):
+                self.path.has_fix or self.s.position.source == "none"):
             self._next_acc_us = max(self._next_acc_us + self._acc_us, t + self._acc_us // 2)
             dest = "accel" if pub.accel_endpoint else "fc"
             out.append((dest, builder.local_position_ned_cov(e, est, cov)))

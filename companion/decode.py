@@ -48,7 +48,8 @@ from dynest.companion.samples import (
 from dynest.companion.settings import PositionSettings
 from dynest.filters.quat import quat_from_euler
 
-__all__ = ["EdgeDecoder", "SourceSelector", "POSITION_MESSAGES", "quat_from_euler"]
+__all__ = ["EdgeDecoder", "SourceSelector", "POSITION_MESSAGES", "quat_from_euler",
+           "normalise_pwm", "output_scales", "G0"]
 
 G0 = 9.80665
 _MG = G0 * 1e-3
@@ -83,6 +84,35 @@ def _pose_std(cov: Any) -> float | None:
     except (IndexError, ValueError, TypeError):
         return None
     return math.sqrt(v) if _isfinite(v) and v > 0.0 else None
+
+
+def output_scales(outputs: OutputMap) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(pwm_min, 1 / (pwm_max - pwm_min))`` per motor, for :func:`normalise_pwm`."""
+    return outputs.pwm_min, tuple(
+        1.0 / (hi - lo) for lo, hi in zip(outputs.pwm_min, outputs.pwm_max, strict=True))
+
+
+def normalise_pwm(t: int, pwm: tuple[float, ...], lo: tuple[float, ...],
+                  sc: tuple[float, ...]) -> MotorOutputSample | None:
+    """Four motors' PWM (us, quad-X order) -> outputs 0..1 (clipped; a first output below
+    the range, a disarmed ESC's 0 / 900 us, reads as all motors stopped); None when an
+    output lies outside the range by more than 5 % (not a motor)."""
+    u0 = (pwm[0] - lo[0]) * sc[0]
+    u1 = (pwm[1] - lo[1]) * sc[1]
+    u2 = (pwm[2] - lo[2]) * sc[2]
+    u3 = (pwm[3] - lo[3]) * sc[3]
+    if not (-0.05 <= u0 <= 1.05 and -0.05 <= u1 <= 1.05 and -0.05 <= u2 <= 1.05
+            and -0.05 <= u3 <= 1.05):
+        for v in (u0, u1, u2, u3):  # the first output out of range decides
+            if not -0.05 <= v <= 1.05:  # disarmed outputs (0 / 900 us) read as 0
+                if v < -0.05:
+                    return MotorOutputSample(t, (0.0, 0.0, 0.0, 0.0))
+                break
+        return None
+    return make_motor_output_sample(t, (0.0 if u0 < 0.0 else (1.0 if u0 > 1.0 else u0),
+                                        0.0 if u1 < 0.0 else (1.0 if u1 > 1.0 else u1),
+                                        0.0 if u2 < 0.0 else (1.0 if u2 > 1.0 else u2),
+                                        0.0 if u3 < 0.0 else (1.0 if u3 > 1.0 else u3)))
 
 
 class SourceSelector:
@@ -148,9 +178,7 @@ class EdgeDecoder:
     def set_outputs(self, outputs: OutputMap) -> None:
         self.outputs = outputs
         self._out_idx = tuple(c - 1 for c in outputs.channels)
-        self._out_lo = outputs.pwm_min
-        self._out_scale = tuple(
-            1.0 / (hi - lo) for lo, hi in zip(outputs.pwm_min, outputs.pwm_max, strict=True))
+        self._out_lo, self._out_scale = output_scales(outputs)
         # the four mapped SERVO_OUTPUT_RAW fields in one C call (AttributeError if absent)
         self._servo_pwm = operator.attrgetter(*(f"servo{c}_raw" for c in outputs.channels))
 
@@ -245,24 +273,10 @@ class EdgeDecoder:
         return self._normalised(t, pwm)
 
     def _normalised(self, t: int, pwm: tuple[float, ...]) -> MotorOutputSample | None:
-        lo, sc = self._out_lo, self._out_scale
-        u0 = (pwm[0] - lo[0]) * sc[0]
-        u1 = (pwm[1] - lo[1]) * sc[1]
-        u2 = (pwm[2] - lo[2]) * sc[2]
-        u3 = (pwm[3] - lo[3]) * sc[3]
-        if not (-0.05 <= u0 <= 1.05 and -0.05 <= u1 <= 1.05 and -0.05 <= u2 <= 1.05
-                and -0.05 <= u3 <= 1.05):
-            for v in (u0, u1, u2, u3):  # the first output out of range decides
-                if not -0.05 <= v <= 1.05:  # disarmed outputs (0 / 900 us) read as 0
-                    if v < -0.05:
-                        return MotorOutputSample(t, (0.0, 0.0, 0.0, 0.0))
-                    break
+        s = normalise_pwm(t, pwm, self._out_lo, self._out_scale)
+        if s is None:
             self._reject("actuator_out_of_range")
-            return None
-        return make_motor_output_sample(t, (0.0 if u0 < 0.0 else (1.0 if u0 > 1.0 else u0),
-                                            0.0 if u1 < 0.0 else (1.0 if u1 > 1.0 else u1),
-                                            0.0 if u2 < 0.0 else (1.0 if u2 > 1.0 else u2),
-                                            0.0 if u3 < 0.0 else (1.0 if u3 > 1.0 else u3)))
+        return s
 
     # -- position ----------------------------------------------------------------------
     def _position_time(self, stamp_us: int, fc_now_us: int | None) -> int | None:

@@ -21,7 +21,7 @@ from dynest.companion.errors import ConfigError
 from dynest.companion.link.base import Link, log
 from dynest.companion.link.codec import _V1, _V2, _SIGNED, _SIG_LEN
 
-__all__ = ["TlogLink", "packet_length"]
+__all__ = ["TlogLink", "TlogScanner", "packet_length", "NEED_MORE", "END"]
 
 _STAMP = struct.Struct(">Q")
 _CHUNK = 1 << 16
@@ -44,6 +44,104 @@ def packet_length(buf: bytes | bytearray | memoryview, i: int) -> int:
             return -1
         return 8 + buf[i + 1]
     return 0
+
+
+NEED_MORE, END = -1, -2
+
+
+class TlogScanner:
+    """The record framing of a tlog, fed chunk by chunk (no I/O: the async link and the
+    replay tool's reader share it).
+
+    :meth:`peek` skips corrupt bytes (counted once per corrupt stretch in ``stats.malformed``)
+    and returns the next record's stamp (µs since the epoch), :data:`NEED_MORE` or, at
+    end of file, :data:`END` (a record cut short there counted in ``stats.truncated``);
+    :meth:`consume` decodes that record through the codec (its counters say what it was)
+    and moves past it, resynchronising when it did not decode.
+    """
+
+    __slots__ = ("codec", "stats", "buf", "pos", "_n", "_resyncing", "records")
+
+    def __init__(self, codec: Any, stats: Any) -> None:
+        self.codec = codec
+        self.stats = stats
+        self.buf = bytearray()
+        self.pos = 0
+        self._n = 0
+        self._resyncing = False
+        self.records = 0
+
+    def want(self) -> bool:
+        """Fewer bytes buffered than a whole record needs at most."""
+        return len(self.buf) - self.pos < 8 + 280
+
+    def feed(self, chunk: bytes) -> None:
+        del self.buf[:self.pos]
+        self.pos = 0
+        self.buf += chunk
+
+    def peek(self, eof: bool) -> int:
+        buf = self.buf
+        while True:
+            pos = self.pos
+            avail = len(buf) - pos
+            if avail == 0:
+                return END if eof else NEED_MORE
+            n = packet_length(buf, pos + 8) if avail >= 9 else -1
+            if n == -1 or (n > 0 and avail < 8 + n):
+                if eof:
+                    self.stats.truncated += 1
+                    self.pos = len(buf)
+                    return END
+                return NEED_MORE
+            if n == 0 or (self._resyncing and self._record_ok(pos) <= 0):
+                # corrupt: find the next offset holding a record that decodes
+                if not self._resyncing:
+                    self.stats.malformed += 1
+                    self._resyncing = True
+                self.pos = pos + 1
+                continue
+            self._resyncing = False
+            self._n = n
+            return _STAMP.unpack_from(buf, pos)[0]
+
+    def consume(self, deliver: Any) -> None:
+        """Decode the record :meth:`peek` found into ``deliver`` (messages that decode)."""
+        st = self.stats
+        buf, pos, n = self.buf, self.pos, self._n
+        st.datagrams_rx += 1
+        self.records += 1
+        before = st.packets_rx + st.unknown_msgid + st.duplicates
+        self.codec.feed_datagram(bytes(buf[pos + 8:pos + 8 + n]), deliver)
+        if st.packets_rx + st.unknown_msgid + st.duplicates == before:
+            # a bad packet: its length byte may be wrong too, so resynchronise unless
+            # a good record follows at the framed boundary
+            if self._record_ok(pos + 8 + n) == 0:
+                self._resyncing = True
+                self.pos = pos + 1
+                return
+        self.pos = pos + 8 + n
+
+    def _record_ok(self, i: int) -> int:
+        """Length of a good record at ``buf[i]`` (decodes, good CRC), else 0; -1 if incomplete."""
+        buf = self.buf
+        n = packet_length(buf, i + 8)
+        if n <= 0:
+            return n
+        if len(buf) < i + 8 + n:
+            return -1
+        probe = self.codec.mav
+        probe.buf = bytearray(buf[i + 8:i + 8 + n])
+        probe.buf_index = 0
+        probe.expected_length = 8
+        try:
+            m = probe.parse_char(b"")
+        except Exception:  # noqa: BLE001
+            m = None
+        self.codec.reset()
+        if m is None or type(m).__name__ == "MAVLink_bad_data":
+            return 0
+        return 8 + n
 
 
 class TlogLink(Link):
@@ -112,68 +210,28 @@ class TlogLink(Link):
         msg._timestamp = self._stamp * 1e-6
         self._deliver(msg)
 
-    def _record_ok(self, buf: bytearray, i: int) -> int:
-        """Length of a good record at ``buf[i]`` (decodes, good CRC), else 0; -1 if incomplete."""
-        n = packet_length(buf, i + 8)
-        if n <= 0:
-            return n
-        if len(buf) < i + 8 + n:
-            return -1
-        probe = self.codec.mav
-        probe.buf = bytearray(buf[i + 8:i + 8 + n])
-        probe.buf_index = 0
-        probe.expected_length = 8
-        try:
-            m = probe.parse_char(b"")
-        except Exception:  # noqa: BLE001
-            m = None
-        self.codec.reset()
-        if m is None or type(m).__name__ == "MAVLink_bad_data":
-            return 0
-        return 8 + n
-
     async def _replay(self) -> None:
         loop = asyncio.get_running_loop()
         f = self._file
-        st = self.stats
-        codec = self.codec
+        sc = TlogScanner(self.codec, self.stats)
         deliver = self._deliver_stamped
-        buf = bytearray()
-        pos = 0
         eof = False
         t0_stamp: int | None = None
         t0_wall = 0.0
         last_stamp = 0
         since_yield = 0
-        resyncing = False
         while True:
-            if not eof and len(buf) - pos < 8 + 280:
+            if not eof and sc.want():
                 chunk = await loop.run_in_executor(None, f.read, _CHUNK)
-                del buf[:pos]
-                pos = 0
                 if chunk:
-                    buf += chunk
+                    sc.feed(chunk)
                 else:
                     eof = True
-            avail = len(buf) - pos
-            if avail == 0:
+            stamp = sc.peek(eof)
+            if stamp == END:
                 break
-            n = packet_length(buf, pos + 8) if avail >= 9 else -1
-            if n == -1 or (n > 0 and avail < 8 + n):
-                if eof:
-                    st.truncated += 1
-                    break
+            if stamp == NEED_MORE:
                 continue
-            if n == 0 or (resyncing and self._record_ok(buf, pos) <= 0):
-                # corrupt: find the next offset holding a record that decodes
-                if not resyncing:
-                    st.malformed += 1
-                    resyncing = True
-                pos += 1
-                continue
-            resyncing = False
-            stamp = _STAMP.unpack_from(buf, pos)[0]
-            packet = bytes(buf[pos + 8:pos + 8 + n])
             if self.paced:
                 if t0_stamp is None or stamp < last_stamp:
                     t0_stamp, t0_wall = stamp, loop.time()
@@ -184,18 +242,8 @@ class TlogLink(Link):
                     since_yield = 0
             last_stamp = stamp
             self._stamp = stamp
-            st.datagrams_rx += 1
-            self.records_read += 1
-            before = st.packets_rx + st.unknown_msgid + st.duplicates
-            codec.feed_datagram(packet, deliver)
-            if st.packets_rx + st.unknown_msgid + st.duplicates == before:
-                # a bad packet: its length byte may be wrong too, so resynchronise unless
-                # a good record follows at the framed boundary
-                if self._record_ok(buf, pos + 8 + n) == 0:
-                    resyncing = True
-                    pos += 1
-                    continue
-            pos += 8 + n
+            sc.consume(deliver)
+            self.records_read = sc.records
             since_yield += 1
             if since_yield >= self.batch:
                 since_yield = 0

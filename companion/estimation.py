@@ -13,7 +13,7 @@ replay tool with what its log decoders made, identically.
 from __future__ import annotations
 
 import logging
-from collections import deque
+from collections import Counter, deque
 from dataclasses import replace
 
 from dynest.companion.errors import ConfigError
@@ -88,6 +88,7 @@ class EstimationPath:
         # fix handed to the filters
         self.last_imu: ImuSample | None = None
         self.fixes: list[PositionSample] | None = None
+        self._rejections_before: Counter[str] = Counter()  # of the filters dropped so far
 
     # -- samples -----------------------------------------------------------------------
     def imu(self, s: ImuSample) -> Estimate | None:
@@ -132,10 +133,18 @@ class EstimationPath:
         est = self.estimator
         return self.reset_base + (est.reset_counter if est else 0)
 
+    def rejections(self) -> Counter[str]:
+        """The filters' rejection counters, summed over every filter this path built."""
+        out = Counter(self._rejections_before)
+        if self.estimator is not None:
+            out.update(self.estimator.rejections)
+        return out
+
     def drop(self) -> None:
         """Stop the filters (a new model, a rate too low); the next IMU sample may rebuild."""
         if self.estimator is not None:
             self.reset_base += 1 + self.estimator.reset_counter
+            self._rejections_before.update(self.estimator.rejections)
         self.estimator = None
         self.rate_hz = None
 

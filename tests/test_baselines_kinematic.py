@@ -127,7 +127,7 @@ def test_default_tuning_is_not_handicapped_on_the_simulated_vehicle():
     """The comparison baseline at its defaults on the simulated figure-eight with 10 Hz fixes
     (every disturbance on): it must fuse its fixes, not reject them and reset (as it did at
     q_a = 1e-3, which made it look 40x worse than it is)."""
-    from dynest.tools.bench.metrics import accuracy
+    from dynest.filters.metrics import accuracy
     from dynest.tools.bench.scenario import ScenarioSpec, record_scenario, replay
 
     rec = record_scenario(ScenarioSpec("figure_eight", 10.0, seed=3, duration_s=4.0))

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dynest.tools.bench import metrics as M
+from dynest.filters import metrics as M
 from dynest.tools.bench.scenario import EstimateArrays
 
 

@@ -13,6 +13,9 @@ Subcommands (only ones that work exist):
 ``dynest config``        validate a configuration file and print it with defaults filled in
 ``dynest train``         key-process sets, simulated cycles, classifier networks -> ONNX
 ``dynest ctl``           the running service: ``identify``, ``abort``, ``status`` (its Unix socket)
+``dynest replay``        a flight log (tlog, DataFlash .bin, PX4 .ulg) or a folder of them through
+                         the service's decoding edge and filters: estimates, summary, plots
+``dynest bench replay``  replay speed against real time and against pymavlink's decoding
 
 Every subcommand that reads the configuration takes ``--config PATH`` (default:
 ``./config.yaml`` if present, else the built-in defaults). Input errors never print a
@@ -567,6 +570,60 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    """``dynest replay LOG|DIR``: exit 0 when every log gave estimates, 1 when one did not."""
+    from dynest.tools.replay.executors import make_executor
+    from dynest.tools.replay.output import format_summary
+    from dynest.tools.replay.run import (
+        ReplayJob,
+        find_logs,
+        format_table,
+        load_inputs,
+        replay_log,
+        replay_many,
+    )
+
+    src = Path(args.log)
+    config = None if args.config is None else str(_config_path(args.config))
+    if config is None and DEFAULT_CONFIG.exists():
+        config = str(DEFAULT_CONFIG)
+    inputs = load_inputs(args.params, config)  # a bad file or model: one line, before work
+    out = writable_dir(args.out, "--out")
+    job = dict(params=args.params, config=config, position=args.position,
+               table_format=args.format, plot=not args.no_plot, truth=args.truth,
+               reference=args.reference)
+    if src.is_dir():
+        logs = find_logs(src)
+        if not logs:
+            raise DynestError(f"{src}: no .tlog, .bin or .ulg files in it")
+        names = [p.relative_to(src).with_suffix("") for p in logs]
+        jobs = [ReplayJob(str(p), str(out / n), **job) for p, n in zip(logs, names, strict=True)]
+        ex = make_executor(args.executor, args.jobs, args.scheduler)
+        try:
+            rows = replay_many(jobs, ex)
+        finally:
+            ex.close()
+        table = format_table(rows)
+        (out / "summary.txt").write_text(table, encoding="utf-8")
+        (out / "summary.json").write_text(json.dumps(rows, indent=2, default=str) + "\n",
+                                          encoding="utf-8")
+        print(json.dumps(rows, default=str) if args.json else table, end="" if not args.json
+              else "\n")
+        return 0 if all(r.get("ok") for r in rows) else 1
+    res = replay_log(ReplayJob(str(src), str(out), progress=not args.json, **job), inputs)
+    print(json.dumps(res.summary(), default=str) if args.json else format_summary(res),
+          end="" if not args.json else "\n")
+    return 0 if res.ok else 1
+
+
+def _cmd_bench_replay(args: argparse.Namespace) -> int:
+    from dynest.tools.bench.replay import print_report, run_replay_bench
+
+    report = run_replay_bench(duration_s=args.duration, logs=args.logs, cache=args.cache)
+    print(json.dumps(report) if args.json else print_report(report))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="dynest",
@@ -715,6 +772,18 @@ def build_parser() -> argparse.ArgumentParser:
     p_bif.add_argument("--json", action="store_true", help="print one JSON object")
     p_bif.set_defaults(func=_cmd_bench_identify_flight)
 
+    p_brep = bench_sub.add_parser(
+        "replay", help="replay speed on a 10-minute simulated flight (1 kHz IMU, 300 Hz "
+                       "mocap, disturbances on) against real time and pymavlink's decoding")
+    p_brep.add_argument("--duration", type=positive_float, default=600.0,
+                        help="simulated seconds of the flight (default 600)")
+    p_brep.add_argument("--logs", type=positive_int, default=4,
+                        help="logs for the --jobs 2 speed-up (default 4)")
+    p_brep.add_argument("--cache", metavar="DIR",
+                        help="where the generated tlog is kept (default ~/.cache/dynest/replay)")
+    p_brep.add_argument("--json", action="store_true", help="print one JSON object")
+    p_brep.set_defaults(func=_cmd_bench_replay)
+
     p_demo = sub.add_parser(
         "demo", help="the whole job on the built-in simulated vehicle (disturbances on): the "
                      "service identifies all five loops in flight over UDP, then the "
@@ -764,6 +833,39 @@ def build_parser() -> argparse.ArgumentParser:
         p_act.add_argument("--json", action="store_true",
                            help="print the reply as one JSON object")
         p_act.set_defaults(func=_cmd_ctl)
+
+    p_rep = sub.add_parser(
+        "replay", help="replay a flight log (tlog, DataFlash .bin, PX4 .ulg) or a folder of "
+                       "them through the service's decoding edge and filters")
+    common(p_rep)
+    p_rep.add_argument("log", metavar="LOG", help="a log file, or a folder of logs (recursive)")
+    p_rep.add_argument("--params", metavar="FILE", type=readable_file,
+                       help="vehicle parameters file (default service.parameters_file)")
+    p_rep.add_argument("--out", metavar="DIR", required=True,
+                       help="output folder: estimates.csv, summary.txt / .json, plots "
+                            "(one sub-folder per log for a folder)")
+    p_rep.add_argument("--position", default="auto",
+                       help="position source: auto (the configured one if the log has it, "
+                            "else the best present), or a tlog source (att_pos_mocap, "
+                            "vision_position_estimate, odometry, local_position_ned), a "
+                            "DataFlash message (VISP, GPS, XKF1) or a ULog topic")
+    p_rep.add_argument("--format", choices=("csv", "parquet"), default="csv",
+                       help="estimate table format (parquet needs pyarrow)")
+    p_rep.add_argument("--reference", metavar="CSV", type=readable_file,
+                       help="compare against this reference (t_s and pos_*/vel_*/roll_rad/"
+                            "pitch_rad columns; default: the log's own autopilot estimate)")
+    p_rep.add_argument("--truth", metavar="NPZ", type=readable_file,
+                       help="the simulator's truth.npz: RMSE and lag against truth")
+    p_rep.add_argument("--no-plot", action="store_true", help="no PNG plots")
+    p_rep.add_argument("--jobs", type=positive_int, default=1,
+                       help="parallel replays for a folder (default 1)")
+    p_rep.add_argument("--executor", choices=("process", "dask"), default="process",
+                       help="where a folder's replays run (dask: the 'dask' extra)")
+    p_rep.add_argument("--scheduler", metavar="ADDRESS",
+                       help="with --executor dask: an existing cluster's scheduler "
+                            "(default: a local cluster of --jobs workers)")
+    p_rep.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p_rep.set_defaults(func=_cmd_replay)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)

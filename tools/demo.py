@@ -126,10 +126,10 @@ async def _figure_eight(preset: str, personality: str, seed: int, calm: bool, mo
 
 
 def _accuracy(est: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
-    """RMSE and lag against truth (:mod:`dynest.tools.bench.metrics`)."""
+    """RMSE and lag against truth (:mod:`dynest.filters.metrics`)."""
     from types import SimpleNamespace
 
-    from dynest.tools.bench import metrics
+    from dynest.filters import metrics
 
     if len(est) < 10:
         return {}

@@ -111,9 +111,9 @@ class TlogScanner:
         buf, pos, n = self.buf, self.pos, self._n
         st.datagrams_rx += 1
         self.records += 1
-        before = st.packets_rx + st.unknown_msgid + st.duplicates
-        self.codec.feed_datagram(bytes(buf[pos + 8:pos + 8 + n]), deliver)
-        if st.packets_rx + st.unknown_msgid + st.duplicates == before:
+        before = st.unknown_msgid + st.duplicates
+        got = self.codec.feed_datagram(bytes(buf[pos + 8:pos + 8 + n]), deliver)
+        if not got and st.unknown_msgid + st.duplicates == before:
             # a bad packet: its length byte may be wrong too, so resynchronise unless
             # a good record follows at the framed boundary
             if self._record_ok(pos + 8 + n) == 0:

@@ -10,14 +10,14 @@ recorded streams are replayed into every estimator:
 
 The low-pass cut-offs (acceleration and rate) are matched to dynest's noise: on the
 reference scenario (figure-eight, 300 Hz) the cut-off is bisected until the raw sensor error
-passed through the low-pass has the noise (:func:`~dynest.tools.bench.metrics.noise_rms`,
+passed through the low-pass has the noise (:func:`~dynest.filters.metrics.noise_rms`,
 high-passed at 2 Hz, mean over axes) of dynest's error; the same cut-offs are then used
 everywhere. Without dynest (``include_dynest=False``) the cut-offs are the given ones or
 :class:`LowPassConfig`'s defaults, and every dynest figure is ``None``: nothing is made up.
 With
 ``include_dynest=True`` and no importable estimator, :class:`EstimatorUnavailableError`.
 
-Metrics (:mod:`~dynest.tools.bench.metrics`): per-axis RMSE against the truth at each
+Metrics (:mod:`~dynest.filters.metrics`): per-axis RMSE against the truth at each
 estimate's output time, after ``warmup_s``; lag by cross-correlation. Headline keys (RMSE
 as the mean over axes, SI) are taken on the figure-eight: ``acc_rmse_300hz``,
 ``acc_rmse_10hz``, ``omega_rmse`` (300 Hz), ``pos_rmse_300hz``, ``pos_rmse_10hz``,
@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from dynest.companion.errors import DynestError
-from dynest.tools.bench import metrics as M
+from dynest.filters import metrics as M
 from dynest.tools.bench.scenario import (
     EstimateArrays,
     ScenarioRecord,
@@ -137,7 +137,7 @@ def match_lowpass_cutoffs(
     order: int = 2,
 ) -> dict[str, float]:
     """Cut-offs (Hz) at which the raw acceleration / rate error, low-passed, has
-    ``target_noise`` (mean over axes of :func:`~dynest.tools.bench.metrics.noise_rms`)."""
+    ``target_noise`` (mean over axes of :func:`~dynest.filters.metrics.noise_rms`)."""
     from scipy.signal import sosfilt, sosfilt_zi
 
     from dynest.filters.baselines import butter_sos, cutoff_for_noise

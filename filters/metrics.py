@@ -1,4 +1,5 @@
-"""Accuracy metrics of an estimate against the simulator's truth: RMSE, lag, noise, tables.
+"""Accuracy metrics of an estimate against a reference (the simulator's truth, a log's own
+autopilot estimate): RMSE, lag, noise, the paper's tables (used by the benches and by replay).
 
 Alignment: every estimate row is compared with the truth **at the estimate's own timestamp**
 (``Estimate.t_us``, the IMU sample it was produced on), linearly interpolated between

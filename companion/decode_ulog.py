@@ -42,7 +42,7 @@ from dynest.companion.samples import (
 )
 from dynest.filters.quat import euler_from_quat
 
-__all__ = ["ULOG_TOPICS", "imu_samples", "attitude_samples", "output_samples",
+__all__ = ["ULOG_TOPICS", "ekf_origin", "imu_samples", "attitude_samples", "output_samples",
            "odometry_samples", "gps_samples", "local_position_samples", "reference_samples"]
 
 Columns = Mapping[str, np.ndarray]
@@ -163,8 +163,11 @@ def odometry_samples(d: Columns, rejected: Counter, *, latency_us: int = 0,
 
 
 def gps_samples(d: Columns, rejected: Counter, *, latency_us: int = 0,
-                std_m: float | None = None,
-                default_std_m: float = 1.5) -> tuple[np.ndarray, list[PositionSample]]:
+                std_m: float | None = None, default_std_m: float = 1.5,
+                origin: tuple[float, float, float] | None = None,
+                ) -> tuple[np.ndarray, list[PositionSample]]:
+    """GPS fixes in NED about ``origin`` (the EKF's: vehicle_local_position ref_lat /
+    ref_lon / ref_alt, see :func:`ekf_origin`), else about the first fix."""
     if "latitude_deg" in d:  # PX4 >= 1.14
         names, scale = ("latitude_deg", "longitude_deg", "altitude_msl_m"), (1.0, 1.0, 1.0)
     else:
@@ -185,7 +188,8 @@ def gps_samples(d: Columns, rejected: Counter, *, latency_us: int = 0,
     t, geo = t[ok], geo[ok]
     if not len(t):
         return t, []
-    origin = tuple(float(x) for x in geo[0])
+    if origin is None:
+        origin = tuple(float(x) for x in geo[0])
     ned = np.array([geodetic_to_ned(a, b, c, origin) for a, b, c in geo.tolist()])
     std = None
     if "eph" in d and "epv" in d:
@@ -195,6 +199,16 @@ def gps_samples(d: Columns, rejected: Counter, *, latency_us: int = 0,
     else:
         std = np.full(len(t), default_std_m)
     return t - latency_us, _positions(t, ned, std, latency_us, std_m)
+
+
+def ekf_origin(local: Columns | None) -> tuple[float, float, float] | None:
+    """The EKF's origin from vehicle_local_position's ref_lat / ref_lon / ref_alt."""
+    if local is None or not all(k in local for k in ("ref_lat", "ref_lon", "ref_alt")):
+        return None
+    for la, lo, al in zip(local["ref_lat"], local["ref_lon"], local["ref_alt"], strict=True):
+        if math.isfinite(la) and math.isfinite(lo) and (la or lo):
+            return float(la), float(lo), float(al)
+    return None
 
 
 def local_position_samples(d: Columns, rejected: Counter, *, latency_us: int = 0,

@@ -103,26 +103,17 @@ def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: Filte
     else:
         handlers["XKF1"] = lambda m: _feed(dec.xkf1(m), run.reference)
     total = max(1, sum(counts.get(w, 0) for w in wanted))
-    n = 0
     first: dict[str, float] = {}
     last: dict[str, float] = {}
+    chatter = io.StringIO()  # DFReader prints "bad msg at offset ..." per bad record
     try:
-        while (m := r.recv_match(type=wanted)) is not None:
-            name = m.get_type()
-            h = handlers.get(name)
-            if h is not None:
-                h(m)
-            t = getattr(m, "TimeUS", None)
-            if t is not None:
-                if name not in first:
-                    first[name] = t * 1e-6
-                last[name] = t * 1e-6
-            n += 1
-            if progress is not None and n % 20000 == 0:
-                progress(min(1.0, n / total))
-    except Exception as exc:  # noqa: BLE001 - a corrupt record ends the read, not the replay
-        res.problems.append(f"the log could not be read past record {n} of the used streams "
-                            f"({type(exc).__name__}: {exc}): what came before was used")
+        with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
+            _read(r, wanted, handlers, first, last, progress, total)
+    except _ReadError as exc:
+        res.problems.append(str(exc))
+    bad = chatter.getvalue().count("bad msg")
+    if bad:
+        res.counters["dataflash_bad_records"] = bad
     if progress is not None:
         progress(1.0)
     res.streams = stream_table(counts, first, last, DATAFLASH_MESSAGES)
@@ -154,6 +145,31 @@ def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: Filte
     with contextlib.suppress(Exception):
         r.close()
     return res
+
+
+class _ReadError(Exception):
+    pass
+
+
+def _read(r, wanted, handlers, first, last, progress, total) -> None:
+    n = 0
+    try:
+        while (m := r.recv_match(type=wanted)) is not None:
+            name = m.get_type()
+            h = handlers.get(name)
+            if h is not None:
+                h(m)
+            t = getattr(m, "TimeUS", None)
+            if t is not None:
+                if name not in first:
+                    first[name] = t * 1e-6
+                last[name] = t * 1e-6
+            n += 1
+            if progress is not None and n % 20000 == 0:
+                progress(min(1.0, n / total))
+    except Exception as exc:  # noqa: BLE001 - a corrupt record ends the read, not the replay
+        raise _ReadError(f"the log could not be read past record {n} of the used streams "
+                         f"({type(exc).__name__}: {exc}): what came before was used") from exc
 
 
 def _feed(sample, sink) -> None:

@@ -156,7 +156,7 @@ def _spectra(plt, res, out: Path, t, col, ref) -> dict[str, str]:
         dtr = float(np.median(np.diff(rt)))
         if dtr > 0:
             inside = (rt >= t[0]) & (rt <= t[-1])
-            for q, names in (("pos", ("pos_n_m", "pos_e_m", "pos_d_m")),
+            for _q, names in (("pos", ("pos_n_m", "pos_e_m", "pos_d_m")),
                              ("vel", ("vel_n_m_s", "vel_e_m_s", "vel_d_m_s"))):
                 est = col(*names)
                 for j, n in enumerate(names):

@@ -84,7 +84,8 @@ def load_inputs(params: str | None, config: str | None):
 def _progress_bar(label: str) -> Callable[[float], None]:
     """A one-line progress bar on stderr (only on a terminal)."""
     state = {"last": -1}
-    tty = sys.stderr.isatty()
+    stream = sys.stderr  # bound now: a reader's chatter may be redirected meanwhile
+    tty = stream.isatty()
 
     def show(frac: float) -> None:
         pct = int(frac * 100)
@@ -92,10 +93,10 @@ def _progress_bar(label: str) -> Callable[[float], None]:
             return
         state["last"] = pct
         n = pct // 4
-        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (25 - n)}] {pct:3d}%")
+        stream.write(f"\r{label} [{'#' * n}{'.' * (25 - n)}] {pct:3d}%")
         if pct >= 100:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            stream.write("\n")
+        stream.flush()
 
     return show
 

@@ -95,7 +95,8 @@ def replay_ulog(path: str | Path, settings: ServiceSettings, filters: FilterConf
         elif src == "vehicle_local_position":
             t, smp = du.local_position_samples(d, rej, latency_us=lat_us, std_m=ps.std_m)
         else:
-            t, smp = du.gps_samples(d, rej, latency_us=lat_us, std_m=ps.std_m)
+            t, smp = du.gps_samples(d, rej, latency_us=lat_us, std_m=ps.std_m,
+                                    origin=du.ekf_origin(topics.get("vehicle_local_position")))
         streams.append(("position", t, smp))
     run = SampleRunner(s, filters, model)
     sinks = {"imu": run.imu, "outputs": run.outputs, "attitude": run.attitude,

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,12 +35,26 @@ DATAFLASH_POSITIONS = ("VISP", "GPS", "XKF1")
 
 
 def _open(path: Path):
+    """DFReader on ``path``, its chatter captured (Python's prints and the C indexer's, which
+    writes to file descriptor 2), and whether its index covers the whole file."""
     from pymavlink.DFReader import DFReader_binary
 
     err = io.StringIO()
-    with contextlib.redirect_stderr(err):  # DFReader prints "bad header ..." per bad byte
-        r = DFReader_binary(str(path))
-    return r, err.getvalue()
+    with tempfile.TemporaryFile() as cap, contextlib.redirect_stderr(err), \
+            contextlib.redirect_stdout(err):
+        sys.stderr.flush()
+        saved = os.dup(2)
+        try:
+            os.dup2(cap.fileno(), 2)
+            r = DFReader_binary(str(path))
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        cap.seek(0)
+        noise = err.getvalue() + cap.read().decode(errors="replace")
+    covered = sum(r.counts[t] * f.len for t, f in r.formats.items()
+                  if 0 <= t < len(r.counts))
+    return r, noise, r.data_len - covered
 
 
 def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: FilterConfig,
@@ -47,18 +64,68 @@ def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: Filte
     res = ReplayResult(str(path), "dataflash")
     t_wall = time.perf_counter()
     try:
-        r, noise = _open(path)
+        r, noise, lost = _open(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is the file's fault
         res.ok = False
         res.problems.append(f"{path}: not a readable DataFlash log ({type(exc).__name__}: "
                             f"{exc})")
         return res
-    if noise:
-        n_bad = noise.count("bad header")
-        res.counters["dataflash_bad_bytes"] = n_bad
-        if "unknown msg type" in noise:
-            res.problems.append("the log is corrupt past a record of an unknown type: "
-                                "records after it were not read")
+    tmp = None
+    if lost > 528 or "unknown msg type" in noise or "bad header" in noise:
+        # DFReader stops indexing at a record of an unknown type: resynchronise past the
+        # damage ourselves and read the records that frame well
+        clean, skipped = resync_dataflash(path.read_bytes())
+        if len(clean) <= 89 * 2:  # not even an FMT record and one more
+            _close(r)
+            res.ok = False
+            res.problems.append(f"{path}: no DataFlash records frame in it: not a "
+                                "DataFlash log, or damaged beyond use")
+            return res
+        _close(r)
+        tmp = tempfile.NamedTemporaryFile(suffix=".bin", delete=False)
+        tmp.write(clean)
+        tmp.close()
+        try:
+            r, _, _ = _open(Path(tmp.name))
+        except Exception as exc:  # noqa: BLE001
+            os.unlink(tmp.name)
+            res.ok = False
+            res.problems.append(f"the log is corrupt and could not be resynchronised "
+                                f"({type(exc).__name__}: {exc})")
+            return res
+        res.counters["dataflash_bytes_skipped"] = skipped
+    try:
+        return _replay(r, res, settings, filters, model, position, progress, t_wall)
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp.name)
+
+
+def resync_dataflash(data: bytes) -> tuple[bytes, int]:
+    """The records of a damaged DataFlash log that frame well (header, a type defined by an
+    FMT record before it, the next record's header where the length says), and the number
+    of bytes skipped. Values inside a record have no checksum: they pass as they are."""
+    lengths = {0x80: 89}
+    out = bytearray()
+    i, n, skipped = 0, len(data), 0
+    while i + 3 <= n:
+        if data[i] == 0xA3 and data[i + 1] == 0x95:
+            ln = lengths.get(data[i + 2])
+            j = i + (ln or 0)
+            if ln is not None and j <= n and (j + 2 > n or (data[j] == 0xA3
+                                                              and data[j + 1] == 0x95)):
+                if data[i + 2] == 0x80 and i + 5 <= n:
+                    lengths[data[i + 3]] = data[i + 4]
+                out += data[i:j]
+                i = j
+                continue
+        i += 1
+        skipped += 1
+    return bytes(out), skipped + (n - i)
+
+
+def _replay(r, res, settings, filters, model, position, progress, t_wall) -> ReplayResult:
     counts = {name: r.counts[i] for name, i in r.name_to_id.items() if r.counts[i]}
     present = set(counts)
     # the motors from the log's parameters
@@ -142,9 +209,16 @@ def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: Filte
     if not res.ok and not res.problems:
         res.problems.append("no estimate: the filters never started (see the counters)")
     res.wall_s = time.perf_counter() - t_wall
-    with contextlib.suppress(Exception):
-        r.close()
+    _close(r)
     return res
+
+
+def _close(r) -> None:
+    """DFReader's close stops at the first failure (an mmap still exported by its
+    indexer): close each part on its own."""
+    for part in (getattr(r, "data_map", None), getattr(r, "filehandle", None)):
+        with contextlib.suppress(Exception):
+            part.close()
 
 
 class _ReadError(Exception):

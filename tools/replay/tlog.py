@@ -4,9 +4,10 @@ FC session, the estimation path, the publisher), on the records' own stamps.
 Every record goes to ``ServiceCore.handle`` in file order with ``now`` = its stamp, and
 ``ServiceCore.poll`` runs every 0.1 s of those stamps, as the daemon does; what the core
 would send is kept only where it is an estimate (ODOMETRY, VISION_POSITION_ESTIMATE,
-LOCAL_POSITION_NED_COV). Records sent by the recording service itself (its system and
-component ids, ``service.link``) are not fed back: they are the estimates it published, and
-replay compares them with its own (:func:`parity`).
+LOCAL_POSITION_NED_COV). Parameter values the log holds (PARAM_VALUE) answer the service's
+reads again after an FC reboot, as the autopilot would have. Records sent by the recording
+service itself (its system and component ids, ``service.link``) are not fed back: they are
+the estimates it published, and replay compares them with its own (:func:`parity`).
 """
 
 from __future__ import annotations
@@ -136,7 +137,11 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
         replayed: list[Any] = []
         ref_pos: list[tuple] = []
         ref_att: list[tuple] = []
-        state = {"e": None, "next_poll": -math.inf}
+        state = {"e": None, "next_poll": -math.inf, "params": None}
+        # the autopilot's parameter values seen so far: after a reboot the service reads
+        # them again, and the log holds no answer to a request it never saw
+        param_values: dict[str, tuple[float, int]] = {}
+        pv_id = M.MAVLINK_MSG_ID_PARAM_VALUE
         own_sys, own_comp = own
         handle = core.handle
         add = rows.add
@@ -158,6 +163,12 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
                     recorded.append(m)
                 return
             out = handle(m, t)
+            pr = core.params
+            if pr is not state["params"]:
+                state["params"] = pr
+                if pr is not None:
+                    for k, (v, ty) in param_values.items():
+                        pr.on_param_value(k, v, ty)
             e = core.last_estimate
             if e is not state["e"]:
                 state["e"] = e
@@ -169,6 +180,10 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
             mid = m.id
             if mid == lpn_id or mid == att_id or mid == attq_id:
                 _reference(core, m, mid, ref_pos, ref_att)
+            elif mid == pv_id:
+                name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(
+                    errors="replace")
+                param_values[name.rstrip("\x00")] = (float(m.param_value), int(m.param_type))
 
         eof = False
         since = 0

@@ -58,20 +58,20 @@ _CHUNK_ROWS = 65536
 class _Source:
     """Change detection of one status record between rows."""
 
-    __slots__ = ("st", "last", "n", "none")
+    __slots__ = ("st", "ts", "nf", "nr", "n", "none")
 
     def __init__(self, st, n: int) -> None:
         self.st = st
-        self.last = st.timestamp_us, st.n_fused, st.n_rejected
+        self.ts, self.nf, self.nr = st.timestamp_us, st.n_fused, st.n_rejected
         self.n = n
         self.none = (_NAN,) * n + (_NAN, float(NO_ATTEMPT))
 
     def row(self) -> tuple[float, ...]:
         st = self.st
-        key = st.timestamp_us, st.n_fused, st.n_rejected
-        if key == self.last:
+        ts, nf, nr = st.timestamp_us, st.n_fused, st.n_rejected
+        if ts == self.ts and nf == self.nf and nr == self.nr:
             return self.none
-        self.last = key
+        self.ts, self.nf, self.nr = ts, nf, nr
         inn = st.innovation
         if len(inn) != self.n:
             return self.none
@@ -104,14 +104,14 @@ class EstimateRows:
             self._bind(est)
         g, a, at, p = self._srcs
         buf = self._buf
-        buf.extend((e.t_us * 1e-6, *e.q_ned_from_body, *e.omega_frd_rad_s,
-                    *e.alpha_frd_rad_s2[:2], *e.pos_ned_m, *e.vel_ned_m_s,
-                    *e.accel_ned_m_s2, *e.specific_force_frd_m_s2, *e.pos_var_ned_m2,
-                    *e.vel_var_ned_m2_s2, *self._pvar.tolist(),
-                    *g.row(), *a.row(), *at.row(), *p.row(), float(reset_counter),
-                    *imu.accel_frd_m_s2, *imu.gyro_frd_rad_s))
+        al = e.alpha_frd_rad_s2
+        buf.extend((e.t_us * 1e-6, *e.q_ned_from_body, *e.omega_frd_rad_s, al[0], al[1],
+                    *e.pos_ned_m, *e.vel_ned_m_s, *e.accel_ned_m_s2,
+                    *e.specific_force_frd_m_s2, *e.pos_var_ned_m2, *e.vel_var_ned_m2_s2,
+                    *self._pvar.tolist(), *g.row(), *a.row(), *at.row(), *p.row(),
+                    reset_counter, *imu.accel_frd_m_s2, *imu.gyro_frd_rad_s))
         self.n += 1
-        if len(buf) >= _CHUNK_ROWS * N_COLUMNS:
+        if self.n % _CHUNK_ROWS == 0:
             self._flush()
 
     def _flush(self) -> None:

@@ -584,9 +584,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     )
 
     src = Path(args.log)
-    config = None if args.config is None else str(_config_path(args.config))
-    if config is None and DEFAULT_CONFIG.exists():
-        config = str(DEFAULT_CONFIG)
+    cfg_path = _config_path(args.config)
+    config = None if cfg_path is None else str(cfg_path)
     inputs = load_inputs(args.params, config)  # a bad file or model: one line, before work
     out = writable_dir(args.out, "--out")
     job = dict(params=args.params, config=config, position=args.position,

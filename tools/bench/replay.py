@@ -15,8 +15,9 @@ Figures (``--json`` keys):
   file (``mavutil.mavlink_connection(path).recv_match()`` until the end: the floor);
   target <= 2.0;
 * ``write_s``: writing the estimate table (CSV) and the summary, apart;
-* ``jobs2_speedup``: ``logs`` such logs (copies) replayed one after the other in one
-  worker process vs two worker processes (``dynest replay DIR --jobs 2``'s executor);
+* ``jobs2_speedup``: ``logs`` such logs (hard links of the one file) replayed one after
+  the other in this process vs on two worker processes (``dynest replay DIR --jobs 2``'s
+  executor), outputs written (CSV, no plots) as the command does;
 * ``cpu_count`` and the load average, since the machine's other work slows every figure.
 """
 

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dynest.companion.decode_dataflash import DATAFLASH_MESSAGES, DataFlashDecoder
+from dynest.companion.errors import DynestError
 from dynest.companion.profiles import PROFILES
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
@@ -61,6 +62,9 @@ def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: Filte
                      model: VehicleModel, *, position: str = "auto",
                      progress: Callable[[float], None] | None = None) -> ReplayResult:
     path = Path(path)
+    if position != "auto" and position not in DATAFLASH_POSITIONS:
+        raise DynestError(f"--position {position!r}: not a position source of a DataFlash "
+                          f"log; choose auto or one of {', '.join(DATAFLASH_POSITIONS)}")
     res = ReplayResult(str(path), "dataflash")
     t_wall = time.perf_counter()
     try:

@@ -107,6 +107,12 @@ def replay_log(job: ReplayJob, inputs: tuple | None = None):
     from dynest.tools.replay.output import write_outputs
 
     path = Path(job.log)
+    if job.table_format == "parquet":  # before the work, not after it
+        try:
+            import pyarrow.parquet  # noqa: F401
+        except ImportError as exc:
+            raise DynestError("--format parquet needs pyarrow: pip install 'dynest[parquet]' "
+                              "(or use --format csv)") from exc
     settings, filters, model = inputs or load_inputs(job.params, job.config)
     fmt = detect_format(path)
     prog = _progress_bar(path.name) if job.progress else None

@@ -25,6 +25,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from dynest.companion.core import ServiceCore
+from dynest.companion.errors import DynestError
 from dynest.companion.link.base import LinkStats
 from dynest.companion.link.codec import Codec
 from dynest.companion.link.tlog import END, NEED_MORE, TlogScanner, packet_length
@@ -88,6 +89,9 @@ def _prefix_types(data: bytes, own: tuple[int, int]) -> set[str]:
 
 def _choose_position(configured: str, present: set[str], choice: str) -> str:
     if choice != "auto":
+        if choice not in dict(POSITION_PREFERENCE):
+            raise DynestError(f"--position {choice!r}: not a position source of a tlog; "
+                              f"choose auto or one of {', '.join(dict(POSITION_PREFERENCE))}")
         return choice
     want = dict(POSITION_PREFERENCE).get(configured)
     if want is not None and want in present:

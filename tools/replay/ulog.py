@@ -49,6 +49,9 @@ def replay_ulog(path: str | Path, settings: ServiceSettings, filters: FilterConf
                 progress: Callable[[float], None] | None = None) -> ReplayResult:
     ULog = load_pyulog()
     path = Path(path)
+    if position != "auto" and position not in ULOG_POSITIONS:
+        raise DynestError(f"--position {position!r}: not a position source of a ULog; "
+                          f"choose auto or one of {', '.join(ULOG_POSITIONS)}")
     res = ReplayResult(str(path), "ulog")
     t_wall = time.perf_counter()
     try:

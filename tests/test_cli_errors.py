@@ -33,6 +33,9 @@ WORK = (
     ("dynest.tools.bench.service", "bench_service"),
     ("dynest.companion.service", "run_service"),
     ("dynest.companion.control", "send_request"),
+    ("dynest.tools.replay.run", "replay_log"),
+    ("dynest.tools.replay.run", "replay_many"),
+    ("dynest.tools.bench.replay", "run_replay_bench"),
 )
 
 # bad values by validator; each must be refused while parsing
@@ -51,6 +54,8 @@ BAD_BY_TYPE = {
     cli.readable_file: ["/nonexistent/parameters.yaml", "/proc"],
     cli.writable_file: ["/proc/nonexistent/out.json", "/tmp"],
     cli.socket_path: ["", "s" * 108, "/tmp", "/proc/version", "a\0b"],
+    cli.position_source: ["nosuch", "gps"],
+    cli.scheduler_address: ["nonsense", "tcp://host", "host:0", "host:99999"],
 }
 
 

@@ -15,6 +15,7 @@ import pytest
 import _replay_logs as L
 from dynest.tools.cli import main
 from dynest.tools.replay.compare import estimate_arrays
+from dynest.tools.replay.rows import COLUMNS
 from dynest.tools.replay.run import ReplayJob, replay_log
 
 
@@ -34,7 +35,7 @@ def case(tmp_path_factory):
     with open(ref, "w") as fh:
         fh.write("t_s,pos_n_m,pos_e_m,pos_d_m\n")
         for t, p in zip(f.t_us * 1e-6, f.pos, strict=True):
-            fh.write(f"{t:.6f},{p[0]!r},{p[1]!r},{p[2]!r}\n")
+            fh.write(f"{t:.6f},{float(p[0])!r},{float(p[1])!r},{float(p[2])!r}\n")
     return f, d, log, ref
 
 
@@ -45,7 +46,11 @@ def test_rmse_against_truth_is_the_rmse(case, tmp_path):
     tr = res.comparison["truth"]
     est = estimate_arrays(res.table)
     t = est.t_us
-    keep = t >= t[0] + 2_000_000  # the comparison skips the filters' first 2 s
+    # the comparison skips 2 s after each discontinuity (the filters' start, a position
+    # reset: reset_counter moves)
+    rc = res.table[:, COLUMNS.index("reset_counter")]
+    t_start = t[np.flatnonzero(np.r_[True, np.diff(rc) != 0])[-1]]
+    keep = t >= t_start + 2_000_000
     pos = np.stack([np.interp(t[keep], f.t_us, f.pos[:, j]) for j in range(3)], axis=1)
     mine = np.sqrt(np.mean((est.pos_ned_m[keep] - pos) ** 2, axis=0))
     assert tr["samples"] == int(np.count_nonzero(keep))
@@ -86,7 +91,10 @@ def test_bad_input_on_the_command_line(case, tmp_path, capsys):
     assert err.startswith("dynest: error:") and "Traceback" not in err
     assert main(["replay", str(log), "--out", str(tmp_path / "x"), "--no-plot",
                  "--params", str(d / "params.yaml"), "--position", "GPSX"]) == 2
-    assert "--position 'GPSX'" in capsys.readouterr().err
+    assert "unknown position source 'GPSX'" in capsys.readouterr().err
+    assert main(["replay", str(log), "--out", str(tmp_path / "x"), "--no-plot",
+                 "--params", str(d / "params.yaml"), "--position", "att_pos_mocap"]) == 2
+    assert "not a position source of a DataFlash log" in capsys.readouterr().err
     assert main(["replay", str(tmp_path), "--out", str(tmp_path / "y"),
                  "--params", str(d / "params.yaml")]) == 2
     assert "no .tlog, .bin or .ulg" in capsys.readouterr().err

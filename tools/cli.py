@@ -157,6 +157,29 @@ def socket_path(text: str) -> str:
     return text
 
 
+def position_source(text: str) -> str:
+    """``auto`` or a position source replay knows (tlog, DataFlash, ULog)."""
+    from dynest.tools.replay.dataflash import DATAFLASH_POSITIONS
+    from dynest.tools.replay.tlog import POSITION_PREFERENCE
+    from dynest.tools.replay.ulog import ULOG_POSITIONS
+
+    known = ("auto", *dict(POSITION_PREFERENCE), *DATAFLASH_POSITIONS, *ULOG_POSITIONS)
+    if text not in known:
+        raise argparse.ArgumentTypeError(f"unknown position source {text!r}; choose from "
+                                         f"{', '.join(known)}")
+    return text
+
+
+def scheduler_address(text: str) -> str:
+    """A Dask scheduler address: ``[tcp://]host:port``."""
+    rest = text.split("://", 1)[1] if "://" in text else text
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"expected a scheduler address [tcp://]host:port, got {text!r}")
+    return text
+
+
 def readable_file(text: str) -> str:
     """An existing, readable regular file."""
     p = Path(text)
@@ -583,11 +606,20 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         replay_many,
     )
 
-    src = Path(args.log)
+    from dynest.companion.settings import load_service_config
+
     cfg_path = _config_path(args.config)
     config = None if cfg_path is None else str(cfg_path)
-    inputs = load_inputs(args.params, config)  # a bad file or model: one line, before work
+    load_service_config(cfg_path)  # a bad file: one line, before any work
+    if not args.out:
+        raise DynestError("argument --out: an output folder is required")
     out = writable_dir(args.out, "--out")
+    if not args.log:
+        raise DynestError("argument LOG: give a log file or a folder of logs")
+    src = Path(args.log)
+    if not src.exists():
+        raise DynestError(f"argument LOG: {src} does not exist")
+    inputs = load_inputs(args.params, config)  # the vehicle model: one line, before work
     job = dict(params=args.params, config=config, position=args.position,
                table_format=args.format, plot=not args.no_plot, truth=args.truth,
                reference=args.reference)
@@ -618,6 +650,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_bench_replay(args: argparse.Namespace) -> int:
     from dynest.tools.bench.replay import print_report, run_replay_bench
 
+    if args.cache:
+        writable_dir(args.cache, "--cache")
     report = run_replay_bench(duration_s=args.duration, logs=args.logs, cache=args.cache)
     print(json.dumps(report) if args.json else print_report(report))
     return 0
@@ -837,13 +871,14 @@ def build_parser() -> argparse.ArgumentParser:
         "replay", help="replay a flight log (tlog, DataFlash .bin, PX4 .ulg) or a folder of "
                        "them through the service's decoding edge and filters")
     common(p_rep)
-    p_rep.add_argument("log", metavar="LOG", help="a log file, or a folder of logs (recursive)")
+    p_rep.add_argument("log", metavar="LOG", nargs="?",
+                       help="a log file, or a folder of logs (recursive)")
     p_rep.add_argument("--params", metavar="FILE", type=readable_file,
                        help="vehicle parameters file (default service.parameters_file)")
-    p_rep.add_argument("--out", metavar="DIR", required=True,
-                       help="output folder: estimates.csv, summary.txt / .json, plots "
-                            "(one sub-folder per log for a folder)")
-    p_rep.add_argument("--position", default="auto",
+    p_rep.add_argument("--out", metavar="DIR",
+                       help="output folder (required): estimates.csv, summary.txt / .json, "
+                            "plots (one sub-folder per log for a folder)")
+    p_rep.add_argument("--position", default="auto", type=position_source,
                        help="position source: auto (the configured one if the log has it, "
                             "else the best present), or a tlog source (att_pos_mocap, "
                             "vision_position_estimate, odometry, local_position_ned), a "
@@ -860,7 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="parallel replays for a folder (default 1)")
     p_rep.add_argument("--executor", choices=("process", "dask"), default="process",
                        help="where a folder's replays run (dask: the 'dask' extra)")
-    p_rep.add_argument("--scheduler", metavar="ADDRESS",
+    p_rep.add_argument("--scheduler", metavar="ADDRESS", type=scheduler_address,
                        help="with --executor dask: an existing cluster's scheduler "
                             "(default: a local cluster of --jobs workers)")
     p_rep.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -10,8 +10,8 @@ layout (:mod:`dynest.filters.metrics`).
   lags.
 
 Each estimate is compared at its own timestamp with the other side interpolated there
-(never extrapolated); the first ``skip_s`` after the filters start (their transient) are
-left out.
+(never extrapolated); the first ``skip_s`` after each discontinuity of the estimates (the
+filters' start, a rebuild, a position reset: ``reset_counter`` moves) are left out.
 """
 
 from __future__ import annotations

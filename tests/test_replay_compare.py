@@ -42,7 +42,8 @@ def case(tmp_path_factory):
 def test_rmse_against_truth_is_the_rmse(case, tmp_path):
     f, d, log, _ = case
     res = replay_log(ReplayJob(str(log), str(tmp_path), params=str(d / "params.yaml"),
-                               plot=False, truth=str(d / "truth.npz")))
+                               plot=True, truth=str(d / "truth.npz")))
+    assert (tmp_path / "truth_error_spectra.png").stat().st_size > 10_000
     tr = res.comparison["truth"]
     est = estimate_arrays(res.table)
     t = est.t_us

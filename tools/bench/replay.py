@@ -5,7 +5,9 @@ HIGHRES_IMU and SERVO_OUTPUT_RAW at 1 kHz, ATTITUDE_QUATERNION 250 Hz, ATT_POS_M
 300 Hz, every disturbance on: gusts, battery sag, motor mismatch, vibration, latency) flying
 the figure-eight for ``duration_s`` (600 s), every packet recorded by the product's
 :class:`~dynest.companion.recorder.TlogRecorder` on the simulated clock. It is generated
-once and cached (``~/.cache/dynest/replay``, with the vehicle's true parameters beside it).
+once and cached (``~/.cache/dynest/replay``), with the vehicle's true parameters
+(``params.yaml``) and the simulator's ground truth (``truth.npz``, every tick) beside it:
+``dynest replay flight.tlog --params params.yaml --truth truth.npz`` compares against it.
 
 Figures (``--json`` keys):
 
@@ -46,12 +48,13 @@ def generate_flight_tlog(duration_s: float, cache: str | None = None,
     from dynest.companion.recorder import TlogRecorder
     from dynest.identification.parameters import VehicleModel, save_parameters
     from dynest.tools.sim.config import SimConfig
+    from dynest.tools.sim.link.truth import TruthWriter
     from dynest.tools.sim.link.vehicle_link import VehicleLink
     from dynest.tools.sim.world import World
 
     d = _cache_dir(cache) / f"flight-{duration_s:g}s-seed{seed}"
     tlog, params = d / "flight.tlog", d / "params.yaml"
-    if tlog.is_file() and params.is_file():
+    if tlog.is_file() and params.is_file() and (d / "truth.npz").is_file():
         return tlog, params
     tmp = d.with_name(d.name + ".part")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -65,13 +68,17 @@ def generate_flight_tlog(duration_s: float, cache: str | None = None,
     link = VehicleLink(world, cfg.mavlink, unix_time_at_boot_us=UNIX0_US)
     rec = TlogRecorder(tmp, prefix="flight", max_bytes=1 << 40,
                        clock=lambda: (UNIX0_US + world.t_us) * 1e-6)
+    truth = TruthWriter(tmp)
     n = int(round(duration_s * 1e6 / world.tick_us))
     record = rec.record
+    w = world
     for _ in range(n):
-        world.step()
+        w.step()
+        truth.record(w.truth, w.imu, w.attitude, w.motor_command, w.armed, w.mode, w.mocap)
         for pkt in link.outputs():
             record(pkt, False)
     rec.close()
+    truth.close()
     save_parameters(VehicleModel.from_simulator_truth(world.lumped.to_mapping()),
                     tmp / "params.yaml")
     (tmp / rec.files[0].name).rename(tmp / "flight.tlog")

@@ -6,7 +6,9 @@
 * ``innovations.png``: per aiding source, the largest test ratio of each fusion attempt
   (``innov^2 / (gate^2 S)``; the gate is 1), rejected attempts marked;
 * ``error_spectra.png``: amplitude spectral density (Welch) of estimate - reference
-  (position, velocity) and of estimate - raw gyro (the rate's noise removed by the filters).
+  (position, velocity) and of estimate - raw gyro (the rate's noise removed by the filters);
+  with a truth file, ``truth_error_spectra.png``: of estimate - truth for the acceleration
+  (NED) and the body rate, and of raw gyro - truth for comparison.
 """
 
 from __future__ import annotations
@@ -69,8 +71,9 @@ def _axes_plot(plt, path: Path, title: str, t: np.ndarray, est: np.ndarray, labe
     plt.close(fig)
 
 
-def write_plots(res: ReplayResult, out: Path) -> dict[str, str]:
-    """Write the plots of ``res`` into ``out``; returns ``{name: path}``."""
+def write_plots(res: ReplayResult, out: Path, truth: str | None = None) -> dict[str, str]:
+    """Write the plots of ``res`` into ``out`` (``truth``: the simulator's truth.npz);
+    returns ``{name: path}``."""
     plt = _plt()
     tab = res.table
     if tab is None or not len(tab):
@@ -129,7 +132,46 @@ def write_plots(res: ReplayResult, out: Path) -> dict[str, str]:
     plt.close(fig)
     written["innovations"] = str(p)
     written.update(_spectra(plt, res, out, t, col, ref))
+    if truth:
+        written.update(_truth_spectra(plt, res, out, t, col, truth))
     return written
+
+
+def _truth_spectra(plt, res, out: Path, t, col, truth: str) -> dict[str, str]:
+    from dynest.tools.replay.compare import load_truth_npz
+
+    rec = load_truth_npz(truth)
+    tt = rec.truth_t_us * 1e-6
+    inside = (t >= tt[0]) & (t <= tt[-1])
+    if np.count_nonzero(inside) < 256:
+        return {}
+    ti = t[inside]
+    fs = 1.0 / float(np.median(np.diff(ti)))
+    series = []
+    acc = col("acc_n_m_s2", "acc_e_m_s2", "acc_d_m_s2")[inside]
+    om = col("omega_x_rad_s", "omega_y_rad_s")[inside]
+    gy = col("imu_gyro_x_rad_s", "imu_gyro_y_rad_s")[inside]
+    for j, a in enumerate("ned"):
+        e = acc[:, j] - np.interp(ti, tt, rec.truth_accel[:, j])
+        series.append((f"acc {a} - truth [m/s^2]", *_psd(e, fs)))
+    for j, a in enumerate("xy"):
+        tw = np.interp(ti, tt, rec.truth_omega[:, j])
+        series.append((f"omega {a} - truth [rad/s]", *_psd(om[:, j] - tw, fs)))
+        series.append((f"raw gyro {a} - truth [rad/s]", *_psd(gy[:, j] - tw, fs)))
+    fig, ax = plt.subplots(figsize=(11, 5))
+    for label, f, p in series:
+        ax.loglog(f[1:], np.sqrt(p[1:]), lw=0.9, label=label,
+                  ls="--" if label.startswith("raw") else "-")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("amplitude spectral density [unit / sqrt(Hz)]")
+    ax.set_title(f"{Path(res.log).name}: error spectra against truth")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    p = out / "truth_error_spectra.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return {"truth_error_spectra": str(p)}
 
 
 def _psd(x: np.ndarray, fs: float):

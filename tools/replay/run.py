@@ -133,7 +133,7 @@ def replay_log(job: ReplayJob, inputs: tuple | None = None):
         from dynest.tools.replay.plots import write_plots
 
         try:
-            res.outputs.update(write_plots(res, out))
+            res.outputs.update(write_plots(res, out, truth=job.truth))
         except DynestError as exc:  # the plot extra missing: say so, keep the rest
             res.degraded.append(str(exc))
     write_outputs(res, out, job.table_format)

@@ -75,6 +75,7 @@ def test_ardupilot_style_tlog(logs, flight, tmp_path):
     assert 0.95 * 2.9 * 400 <= res.estimates <= 3.1 * 400
     assert res.streams["GPS_RAW_INT"]["feeds"].startswith("gps")
     assert any("autopilot's own estimate" in d for d in res.degraded)
+    assert res.comparison is None  # never against the position source itself
     assert res.filter_starts == 1 and res.reboots == 0
     pos_err, vel_err = _truth_error(res, flight)
     assert pos_err < 0.01 and vel_err < 0.05  # fixes are the truth: the filters follow them

@@ -162,7 +162,9 @@ def compare(res: ReplayResult, *, truth: str | None = None, reference: str | Non
     keep = _window(table, skip_s)
     tables: dict[str, dict] = {}
     lags: dict[str, dict] = {}
-    ref = load_reference_csv(reference) if reference else res.reference
+    # the log's own autopilot estimate, unless it is the position source (circular)
+    ref = (load_reference_csv(reference) if reference
+           else res.reference if res.used.get("reference") else None)
     if ref is not None and len(ref):
         name = str(reference) if reference else (res.used.get("reference") or "autopilot")
         r = _against_reference(table, ref, keep)

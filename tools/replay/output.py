@@ -95,7 +95,9 @@ def format_summary(res: ReplayResult) -> str:
         L.append("  missing: " + ", ".join(res.missing))
     L.extend(f"  degraded: {d}" for d in res.degraded)
     if res.streams:
-        L.append("  streams in the log:")
+        L.append("  streams in the log (count, rate on the "
+                 + ("recording's clock" if res.format == "tlog" else "flight controller's clock")
+                 + ", role):")
         for name, s in res.streams.items():
             rate = f"{s['rate_hz']:g} Hz" if s.get("rate_hz") else ""
             L.append(f"    {name:<26} {s['count']:>9} {rate:>10}  {s.get('feeds') or ''}")

@@ -124,7 +124,7 @@ def replay_log(job: ReplayJob, inputs: tuple | None = None):
         from dynest.tools.replay.ulog import replay_ulog as fn
     res = fn(path, settings, filters, model, position=job.position, progress=prog)
     out = Path(job.out)
-    if job.truth or job.reference or (res.reference is not None and len(res.reference)):
+    if job.truth or job.reference or res.used.get("reference"):
         from dynest.tools.replay.compare import compare
 
         res.comparison = compare(res, truth=job.truth, reference=job.reference)

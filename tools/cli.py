@@ -4,6 +4,7 @@ Subcommands (only ones that work exist):
 
 ``dynest sim``           run the simulated quadrotor as a MAVLink2 endpoint on UDP
 ``dynest sim lumped``    print the true lumped parameters of the vehicle presets
+``dynest sim family``    the seeded vehicle family: members, their draws, config files
 ``dynest bench sim``     simulated seconds per wall second with all streams on
 ``dynest bench accuracy`` dynest vs raw / low-pass / kinematic-EKF baselines on the simulator
 ``dynest bench filters`` microseconds per filter tick, against filterpy's EKF on the same model
@@ -108,6 +109,16 @@ def host_port(text: str) -> str:
             f"expected host:port with port 1..65535 (e.g. 127.0.0.1:14550), or '' for none; "
             f"got {text!r}")
     return text
+
+
+def member_ref(text: str) -> tuple[int, int]:
+    """``SEED:K``: member K of the seeded vehicle family SEED."""
+    from dynest.tools.sim.family import parse_member_ref
+
+    try:
+        return parse_member_ref(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def preset_name(text: str) -> str:
@@ -232,6 +243,11 @@ def _load_sim_config(args: argparse.Namespace):
         import dataclasses
 
         cfg = dataclasses.replace(cfg, **overrides)
+    if getattr(args, "family_member", None) is not None:
+        from dynest.tools.sim.family import family_member
+
+        seed, k = args.family_member
+        cfg = family_member(seed, k, base=cfg).config
     if getattr(args, "preset", None) is not None or getattr(args, "trajectory", None) is not None:
         cfg = _with_choices(cfg, args)
     if getattr(args, "peer", None) is not None:
@@ -305,6 +321,45 @@ def _cmd_sim_lumped(args: argparse.Namespace) -> int:
         print(json.dumps(report, sort_keys=True))
     else:
         print(yaml.safe_dump(report, sort_keys=False, width=100), end="")
+    return 0
+
+
+def _cmd_sim_family(args: argparse.Namespace) -> int:
+    """``dynest sim family``: draw (and check) the members, print them, optionally write
+    each as a configuration file (``sim:`` section) that ``dynest sim --config`` flies."""
+    import yaml
+
+    from dynest.companion.config import to_mapping
+    from dynest.tools.sim.family import family_member
+
+    base = _load_sim_config(argparse.Namespace(config=args.config))
+    out_dir = writable_dir(args.write, "--write") if args.write else None
+    rows = []
+    for k in range(args.n):
+        m = family_member(args.seed, k, base=base)
+        row = {**m.summary(), "stability": m.stability.reason if m.stability else None,
+               "rejected": list(m.rejected),
+               "lumped": m.lumped.to_mapping()}
+        if out_dir is not None:
+            path = Path(out_dir) / f"family{args.seed}-{k}.yaml"
+            path.write_text(
+                f"# dynest sim family: member {args.seed}:{k} (dynest sim --config {path.name})\n"
+                + yaml.safe_dump({"sim": to_mapping(m.config)}, sort_keys=False),
+                encoding="utf-8")
+            row["config_file"] = str(path)
+        rows.append(row)
+    if args.json:
+        print(json.dumps({"seed": args.seed, "n": args.n, "members": rows}, sort_keys=True))
+    else:
+        for r in rows:
+            lump = r["lumped"]
+            print(f"{r['member']:>6}  {r['mass_kg']:5.2f} kg  hover {r['hover_command']:.2f}  "
+                  f"T_prop {r['motor_time_constant_s'] * 1e3:4.1f} ms  "
+                  f"delay {r['actuator_delay_s'] * 1e3:3.1f} ms  IMU {r['imu_rate_hz']:g} Hz  "
+                  f"modes {r['body_modes_hz']} Hz  wind {r['wind_mean_m_s']:.1f} "
+                  f"+- {r['wind_gust_std_m_s']:.2f} m/s  roll K {lump['roll']['K']:.3g}  "
+                  f"draws {r['attempt']}" + (f"  -> {r['config_file']}" if "config_file" in r
+                                              else ""))
     return 0
 
 
@@ -619,8 +674,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="scenario script (YAML) of faults and events, or a shipped example's name "
         "(mocap_loss, fc_reboot, heartbeat_loss, link_faults, imu_rate, gust_motor_loss)",
     )
+    p_sim.add_argument(
+        "--family-member", metavar="SEED:K", type=member_ref, dest="family_member",
+        help="fly member K of the seeded vehicle family SEED (`dynest sim family`) instead of "
+             "the configured vehicle and sensors",
+    )
     p_sim.set_defaults(func=_cmd_sim)
     sim_sub = p_sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    p_family = sim_sub.add_parser(
+        "family", help="the seeded vehicle family: each member's draw, stability check and "
+                       "true lumped parameters; --write DIR saves them as config files")
+    p_family.add_argument("--seed", type=nonneg_int, default=1, help="family seed (default 1)")
+    p_family.add_argument("--n", type=positive_int, default=12, help="members (default 12)")
+    p_family.add_argument("--json", action="store_true", help="print one JSON object")
+    p_family.add_argument("--write", metavar="DIR",
+                          help="write each member as DIR/familySEED-K.yaml (a `sim:` section)")
+    p_family.set_defaults(func=_cmd_sim_family)
     p_lumped = sim_sub.add_parser("lumped", help="print the true lumped parameters of the presets")
     p_lumped.add_argument("--preset", type=preset_name, help="one preset (default: all)")
     p_lumped.add_argument("--check", action="store_true",

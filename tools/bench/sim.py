@@ -112,7 +112,7 @@ def bench_sim(cfg, duration_s: float = 10.0) -> dict[str, Any]:
         "tick_us_p99": round(tick_samples[int(0.99 * (len(tick_samples) - 1))], 2),
         "wall_us_per_tick": round(wall_per_tick_us, 2),
         "link_us_per_tick": round(max(0.0, wall_per_tick_us - tick_median), 2),
-        "preset": cfg.vehicle.preset,
+        "preset": cfg.vehicle.name,
         "seed": cfg.seed,
         "truth_recording": False,
         "disturbances": r["disturbances"],

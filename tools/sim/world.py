@@ -64,7 +64,6 @@ from dynest.tools.sim.vehicle.lumped import (
     true_lumped_parameters,
 )
 from dynest.tools.sim.vehicle.params import GRAVITY_M_S2
-from dynest.tools.sim.vehicle.presets import get_preset
 
 __all__ = ["World", "relay_altitude_delay_s", "sim_lumped_parameters"]
 
@@ -74,7 +73,7 @@ _ZERO3 = (0.0, 0.0, 0.0)
 def sim_lumped_parameters(cfg) -> tuple[TrueLumpedParameters, str]:
     """True lumped parameters of the configured world, with the measurement paths the
     product sees (see the module docstring), and a note saying how tau is made up."""
-    p = get_preset(cfg.vehicle.preset)
+    p = cfg.vehicle.params()
     dt_s = cfg.tick_us * 1e-6
     delay_ticks = int(round(p.actuator_delay_s / dt_s))
     zoh = 0.5 * dt_s
@@ -119,7 +118,7 @@ class World:
         self.dt_s: float = self.tick_us * 1e-6
         rng_vehicle, rng_imu, rng_mocap, _rng_spare = np.random.default_rng(cfg.seed).spawn(4)
 
-        self.params = get_preset(cfg.vehicle.preset)
+        self.params = cfg.vehicle.params()
         self.vehicle = Quadrotor(self.params, cfg.vehicle, rng_vehicle)
         self.imu_model = Imu(cfg.imu, rng_imu)
         self.mocap_model = Mocap(cfg.mocap, rng_mocap)

@@ -512,7 +512,7 @@ class SimEndpoint:
         cfg = self.cfg
         return {
             "seed": int(cfg.seed),
-            "preset": cfg.vehicle.preset,
+            "preset": cfg.vehicle.name,
             "physics_rate_hz": float(cfg.physics_rate_hz),
             "start_t_us": int(w.t_us),
             "unix_time_at_boot_us": int(self.link.telemetry.unix_time_at_boot_us),

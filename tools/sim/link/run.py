@@ -40,7 +40,7 @@ async def run_sim_async(
             peer = cfg.mavlink.peer or "(none: replies to the last sender)"
             scale = "as fast as possible" if cfg.time_scale == 0 else f"x{cfg.time_scale:g}"
             print(
-                f"dynest sim: {cfg.vehicle.preset}, seed {cfg.seed}, {scale}; MAVLink2 on "
+                f"dynest sim: {cfg.vehicle.name}, seed {cfg.seed}, {scale}; MAVLink2 on "
                 f"udp {host}:{port} (system {cfg.mavlink.system_id}, autopilot component "
                 f"{cfg.mavlink.autopilot_component_id}, mocap component "
                 f"{cfg.mavlink.mocap_component_id}) -> {peer}",

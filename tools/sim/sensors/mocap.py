@@ -7,7 +7,12 @@ normalised-lerp attitude), noise is added (position: white, per axis, ``noise_st
 attitude: a body-frame rotation vector with per-axis std ``attitude_noise_std_rad``) and
 the sample is delivered ``latency_s`` later, stamped ``t_us = t_k + latency_us`` (exact,
 even when that falls between ticks) and ``t_measured_us = t_k``. A sample is dropped with
-probability ``dropout_probability`` (independent per sample). Down-sampling, e.g. to a
+probability ``dropout_probability`` (independent per sample). ``stamp_jitter_std_s``
+(0 by default) makes the stamp ``t_measured_us`` differ from the instant the pose was taken
+by white Gaussian noise (clipped to +-3 std, to less than half the period and to the
+latency, so stamps stay in order and before delivery): the camera-to-clock jitter of a real
+system, an error the product cannot see. Its draws come from a child generator spawned only
+when it is on, so the other streams are unchanged. Down-sampling, e.g. to a
 10 Hz RTK/UWB-like position source, is ``rate_hz = 10``.
 """
 
@@ -37,6 +42,7 @@ class MocapConfig:
     attitude_noise_std_rad: float = 0.001  # per body axis (rotation vector)
     dropout_probability: float = 0.0  # per sample
     phase_s: float = 0.0  # first measurement instant after t = 0, in [0, 1 / rate_hz)
+    stamp_jitter_std_s: float = 0.0  # stamp minus the true instant, white (module docstring)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 10_000.0):
@@ -51,6 +57,9 @@ class MocapConfig:
             raise ValueError(
                 f"mocap.dropout_probability must be in [0, 1), got {self.dropout_probability}"
             )
+        j = self.stamp_jitter_std_s
+        if not (math.isfinite(j) and 0.0 <= j <= 0.01):
+            raise ValueError(f"mocap.stamp_jitter_std_s must be in [0, 0.01] s, got {j}")
         if not 0.0 <= self.phase_s < 1.0 / self.rate_hz:
             raise ValueError(
                 f"mocap.phase_s must be in [0, 1/rate_hz = {1.0 / self.rate_hz:g}) s, "
@@ -81,6 +90,12 @@ class Mocap:
         self._j = _BLOCK
         self.dropped = 0
         self.superseded = 0
+        j = config.stamp_jitter_std_s
+        self._jitter_rng = rng.spawn(1)[0] if j > 0.0 else None
+        self._jitter_us = j * 1e6
+        self._jitter_max_us = min(3.0 * j * 1e6, 0.5 * self._period_us - 1.0,
+                                  float(self._lat_us))
+        self._jitter: list[float] = []
 
     def _instant(self, k: int) -> int:
         return self._phase_us + int(round(k * self._period_us))
@@ -90,6 +105,10 @@ class Mocap:
         scale = np.array([c.noise_std_m] * 3 + [c.attitude_noise_std_rad] * 3)
         self._noise = (self._rng.standard_normal((_BLOCK, 6)) * scale).tolist()
         self._uniform = self._rng.random(_BLOCK).tolist()
+        if self._jitter_rng is not None:
+            lim = max(0.0, self._jitter_max_us)
+            self._jitter = np.clip(self._jitter_rng.standard_normal(_BLOCK) * self._jitter_us,
+                                   -lim, lim).round().tolist()
         self._j = 0
 
     def _measure(self, tm: int, prev: VehicleTruth | None, cur: VehicleTruth) -> None:
@@ -97,6 +116,7 @@ class Mocap:
             self._refill()
         n = self._noise[self._j]
         drop = self._uniform[self._j] < self.config.dropout_probability
+        stamp = tm + int(self._jitter[self._j]) if self._jitter_rng is not None else tm
         self._j += 1
         if drop:
             self.dropped += 1
@@ -129,7 +149,7 @@ class Mocap:
         self._pending.append(
             MocapSample(
                 t_us=tm + self._lat_us,
-                t_measured_us=tm,
+                t_measured_us=stamp,
                 pos_ned_m=(px + n[0], py + n[1], pz + n[2]),
                 q_ned_from_body=(w / norm, x / norm, y / norm, z / norm),
             )

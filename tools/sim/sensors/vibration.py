@@ -35,7 +35,7 @@ import numpy as np
 
 from dynest.tools.sim.quat import TWO_PI
 
-__all__ = ["VibrationConfig", "VibrationModel"]
+__all__ = ["BodyModeConfig", "VibrationConfig", "VibrationModel"]
 
 _N_ROTORS = 4
 _BLOCK = 1024
@@ -47,6 +47,46 @@ def _check_vec(name: str, value: tuple[float, ...], n: int = 3) -> None:
     for v in value:
         if not math.isfinite(v) or v < 0.0:
             raise ValueError(f"{name} entries must be finite and >= 0, got {value}")
+
+
+def _check_mode(prefix: str, freq_hz: float, damping: float) -> None:
+    if not 0.1 <= freq_hz <= 200.0:
+        raise ValueError(f"{prefix}freq_hz must be in [0.1, 200], got {freq_hz}")
+    if not 0.0 < damping < 1.0:
+        raise ValueError(f"{prefix}damping must be in (0, 1) (underdamped), got {damping}")
+
+
+@dataclass(frozen=True)
+class BodyModeConfig:
+    """One further airframe mode: frequency, damping ratio, RMS per axis at the reference
+    rotor speed (accel: roll rocking on y, pitch rocking on x, heave on z; gyro x, y, z)."""
+
+    freq_hz: float = 20.0
+    damping: float = 0.05
+    accel_rms_m_s2: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    gyro_rms_rad_s: tuple[float, float, float] = (0.02, 0.02, 0.01)
+
+    def __post_init__(self) -> None:
+        _check_mode("vibration.extra_body_modes.", self.freq_hz, self.damping)
+        _check_vec("vibration.extra_body_modes.accel_rms_m_s2", self.accel_rms_m_s2)
+        _check_vec("vibration.extra_body_modes.gyro_rms_rad_s", self.gyro_rms_rad_s)
+
+
+def _mode_discretisation(freq_hz: float, damping: float, rate_hz: float):
+    """``(F, chol(Qd))`` of a unit-variance 2nd-order mode sampled at ``rate_hz``."""
+    wn = TWO_PI * freq_hz
+    zeta = damping
+    dt = 1.0 / rate_hz
+    sig = zeta * wn
+    wd = wn * math.sqrt(1.0 - zeta * zeta)
+    e = math.exp(-sig * dt)
+    c, s = math.cos(wd * dt), math.sin(wd * dt)
+    f = np.array(
+        [[e * (c + sig / wd * s), e * s / wd], [-e * wn * wn / wd * s, e * (c - sig / wd * s)]]
+    )
+    p_inf = np.diag([1.0, wn * wn])
+    qd = p_inf - f @ p_inf @ f.T
+    return f, np.linalg.cholesky(0.5 * (qd + qd.T))
 
 
 @dataclass(frozen=True)
@@ -69,6 +109,7 @@ class VibrationConfig:
     body_mode_damping: float = 0.05  # damping ratio zeta, 0 < zeta < 1
     body_mode_accel_rms_m_s2: tuple[float, float, float] = (0.2, 0.2, 0.3)
     body_mode_gyro_rms_rad_s: tuple[float, float, float] = (0.05, 0.05, 0.03)
+    extra_body_modes: tuple[BodyModeConfig, ...] = ()
 
     def __post_init__(self) -> None:
         if not (
@@ -104,14 +145,10 @@ class VibrationConfig:
                 "vibration.rotor_phase_noise_rad_sqrt_s must be in [0, 100], got "
                 f"{self.rotor_phase_noise_rad_sqrt_s}"
             )
-        if not 0.1 <= self.body_mode_freq_hz <= 200.0:
+        _check_mode("vibration.body_mode_", self.body_mode_freq_hz, self.body_mode_damping)
+        if len(self.extra_body_modes) > 4:
             raise ValueError(
-                f"vibration.body_mode_freq_hz must be in [0.1, 200], got {self.body_mode_freq_hz}"
-            )
-        if not 0.0 < self.body_mode_damping < 1.0:
-            raise ValueError(
-                "vibration.body_mode_damping must be in (0, 1) (underdamped), got "
-                f"{self.body_mode_damping}"
+                f"vibration.extra_body_modes: at most 4, got {len(self.extra_body_modes)}"
             )
 
 
@@ -125,10 +162,9 @@ class VibrationModel:
     """
 
     def __init__(self, config: VibrationConfig, rate_hz: float, rng: np.random.Generator):
-        if rate_hz < 4.0 * config.body_mode_freq_hz:
-            raise ValueError(
-                f"IMU rate {rate_hz} Hz is too low for a {config.body_mode_freq_hz} Hz body mode"
-            )
+        for fm in (config.body_mode_freq_hz, *(m.freq_hz for m in config.extra_body_modes)):
+            if rate_hz < 4.0 * fm:
+                raise ValueError(f"IMU rate {rate_hz} Hz is too low for a {fm} Hz body mode")
         self.config = config
         self._rng = rng
         self._inv_ref2 = 1.0 / config.reference_rotor_speed_rad_s**2
@@ -158,18 +194,9 @@ class VibrationModel:
         # Body mode: x'' + 2 zeta wn x' + wn^2 x = q w, scaled to unit stationary variance,
         # so P_inf = diag(1, wn^2) and the exact discrete noise is Qd = P_inf - F P_inf F^T.
         wn = TWO_PI * config.body_mode_freq_hz
-        zeta = config.body_mode_damping
         dt = 1.0 / rate_hz
-        sig = zeta * wn
-        wd = wn * math.sqrt(1.0 - zeta * zeta)
-        e = math.exp(-sig * dt)
-        c, s = math.cos(wd * dt), math.sin(wd * dt)
-        f = np.array(
-            [[e * (c + sig / wd * s), e * s / wd], [-e * wn * wn / wd * s, e * (c - sig / wd * s)]]
-        )
-        p_inf = np.diag([1.0, wn * wn])
-        qd = p_inf - f @ p_inf @ f.T
-        self._chol = np.linalg.cholesky(0.5 * (qd + qd.T))
+        f, self._chol = _mode_discretisation(config.body_mode_freq_hz,
+                                             config.body_mode_damping, rate_hz)
         self._f = tuple(f.reshape(-1).tolist())
         self._p_inf_sqrt = (1.0, wn)
         ga = config.body_mode_accel_rms_m_s2
@@ -181,6 +208,8 @@ class VibrationModel:
         self._mode_started = False
         self._drive: list[list[float]] = []
         self._k = _BLOCK
+        self._extra = _ExtraModes(config.extra_body_modes, rate_hz, rng) if (
+            config.extra_body_modes) else None
 
     def _refill(self) -> None:
         n = self._rng.standard_normal((_BLOCK, 10))
@@ -254,6 +283,14 @@ class VibrationModel:
             x[5] = f21 * x4 + f22 * x5 + e * d[5]
         g = self._mode_gain  # already divided by wn: outputs are the modal rates x' / wn
         m0, m1, m2 = x[1], x[3], x[5]
+        if self._extra is not None:
+            ea, eb, ec, ed, ee, ef = self._extra.step(excitation)
+            ax += ea
+            ay += eb
+            az += ec
+            gx += ed
+            gy += ee
+            gz += ef
         return (
             ax + g[2] * m1,
             ay + g[0] * m0,
@@ -262,3 +299,73 @@ class VibrationModel:
             gy + g[3] * m1,
             gz + g[5] * m2,
         )
+
+
+class _ExtraModes:
+    """Further body modes (:class:`BodyModeConfig`), each as the main mode: three unit-
+    variance modal coordinates, the sensors seeing the modal rates scaled to the levels."""
+
+    def __init__(self, modes: tuple[BodyModeConfig, ...], rate_hz: float,
+                 rng: np.random.Generator) -> None:
+        (self._rng,) = rng.spawn(1)
+        self._n = len(modes)
+        self._f: list[tuple[float, ...]] = []
+        self._chol: list[np.ndarray] = []
+        self._gain: list[tuple[float, ...]] = []
+        self._wn: list[float] = []
+        for m in modes:
+            f, chol = _mode_discretisation(m.freq_hz, m.damping, rate_hz)
+            wn = TWO_PI * m.freq_hz
+            self._f.append(tuple(f.reshape(-1).tolist()))
+            self._chol.append(chol)
+            ga, gg = m.accel_rms_m_s2, m.gyro_rms_rad_s
+            self._gain.append(tuple(v / wn for v in (ga[1], gg[0], ga[0], gg[1], ga[2], gg[2])))
+            self._wn.append(wn)
+        self._x = [[0.0] * 6 for _ in modes]
+        self._started = False
+        self._drive: list[list[float]] = []
+        self._k = _BLOCK
+
+    def _refill(self) -> None:
+        n = self._rng.standard_normal((_BLOCK, self._n, 3, 2))
+        d = np.empty_like(n)
+        for j, chol in enumerate(self._chol):
+            d[:, j] = n[:, j] @ chol.T
+        self._drive = d.reshape(_BLOCK, self._n * 6).tolist()
+        self._k = 0
+
+    def step(self, excitation: float) -> tuple[float, float, float, float, float, float]:
+        """One sample at ``excitation`` (mean (rotor speed / reference)^2)."""
+        if not self._started:
+            if excitation == 0.0:
+                return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            for j, x in enumerate(self._x):
+                n = self._rng.standard_normal(6).tolist()
+                for i in range(3):
+                    x[2 * i] = excitation * n[2 * i]
+                    x[2 * i + 1] = excitation * self._wn[j] * n[2 * i + 1]
+            self._started = True
+        else:
+            if self._k >= _BLOCK:
+                self._refill()
+            d = self._drive[self._k]
+            self._k += 1
+            e = excitation
+            for j, x in enumerate(self._x):
+                f11, f12, f21, f22 = self._f[j]
+                o = 6 * j
+                for i in (0, 2, 4):
+                    x0, x1 = x[i], x[i + 1]
+                    x[i] = f11 * x0 + f12 * x1 + e * d[o + i]
+                    x[i + 1] = f21 * x0 + f22 * x1 + e * d[o + i + 1]
+        ax = ay = az = gx = gy = gz = 0.0
+        for j, x in enumerate(self._x):
+            g = self._gain[j]
+            m0, m1, m2 = x[1], x[3], x[5]
+            ax += g[2] * m1
+            ay += g[0] * m0
+            az += g[4] * m2
+            gx += g[1] * m0
+            gy += g[3] * m1
+            gz += g[5] * m2
+        return (ax, ay, az, gx, gy, gz)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from dynest.tools.sim.vehicle.airframe import AirframeConfig
+from dynest.tools.sim.vehicle.params import VehicleParams
 from dynest.tools.sim.vehicle.presets import PRESETS
 
 __all__ = ["WindConfig", "BatteryConfig", "VehicleConfig"]
@@ -75,9 +77,12 @@ class VehicleConfig:
     ``gyroscopic`` switches the gyroscopic moments: rigid body omega x I omega
     (eq. moments_gyroscopic) and rotor angular momentum omega x h_r.
     ``blade_flapping`` switches the flapping moment of eq. (moments_flapping).
+    ``airframe``: an airframe given in full (:class:`.airframe.AirframeConfig`, e.g. a
+    member of the vehicle family); when set it replaces ``preset``.
     """
 
     preset: str = "small_1kg"
+    airframe: AirframeConfig | None = None
     blade_flapping: bool = True
     motor_mismatch_std: float = 0.03
     gyroscopic: bool = True
@@ -92,3 +97,14 @@ class VehicleConfig:
         m = self.motor_mismatch_std
         if not (isinstance(m, int | float) and math.isfinite(m) and 0.0 <= m <= 0.2):
             raise ValueError(f"motor_mismatch_std must be in [0, 0.2], got {m!r}")
+
+    def params(self) -> VehicleParams:
+        """The physical parameters flown: ``airframe``'s when set, else the preset's."""
+        if self.airframe is not None:
+            return self.airframe.params()
+        return PRESETS[self.preset]
+
+    @property
+    def name(self) -> str:
+        """The airframe's name (the preset's, or ``airframe.name``)."""
+        return self.airframe.name if self.airframe is not None else self.preset

@@ -50,7 +50,6 @@ from dynest.tools.sim.vehicle.battery import Battery
 from dynest.tools.sim.vehicle.config import VehicleConfig
 from dynest.tools.sim.vehicle.layout import SPIN_CCW, motor_positions_frd
 from dynest.tools.sim.vehicle.params import GRAVITY_M_S2, VehicleParams
-from dynest.tools.sim.vehicle.presets import get_preset
 from dynest.tools.sim.vehicle.wind import Wind
 
 __all__ = ["Quadrotor"]
@@ -115,8 +114,8 @@ class Quadrotor:
 
     @classmethod
     def from_config(cls, config: VehicleConfig, rng: np.random.Generator) -> Quadrotor:
-        """The airframe named by ``config.preset``."""
-        return cls(get_preset(config.preset), config, rng)
+        """The airframe of ``config`` (its ``airframe``, else the preset it names)."""
+        return cls(config.params(), config, rng)
 
     # ----------------------------------------------------------------- state management
 

@@ -22,10 +22,10 @@ from types import MappingProxyType
 
 from dynest.tools.sim.vehicle.params import GRAVITY_M_S2, VehicleParams
 
-__all__ = ["PRESETS", "get_preset"]
+__all__ = ["PRESETS", "get_preset", "airframe_from_targets"]
 
 
-def _airframe(
+def airframe_from_targets(
     *,
     mass_kg: float,
     inertia_kg_m2: tuple[float, float, float],
@@ -39,13 +39,17 @@ def _airframe(
     flapping_moment_per_m_s: float,
     **rest: float | int | str,
 ) -> VehicleParams:
-    """Solve c_r, k_rd, gamma_xy and k_f from the damping targets (module docstring)."""
+    """Solve c_r, k_rd, gamma_xy and k_f from the damping targets (module docstring);
+    ``ValueError`` when a target is not reachable with the given profile drag."""
     mu0 = math.sqrt(mass_kg * GRAVITY_M_S2 / (4.0 * k_thrust))
     c_r = (mass_kg / t_lambda_z_s - profile_drag[2]) / (4.0 * mu0)
     k_rd = (mass_kg / t_lambda_xy_s - profile_drag[0]) / (4.0 * mu0)
     gamma_xy = inertia_kg_m2[0] / t_gamma_s - 2.0 * c_r * mu0 * arm_length_m**2
     if min(c_r, k_rd, gamma_xy) < 0.0:
-        raise ValueError("damping targets not reachable with this profile drag")  # pragma: no cover
+        raise ValueError(
+            f"damping targets not reachable with this profile drag (c_r {c_r:.3g}, "
+            f"k_rd {k_rd:.3g}, gamma_xy {gamma_xy:.3g} must be >= 0)"
+        )
     return VehicleParams(
         mass_kg=mass_kg,
         inertia_kg_m2=inertia_kg_m2,
@@ -60,7 +64,7 @@ def _airframe(
     )
 
 
-_SMALL_1KG = _airframe(
+_SMALL_1KG = airframe_from_targets(
     name="small_1kg",
     mass_kg=1.0,
     inertia_kg_m2=(0.0085, 0.0085, 0.015),
@@ -87,7 +91,7 @@ _SMALL_1KG = _airframe(
     avionics_current_a=0.5,
 )
 
-_HEAVY_4KG = _airframe(
+_HEAVY_4KG = airframe_from_targets(
     name="heavy_4kg",
     mass_kg=4.0,
     inertia_kg_m2=(0.065, 0.070, 0.12),

@@ -79,3 +79,25 @@ def test_console_script_installed():
     assert exe is not None
     proc = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout.startswith("dynest ")
+
+
+def test_sim_family_writes_configs_that_sim_flies(tmp_path, capsys):
+    """`dynest sim family --write DIR` writes member files; `dynest sim --config` flies one
+    and names the member's airframe; `--family-member SEED:K` flies the same vehicle."""
+    assert main(["sim", "family", "--seed", "2", "--n", "2", "--json",
+                 "--write", str(tmp_path)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [m["member"] for m in report["members"]] == ["2:0", "2:1"]
+    path = tmp_path / "family2-1.yaml"
+    assert report["members"][1]["config_file"] == str(path)
+    for args in (["--config", str(path)], ["--family-member", "2:1"]):
+        out = tmp_path / ("run" + args[0])
+        rc = main(["sim", *args, "--duration", "0.3", "--time-scale", "0", "--peer",
+                   "127.0.0.1:9", "--out", str(out)])
+        assert rc == 0
+        assert "preset: family2-1" in (out / "truth.yaml").read_text()
+
+
+def test_family_member_flag_is_checked_while_parsing(capsys):
+    assert main(["sim", "--family-member", "two:1"]) == 2
+    assert "SEED:K" in capsys.readouterr().err

@@ -475,6 +475,16 @@ def _cmd_bench_accuracy(args: argparse.Namespace) -> int:
     from dynest.tools.bench.accuracy import bench_accuracy, format_report
 
     cfg = _load_sim_config(argparse.Namespace(config=args.config))
+    if args.family is not None:
+        from dynest.tools.bench.family import bench_family, format_family_report
+
+        result = bench_family(args.family, seed=args.seed if args.seed is not None else cfg.seed,
+                              oracle=not args.no_oracle, base_config=cfg)
+        if args.json:
+            print(json.dumps(result, sort_keys=True, default=float))
+        else:
+            print(format_family_report(result))
+        return 0
     result = bench_accuracy(
         seed=args.seed if args.seed is not None else cfg.seed,
         scenarios=("figure_eight",) if args.quick else ("figure_eight", "ramp_z"),
@@ -723,6 +733,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run without dynest's estimator (its figures are null)")
     p_bacc.add_argument("--no-sensitivity", action="store_true", dest="no_sensitivity",
                         help="skip the parameter / Q sensitivity sweep")
+    p_bacc.add_argument(
+        "--family", type=positive_int, nargs="?", const=12, metavar="N",
+        help="instead: the seeded vehicle family (--seed is the family's), N members (default "
+             "12): dynest with each member's true parameters vs the kinematic EKF and an oracle "
+             "(Q / R grid-tuned on the member's truth), 300 and 10 Hz position")
+    p_bacc.add_argument("--no-oracle", action="store_true", dest="no_oracle",
+                        help="with --family: skip the oracle grid")
     p_bacc.add_argument("--json", action="store_true", help="print one JSON object")
     p_bacc.set_defaults(func=_cmd_bench_accuracy)
     p_bflt = bench_sub.add_parser(

@@ -1,0 +1,241 @@
+"""``dynest bench accuracy --family N``: dynest against the kinematic EKF and an oracle, on a
+seeded family of vehicles (:mod:`dynest.tools.sim.family`) it was not tuned on.
+
+Per member (every disturbance on, the member's own wind, vibration, sensors and rates):
+
+1. a separate 10 s hover (:func:`~dynest.tools.bench.scenario.identified_hover_imu`): the
+   airframe mode and the per-axis IMU noise as the product measures them;
+2. the figure-eight, recorded once per position rate (300 and 10 Hz by default:
+   :func:`~dynest.tools.bench.scenario.record_scenario` with the member as base config);
+3. replayed into dynest's filters (``DynamicEstimator``, default ``FilterConfig`` at the
+   member's IMU rate) with the member's TRUE lumped parameters
+   (``sim_lumped_parameters``; parameters identified in flight are not used yet), and into the
+   kinematic EKF (default configuration) on the same data;
+4. the oracle: the same filters and model with their process noise (every ``*_psd`` of
+   ``FilterConfig``) scaled by ``ORACLE_Q_SCALES`` and the measured IMU noise (accelerometer
+   and gyro stds; the configured ones when none was measured) by ``ORACLE_R_SCALES``, a
+   3 x 3 grid tuned on that member's truth. The oracle's RMSE of each quantity is the
+   smallest over the grid (each quantity its own best point, so no single tuning need reach
+   all of them: an optimistic bound of what this structure does there). The grid holds the
+   default (1, 1), so dynest / oracle >= 1 by construction.
+
+RMSE: the mean over axes (acc, vel, pos: NED; omega: body x, y), after ``warmup_s``
+(:func:`~dynest.tools.bench.metrics.accuracy`). Ratios are dynest / kinematic and dynest /
+oracle per member and rate; aggregated as the median and the max over members.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dynest.tools.bench import metrics as M
+from dynest.tools.bench.scenario import (
+    ScenarioSpec,
+    identified_hover_imu,
+    record_scenario,
+    replay,
+)
+
+__all__ = ["bench_family", "format_family_report", "ORACLE_Q_SCALES", "ORACLE_R_SCALES",
+           "QUANTITIES"]
+
+QUANTITIES = ("acc", "omega", "vel", "pos")
+ORACLE_Q_SCALES = (0.3, 1.0, 3.0)
+ORACLE_R_SCALES = (0.5, 1.0, 2.0)
+
+
+def _rate_label(rate_hz: float) -> str:
+    return f"{rate_hz:g} Hz"
+
+
+def _scaled_noise(noise, factor: float):
+    from dynest.identification.parameters import ImuNoise
+
+    return ImuNoise(accel_std_m_s2=tuple(v * factor for v in noise.accel_std_m_s2),
+                    gyro_std_rad_s=tuple(v * factor for v in noise.gyro_std_rad_s))
+
+
+def _grid_point(model, config, q: float, r: float):
+    """``(model, config)`` with Q x ``q`` and R x ``r`` (see the module docstring)."""
+    from dynest.tools.bench.accuracy import scale_process_noise
+
+    cfg = scale_process_noise(config, q) if q != 1.0 else config
+    if r != 1.0:
+        if model.imu_noise is not None and config.use_measured_imu_noise:
+            model = dataclasses.replace(model, imu_noise=_scaled_noise(model.imu_noise, r))
+        else:
+            cfg = dataclasses.replace(cfg, accel_std_m_s2=cfg.accel_std_m_s2 * r,
+                                      gyro_std_rad_s=cfg.gyro_std_rad_s * r)
+    return model, cfg
+
+
+def _rmse(est, rec, warmup_s: float) -> dict[str, float]:
+    acc = M.accuracy(est, rec, warmup_s)
+    return {q: float(acc[q]["mean"]) for q in QUANTITIES}
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return None if not (b > 0.0 and math.isfinite(a) and math.isfinite(b)) else a / b
+
+
+def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
+                  hover_imu: bool, duration_s: float | None) -> dict[str, Any]:
+    from dynest.filters.baselines import KinematicEkf, KinematicEkfConfig
+    from dynest.filters.config import FilterConfig
+    from dynest.tools.bench.accuracy import dynest_factory
+
+    t0 = time.perf_counter()
+    cfg = member.config
+    fcfg = FilterConfig(imu_rate_hz=cfg.imu.rate_hz)
+    mode = noise = None
+    hover_info: dict[str, Any] = {"used": False}
+    if hover_imu:
+        try:
+            fit, noise, info = identified_hover_imu(cfg.seed, base_config=cfg)
+            mode = fit.mode
+            hover_info = {**info, "used": True}
+        except Exception as exc:  # noqa: BLE001 - reported, the bench goes on without
+            hover_info = {"used": False, "error": f"{type(exc).__name__}: {exc}"}
+    kin_cfg = KinematicEkfConfig()
+    per_rate: dict[str, Any] = {}
+    for rate in rates:
+        rec = record_scenario(ScenarioSpec(trajectory="figure_eight", mocap_rate_hz=float(rate),
+                                           seed=cfg.seed, duration_s=duration_s),
+                              base_config=cfg)
+        model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode, imu_noise=noise)
+        dyn = _rmse(replay(rec, dynest_factory(model, fcfg), "dynest"), rec, warmup_s)
+        kin = _rmse(replay(rec, lambda: KinematicEkf(None, kin_cfg), "kinematic_ekf"), rec,
+                    warmup_s)
+        row: dict[str, Any] = {
+            "dynest": dyn, "kinematic": kin,
+            "kinematic_ratio": {q: _ratio(dyn[q], kin[q]) for q in QUANTITIES},
+        }
+        if oracle:
+            grid = []
+            for qs in ORACLE_Q_SCALES:
+                for rs in ORACLE_R_SCALES:
+                    if qs == 1.0 and rs == 1.0:
+                        r = dyn
+                    else:
+                        m2, c2 = _grid_point(model, fcfg, qs, rs)
+                        r = _rmse(replay(rec, dynest_factory(m2, c2), "dynest"), rec, warmup_s)
+                    grid.append(((qs, rs), r))
+            best = {q: min(grid, key=lambda g, q=q: g[1][q]) for q in QUANTITIES}
+            row["oracle"] = {q: best[q][1][q] for q in QUANTITIES}
+            row["oracle_at"] = {q: {"q_scale": best[q][0][0], "r_scale": best[q][0][1]}
+                                for q in QUANTITIES}
+            row["oracle_ratio"] = {q: _ratio(dyn[q], row["oracle"][q]) for q in QUANTITIES}
+        per_rate[_rate_label(rate)] = row
+    return {
+        **member.summary(),
+        "hover_identification": hover_info,
+        "rates": per_rate,
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+
+
+def _aggregate(members: list[dict[str, Any]], rates: Sequence[float], key: str
+               ) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for rate in rates:
+        lab = _rate_label(rate)
+        out[lab] = {}
+        for q in QUANTITIES:
+            v = [m["rates"][lab][key][q] for m in members
+                 if m["rates"][lab].get(key) and m["rates"][lab][key][q] is not None]
+            out[lab][q] = ({"median": float(np.median(v)), "max": float(np.max(v)),
+                            "min": float(np.min(v))} if v else None)
+    return out
+
+
+def bench_family(n: int = 12, seed: int = 1, rates: Sequence[float] = (300.0, 10.0), *,
+                 warmup_s: float = 0.25, oracle: bool = True, hover_imu: bool = True,
+                 base_config=None, duration_s: float | None = None) -> dict[str, Any]:
+    """Run the family bench (module docstring); a JSON-ready dict. ``duration_s`` None
+    flies the whole figure-eight (plus the scenario's tail); ``base_config``: the
+    :class:`SimConfig` the members keep their other sections from."""
+    from dynest.tools.sim.family import family_member
+
+    t0 = time.perf_counter()
+    members = []
+    draw_s = 0.0
+    for k in range(n):
+        t1 = time.perf_counter()
+        m = family_member(seed, k, base=base_config)
+        draw_s += time.perf_counter() - t1
+        members.append(_bench_member(m, rates, warmup_s, oracle, hover_imu, duration_s))
+    ratios = {"kinematic_ratio": _aggregate(members, rates, "kinematic_ratio")}
+    if oracle:
+        ratios["oracle_ratio"] = _aggregate(members, rates, "oracle_ratio")
+    labels = [_rate_label(r) for r in rates]
+    out: dict[str, Any] = {
+        "family_seed": seed,
+        "family_n": n,
+        "rates_hz": [float(r) for r in rates],
+        "parameters": ("TRUE lumped parameters of each member (sim_lumped_parameters); "
+                       "parameters identified in flight are not used yet"),
+        "hover_imu": ("airframe mode and IMU noise identified from a separate 10 s hover of "
+                      "each member" if hover_imu else "not used (FilterConfig defaults)"),
+        "disturbances": ("on: each member's wind and gusts, battery sag, motor mismatch, "
+                         "blade flapping, vibration (rotor lines, body modes), IMU scale / "
+                         "misalignment / latency, mocap latency / jitter / drops, actuator delay"),
+        "oracle": (None if not oracle else
+                   f"same filters and true model, Q (every *_psd) x {list(ORACLE_Q_SCALES)} "
+                   f"and R (IMU noise stds) x {list(ORACLE_R_SCALES)}; per quantity the "
+                   f"smallest RMSE over the grid on that member's truth"),
+        "members": members,
+        "aggregate": ratios,
+        "draw_s": round(draw_s, 2),
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+    for q in QUANTITIES:
+        if oracle:
+            out[f"{q}_oracle_ratio_max"] = max(
+                ratios["oracle_ratio"][lab][q]["max"] for lab in labels
+                if ratios["oracle_ratio"][lab][q] is not None)
+        out[f"{q}_kinematic_ratio_max"] = max(
+            ratios["kinematic_ratio"][lab][q]["max"] for lab in labels
+            if ratios["kinematic_ratio"][lab][q] is not None)
+    low = _rate_label(min(rates))
+    for q in ("vel", "pos"):
+        v = ratios["kinematic_ratio"][low][q]
+        out[f"{q}_kinematic_ratio_max_{low.replace(' ', '').lower()}"] = v["max"] if v else None
+    return out
+
+
+def format_family_report(result: dict[str, Any]) -> str:
+    """The family table: per member and rate, RMSE of dynest / oracle / kinematic EKF."""
+    lines = [f"family {result['family_seed']}, {result['family_n']} members; "
+             f"{result['parameters']}; {result['hover_imu']}",
+             f"disturbances {result['disturbances']}"]
+    units = {"acc": "m/s^2", "omega": "rad/s", "vel": "m/s", "pos": "mm"}
+    scale = {"acc": 1.0, "omega": 1.0, "vel": 1.0, "pos": 1e3}
+    head = "member  rate   " + "".join(f"{q + ' [' + units[q] + ']':>26}" for q in QUANTITIES)
+    lines += ["RMSE dynest / oracle / kinematic", head]
+    for m in result["members"]:
+        for lab, row in m["rates"].items():
+            cells = []
+            for q in QUANTITIES:
+                s = scale[q]
+                o = row.get("oracle", {}).get(q)
+                cells.append(f"{row['dynest'][q] * s:8.4g} /"
+                             + (f"{o * s:7.4g}" if o is not None else "    n/a")
+                             + f" /{row['kinematic'][q] * s:7.4g}")
+            lines.append(f"{m['member']:>6}  {lab:<6}" + "".join(f"{c:>26}" for c in cells))
+    for key in ("oracle_ratio", "kinematic_ratio"):
+        agg = result["aggregate"].get(key)
+        if not agg:
+            continue
+        lines.append(f"dynest / {key.split('_')[0]}: median (max) over members")
+        for lab, by_q in agg.items():
+            lines.append(f"  {lab:<6}" + "".join(
+                f"  {q} {v['median']:.3f} ({v['max']:.3f})" for q, v in by_q.items() if v))
+    lines.append(f"wall {result['wall_s']:.0f} s (drawing and checking the members "
+                 f"{result['draw_s']:.0f} s)")
+    return "\n".join(lines)

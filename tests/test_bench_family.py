@@ -32,6 +32,7 @@ def test_keys_and_finite_figures(result):
     for who in ("dynest", "kinematic", "oracle"):
         assert all(math.isfinite(row[who][q]) and row[who][q] > 0.0 for q in QUANTITIES)
     assert "TRUE lumped parameters" in result["parameters"]
+    assert "wind gusts" in result["disturbances_on"]  # the simulator's default: on
 
 
 def test_ratios_are_the_ratios_of_the_rmse(result):

@@ -102,12 +102,16 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
             hover_info = {**info, "used": True}
         except Exception as exc:  # noqa: BLE001 - reported, the bench goes on without
             hover_info = {"used": False, "error": f"{type(exc).__name__}: {exc}"}
+    from dynest.tools.bench.accuracy import _disturbances_on
+
     kin_cfg = KinematicEkfConfig()
     per_rate: dict[str, Any] = {}
+    disturbances: list[str] = []
     for rate in rates:
         rec = record_scenario(ScenarioSpec(trajectory="figure_eight", mocap_rate_hz=float(rate),
                                            seed=cfg.seed, duration_s=duration_s),
                               base_config=cfg)
+        disturbances = _disturbances_on(rec.disturbances)
         model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode, imu_noise=noise)
         dyn = _rmse(replay(rec, dynest_factory(model, fcfg), "dynest"), rec, warmup_s)
         kin = _rmse(replay(rec, lambda: KinematicEkf(None, kin_cfg), "kinematic_ekf"), rec,
@@ -135,6 +139,7 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
     return {
         **member.summary(),
         "hover_identification": hover_info,
+        "disturbances_on": disturbances,
         "rates": per_rate,
         "wall_s": round(time.perf_counter() - t0, 2),
     }
@@ -182,9 +187,11 @@ def bench_family(n: int = 12, seed: int = 1, rates: Sequence[float] = (300.0, 10
                        "parameters identified in flight are not used yet"),
         "hover_imu": ("airframe mode and IMU noise identified from a separate 10 s hover of "
                       "each member" if hover_imu else "not used (FilterConfig defaults)"),
-        "disturbances": ("on: each member's wind and gusts, battery sag, motor mismatch, "
-                         "blade flapping, vibration (rotor lines, body modes), IMU scale / "
-                         "misalignment / latency, mocap latency / jitter / drops, actuator delay"),
+        "disturbances_on": members[0]["disturbances_on"] if members else [],
+        "disturbances_note": ("each member's own levels (wind, vibration, delays, sensor "
+                              "errors: see members[].disturbances_on and the family ranges); "
+                              "IMU scale / misalignment, mocap stamp jitter and drops are "
+                              "drawn per member too"),
         "oracle": (None if not oracle else
                    f"same filters and true model, Q (every *_psd) x {list(ORACLE_Q_SCALES)} "
                    f"and R (IMU noise stds) x {list(ORACLE_R_SCALES)}; per quantity the "
@@ -213,7 +220,8 @@ def format_family_report(result: dict[str, Any]) -> str:
     """The family table: per member and rate, RMSE of dynest / oracle / kinematic EKF."""
     lines = [f"family {result['family_seed']}, {result['family_n']} members; "
              f"{result['parameters']}; {result['hover_imu']}",
-             f"disturbances {result['disturbances']}"]
+             "disturbances on (member 0): " + ", ".join(result["disturbances_on"])
+             + f"; {result['disturbances_note']}"]
     units = {"acc": "m/s^2", "omega": "rad/s", "vel": "m/s", "pos": "mm"}
     scale = {"acc": 1.0, "omega": 1.0, "vel": 1.0, "pos": 1e3}
     head = "member  rate   " + "".join(f"{q + ' [' + units[q] + ']':>26}" for q in QUANTITIES)

@@ -45,6 +45,7 @@ BAD_BY_TYPE = {
     cli.positive_int: ["0", "-3", "2.5", "x"],
     cli.host_port: ["nonsense", "127.0.0.1:99999", "127.0.0.1:0", ":14550", "host:port"],
     cli.preset_name: ["nosuch"],
+    cli.member_ref: ["3", "a:b", "-1:2", "1:2:3", ""],
     cli.scenario_arg: ["nosuch", "/nonexistent/scenario.yaml"],
     cli.endpoint_arg: ["nonsense", "udpin:host", "udpout:127.0.0.1:0", "tcp:127.0.0.1:99999"],
     cli.imu_rate: ["50", "5000", "nan", "fast"],

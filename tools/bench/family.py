@@ -20,7 +20,7 @@ Per member (every disturbance on, the member's own wind, vibration, sensors and 
    default (1, 1), so dynest / oracle >= 1 by construction.
 
 RMSE: the mean over axes (acc, vel, pos: NED; omega: body x, y), after ``warmup_s``
-(:func:`~dynest.tools.bench.metrics.accuracy`). Ratios are dynest / kinematic and dynest /
+(:func:`~dynest.filters.metrics.accuracy`). Ratios are dynest / kinematic and dynest /
 oracle per member and rate; aggregated as the median and the max over members.
 """
 
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from dynest.tools.bench import metrics as M
+from dynest.filters import metrics as M
 from dynest.tools.bench.scenario import (
     ScenarioSpec,
     identified_hover_imu,

@@ -507,6 +507,7 @@ class _Series:
     y: NDArray
     knots: NDArray  # disturbance knots (cycle boundaries), s
     cycle: NDArray  # cycle index of each output sample
+    period_s: float  # mean period of the cycles
 
 
 def _grid_input(t_in: NDArray, u: NDArray, hold: str, t0: float, n: int, dt: float) -> NDArray:
@@ -588,7 +589,8 @@ def _time_series(t_in, u, t_out, y, bounds, hold: str, dt: float, pre_s: float,
     knots = bounds[::per_knot]
     if knots[-1] != bounds[-1]:
         knots = np.append(knots, bounds[-1])
-    return _Series(dt=dt, t0=t0, u=ug, t_out=t_out[m], y=y[m], knots=knots, cycle=cyc)
+    return _Series(dt=dt, t0=t0, u=ug, t_out=t_out[m], y=y[m], knots=knots, cycle=cyc,
+                   period_s=float((bounds[-1] - bounds[0]) / (bounds.size - 1)))
 
 
 def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
@@ -604,7 +606,7 @@ def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
     free = [i for i, k in enumerate(PARAMETERS) if k not in fixed]
     starts = [_keep_high_frequency_gain(st, fixed) for st in starts]
     lk = math.log(abs(starts[0].K))
-    w0 = 2 * math.pi / float(np.mean(np.diff(series.knots))) if series.knots.size > 1 else 0.0
+    w0 = 2 * math.pi / series.period_s
     lo = np.array([lk - 3.0, math.log(1e-4), math.log(1e-4), 0.0])[free]
     hi = np.array([lk + 3.0, math.log(100.0), math.log(100.0), _tau_limit(w0, config)])[free]
     base = _theta(starts[0])

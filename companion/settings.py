@@ -313,8 +313,11 @@ class IdentificationSettings:
     relay_h: RelayAmplitudes = field(default_factory=RelayAmplitudes)
     min_height_m: float = 0.5
     max_speed_m_s: float = 0.3
-    settle_s: float = 1.5  # position hold before each loop
-    hold_after_s: float = 1.5  # position hold after each release
+    # position hold before each loop (then the vehicle must be quiet: speed, tilt)
+    settle_s: float = 1.5
+    # position hold after each release, the class identified meanwhile (the next loop's
+    # settle holds again and checks the vehicle is quiet before its relay)
+    hold_after_s: float = 0.5
     max_flight_s: float = 120.0  # trigger to the last release, at most
     max_loop_s: float = 30.0  # one loop's experiment (settle + excitation)
     max_tilt_deg: float = 25.0

@@ -73,6 +73,20 @@ will check. A disturbed cycle (a gust) that breaks the run moves the window past
 record keeps everything and :meth:`ExperimentRecord.window` gives the part to identify
 (``skip_cycles`` relay cycles before the steady run, so start-up is still skipped).
 
+**Probe segment** (roll / pitch through body-rate setpoints, ``probe_beta``). The classified
+segment gives the closed rate loop's class and one clean point of the open-loop response
+(mixer command -> angle, from the motor outputs) at its fundamental; its higher harmonics are
+weak in the motor outputs (the rate controller smooths the relay's square wave) and in gusts
+dominated by the disturbance the relay locks onto (measured on the simulated vehicles: |G_3|
+off by 1.2-1.8x, |G_5| by 1.4-6x in the default world, the fundamental within 4 %), so the
+lag and the delay that the filters need cannot be told apart from one fundamental. Once the
+classified segment is done, the relay goes on at ``probe_beta``: another oscillation
+frequency (beta 0.3 after -0.3: about 0.7 times the first), a second clean fundamental
+(``probe_skip_cycles`` start-up cycles, then ``probe_cycles`` cycles, at most
+``probe_max_s``); the record's ``y`` / ``u`` / ``sign`` / ``relay`` stay the classified
+segment's, :attr:`ExperimentRecord.probe_switches_s` gives the probe's cycles. The envelope
+watches the probe as every other part of the excitation.
+
 **Abort** (and release at once) when: a sample leaves the :class:`SafetyEnvelope` (tilt,
 altitude or lateral excursion from the start, duration), a non-finite sample, a timestamp
 going backwards or a gap longer than ``max_sample_gap_s`` on the loop's stream, a needed
@@ -295,6 +309,13 @@ class ExperimentConfig:
     # the release's hold: where the vehicle stops from its velocity at release, assuming
     # the autopilot's position P loop (about 1 / s on ArduPilot and PX4): pos + v * this
     release_stop_s: float = 1.0
+    # roll / pitch through body-rate setpoints: once the classified segment is done, a
+    # second relay segment at this beta (None = none): the same relay, another oscillation
+    # frequency (ExperimentRecord.probe_switches_s; module docstring, "Probe segment")
+    probe_beta: float | None = None
+    probe_skip_cycles: int = 2  # start-up cycles of the probe (the new beta settling)
+    probe_cycles: int = 6  # complete cycles recorded after them
+    probe_max_s: float = 3.0  # the probe ends after this long, complete or not
 
     def __post_init__(self) -> None:
         if self.loop not in LOOPS:
@@ -344,6 +365,17 @@ class ExperimentConfig:
                                   f"injection (the setpoint's thrust), not {self.injection!r}")
         if not (math.isfinite(self.velocity_tc_s) and self.velocity_tc_s > 0):
             raise ConfigError(f"experiment.velocity_tc_s must be > 0, got {self.velocity_tc_s!r}")
+        if self.probe_beta is not None:
+            if self.injection != "rate":
+                raise ConfigError("experiment.probe_beta is for body-rate injection (the "
+                                  f"open-loop fit from the motor outputs), not {self.injection!r}")
+            if not (math.isfinite(self.probe_beta) and -1.0 < self.probe_beta < 1.0):
+                raise ConfigError(f"experiment.probe_beta must be in (-1, 1), got "
+                                  f"{self.probe_beta!r}")
+            if self.probe_skip_cycles < 0 or self.probe_cycles < 2:
+                raise ConfigError("experiment: probe_skip_cycles >= 0, probe_cycles >= 2")
+            if not (math.isfinite(self.probe_max_s) and self.probe_max_s > 0):
+                raise ConfigError(f"experiment.probe_max_s must be > 0, got {self.probe_max_s!r}")
 
     @classmethod
     def for_loop(cls, loop: str, relay: MrftConfig, **kw) -> ExperimentConfig:
@@ -470,6 +502,11 @@ class ExperimentRecord:
     # feedforward, clamped) at the stamp of each sample that set it: the lateral fit's
     # inner-loop input, a staircase
     applied_series: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    # the probe segment (rate injection; module docstring): its beta and the times (s, the
+    # stamps' clock) of its -h -> +h switches, start-up cycles included; y / u / sign and
+    # relay are the classified segment's only, the raw series above span both
+    probe_beta: float | None = None
+    probe_switches_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     def window(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
         """``(y, u, sign)`` from ``window_start`` on: the steady-cycle detection of the
@@ -545,6 +582,12 @@ class MrftExperiment:
         self._tilt: list[tuple[int, float, float]] = []  # (t_us, roll, pitch) for x / y trim
         # excitation
         self._relay: MrftBatch | None = None
+        # the probe segment: grid index of its first tick, its up-switch indices, and the
+        # classified segment's relay settings (the record's)
+        self._probe_k0: int | None = None
+        self._probe_ups: list[int] = []
+        self._main_relay_cfg: MrftConfig | None = None
+        self._main_cycles = 0
         self._y: list[float] = []
         self._u: list[float] = []
         self._sign: list[int] = []
@@ -962,7 +1005,10 @@ class MrftExperiment:
         if (c.excite_budget_s > 0 and self._k * self.dt_s >= 1.5 * c.excite_budget_s
                 and self._cycles_seen >= c.budget_min_cycles):
             return self._end_on_budget()  # no cycle end came within half the budget more
-        if self._cycles_seen >= c.max_excite_cycles:
+        if self._probe_k0 is not None:
+            if (self._k - self._probe_k0) * self.dt_s >= c.probe_max_s:
+                return self._finish()  # the probe's time is up: what it recorded is kept
+        elif self._cycles_seen >= c.max_excite_cycles:
             return self._abort(f"no {c.cycles_after_steady + 1} steady cycles in a row after "
                                f"{self._cycles_seen} relay cycles (disturbed or not periodic)",
                                safety=False)
@@ -972,6 +1018,11 @@ class MrftExperiment:
         """A -h -> +h switch (the newest sample): a cycle boundary. Update the peak band and
         look for an identifiable window."""
         c = self.config
+        if self._probe_k0 is not None:
+            self._probe_ups.append(len(self._sign) - 1)
+            if len(self._probe_ups) - 1 >= c.probe_skip_cycles + c.probe_cycles:
+                self._finish()
+            return
         self._ups.append(len(self._sign) - 1)
         self._cycles_seen = len(self._ups) - 1
         if len(self._ups) < 2:
@@ -1033,9 +1084,28 @@ class MrftExperiment:
                 return
             count += 1
         if count >= c.cycles_after_steady + 1:
-            self.phase = Phase.DONE
-            self.reason = ""
-            self._out = self._release("")
+            if c.probe_beta is not None:
+                self._start_probe()
+                return
+            self._finish()
+
+    def _finish(self) -> Release:
+        """Done: release (the excitation's end)."""
+        self.phase = Phase.DONE
+        self.reason = ""
+        self._out = self._release("")
+        return self._out
+
+    def _start_probe(self) -> None:
+        """The classified segment is complete: keep its relay settings for the record and go
+        on with the probe's beta (module docstring, "Probe segment")."""
+        assert self._relay is not None and self.config.probe_beta is not None
+        self._main_relay_cfg = self._relay_cfg
+        self._main_cycles = self._cycles_seen
+        self._probe_k0 = len(self._sign)
+        self._probe_ups = [len(self._sign) - 1]  # this -h -> +h switch starts its first cycle
+        self._relay_cfg = replace(self._relay_cfg, beta=self.config.probe_beta)
+        self._relay.config = self._relay_cfg
 
     def _command(self, u: float) -> Setpoint:
         """The setpoint for relay output ``u`` (already within +/- max_relay_amplitude)."""
@@ -1153,11 +1223,15 @@ class MrftExperiment:
                              f"({self.phase.value}{': ' + self.reason if self.reason else ''})")
         n = len(self._y)
         t_first = self._t_first or self._t0
+        k1 = n if self._probe_k0 is None else self._probe_k0  # the classified segment's end
+        probe = np.asarray(self._probe_ups, dtype=float)
         return ExperimentRecord(
-            loop=self.loop, y=np.asarray(self._y, dtype=float),
-            u=np.asarray(self._u, dtype=float), sign=np.asarray(self._sign, dtype=np.int8),
-            dt_s=self.dt_s, relay=self._relay_cfg, loop_sign=self.loop_sign, trim=self.trim,
-            reference=self.reference, t_start_us=self._t0, cycles=self._cycles_seen,
+            loop=self.loop, y=np.asarray(self._y[:k1], dtype=float),
+            u=np.asarray(self._u[:k1], dtype=float),
+            sign=np.asarray(self._sign[:k1], dtype=np.int8), dt_s=self.dt_s,
+            relay=self._main_relay_cfg or self._relay_cfg, loop_sign=self.loop_sign,
+            trim=self.trim, reference=self.reference, t_start_us=self._t0,
+            cycles=self._main_cycles if self._probe_k0 is not None else self._cycles_seen,
             steady_cycle=self._steady_at, excite_s=n * self.dt_s,
             settle_s=(self._t0 - t_first) * 1e-6,
             max_excursion=dict(self._max, reference_offset_rad=self._max_ref_off,
@@ -1169,4 +1243,6 @@ class MrftExperiment:
             gyro_series=np.asarray(self._gyro_series, dtype=float).reshape(-1, 4),
             tilt_series=np.asarray(self._tilt_series, dtype=float).reshape(-1, 3),
             budget_done=self._budget_done,
-            applied_series=np.asarray(self._applied, dtype=float).reshape(-1, 2))
+            applied_series=np.asarray(self._applied, dtype=float).reshape(-1, 2),
+            probe_beta=None if self._probe_k0 is None else self.config.probe_beta,
+            probe_switches_s=self._t0 * 1e-6 + probe * self.dt_s)

@@ -188,6 +188,8 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
     clf = classifier if classifier is not None else classifier_for(plan.classifier_kind)
     relay = dataclasses.replace(clf.relay, beta=clf.beta, h=float(plan.h), peak_noise_band=0.0)
     kw = {**_EXPERIMENT_KW.get(plan.loop, {}), **kw}
+    if plan.injection == "rate":
+        kw.setdefault("probe_beta", RATE_PROBE_BETA)
     if plan.loop in ("x", "y"):
         kw.setdefault("excite_budget_s", LATERAL_EXCITE_BUDGET_S)
         kw.setdefault("disturbance_ff_bw_rad_s", LATERAL_GUST_FF_BW_RAD_S)
@@ -207,6 +209,10 @@ FLIGHT_REFINE = {"window_only": False,
 #: stand-in (observed: false), K follows from the K / T_drag the cycles do pin (the filters
 #: are insensitive along that direction: filters/README.md, "Sensitivity")
 RATE_T_DRAG_PRIOR_S = 0.5
+#: the probe segment's beta behind a rate loop (after the classifier's -0.3: an oscillation at
+#: about 0.7 times the first frequency, a second clean fundamental for the open-loop fit;
+#: identification.experiment, "Probe segment")
+RATE_PROBE_BETA = 0.3
 #: the open-loop K / T_drag behind a rate loop is refused above this standard error (the
 #: model is then no better than none; the parameters file marks K as not observed anyway)
 RATE_GAIN_MAX_SE = 0.3
@@ -288,7 +294,7 @@ def _output_rate_hz(record, clf) -> float | None:
     return float(min(1.0 / np.median(dt), clf.sample_rate_hz))
 
 
-def _refine(record, class_model, priors=None, **config):
+def _refine(record, class_model, priors=None, fixed=None, probe=False, **config):
     """The refinement of a record, or ``(None, reason)``; ``class_model`` positive-gain;
     ``config`` overrides :data:`FLIGHT_REFINE`'s settings."""
     from dynest.identification.refine import RefineConfig, RefineError, refine_loop
@@ -296,7 +302,8 @@ def _refine(record, class_model, priors=None, **config):
     kw = dict(FLIGHT_REFINE)
     kw["config"] = RefineConfig(**{**kw["config"], **config})
     try:
-        return refine_loop(record, class_model, priors=priors, **kw), ""
+        return refine_loop(record, class_model, priors=priors, fixed=fixed, probe=probe,
+                           **kw), ""
     except (RefineError, ValueError, np.linalg.LinAlgError) as exc:
         return None, f"refinement not run: {exc}"
 
@@ -304,13 +311,32 @@ def _refine(record, class_model, priors=None, **config):
 def _refine_open_loop(record):
     """The open-loop model behind a closed rate loop, from the motor outputs (the harmonic
     fit alone: the input is no square wave, and on the simulated vehicles the time-domain
-    stage's per-cycle disturbance traded against the lag, K / T_drag off by 14 %): a free fit;
+    stage's per-cycle disturbance traded against the lag, K / T_drag off by 14 %).
+
+    With a probe segment (:data:`RATE_PROBE_BETA`): the two fundamentals alone (the higher
+    harmonics are the gusts' as much as the relay's, see the experiment's "Probe segment"),
+    ``T_drag`` held at the stand-in :data:`RATE_T_DRAG_PRIOR_S` (its pole lies below both
+    frequencies), ``K / T_drag``, ``T_prop`` and ``tau`` fitted. Without one (the probe was
+    cut short), the classified segment's harmonics: a free fit;
     where its cycles do not pin the drag pole (``T_drag w0 >> 1``, the usual case), the fit
     again with ``T_drag`` held at the free fit's value (so ``K`` carries ``K / T_drag``, what
     the cycles pin, with its standard error), then re-expressed at the stand-in
     :data:`RATE_T_DRAG_PRIOR_S` with the same ``K / T_drag``, lag and delay: the response at
     the oscillation is the fitted one, ``K`` and ``T_drag`` apart are marked not observed.
     ``(refined, "")`` or ``(None, reason)``."""
+    from dynest.identification.refine import probe_cycle_bounds_s, RefineConfig
+
+    cfg = RefineConfig(**FLIGHT_REFINE["config"])
+    if probe_cycle_bounds_s(record, cfg) is not None:
+        ref, note = _refine(record, None, fixed={"T_drag_s": RATE_T_DRAG_PRIOR_S}, probe=True,
+                            time_domain=False, max_harmonic=1)
+        if ref is None:
+            return None, note
+        if not ref.std_errors["K"] <= RATE_GAIN_MAX_SE:
+            return None, ("the motor outputs over its cycles do not pin the open-loop gain "
+                          f"(K / T_drag's standard error {ref.std_errors['K']:.0%} > "
+                          f"{RATE_GAIN_MAX_SE:.0%})")
+        return dataclasses.replace(ref, observed={**ref.observed, "K": False}), ""
     ref, note = _refine(record, None, time_domain=False)
     if ref is None:
         return None, note

@@ -73,6 +73,8 @@ __all__ = [
     "RefineError",
     "cycle_bounds_s",
     "harmonic_response",
+    "combine_responses",
+    "refine_response",
     "fit_soiptd",
     "fit_time_domain",
     "refine_series",
@@ -140,6 +142,35 @@ class HarmonicResponse:
     input_amplitude: NDArray[np.float64]  # |U_k|
     cycles: int
     rate_hz: tuple[float, float]  # input, output stream (median sample rate)
+    # explicit frequency of each point (a response combined from several relay segments,
+    # :func:`combine_responses`); None: ``w0_rad_s * harmonics``
+    frequencies: NDArray[np.float64] | None = None
+
+    @property
+    def w_rad_s(self) -> NDArray[np.float64]:
+        """The frequency of each point (rad/s)."""
+        if self.frequencies is not None:
+            return np.asarray(self.frequencies, dtype=float)
+        return self.w0_rad_s * np.asarray(self.harmonics, dtype=float)
+
+
+def combine_responses(parts) -> HarmonicResponse:
+    """One response from the responses of several relay segments of one loop (e.g. two
+    betas: two fundamentals); ``w0_rad_s`` is the highest fundamental (the delay's bound,
+    :func:`_tau_limit`, holds for every segment), ``cycles`` the sum."""
+    parts = list(parts)
+    if not parts:
+        raise RefineError("no response to combine")
+    return HarmonicResponse(
+        w0_rad_s=max(p.w0_rad_s for p in parts),
+        harmonics=tuple(k for p in parts for k in p.harmonics),
+        response=np.concatenate([p.response for p in parts]),
+        sigma_log_mag=np.concatenate([p.sigma_log_mag for p in parts]),
+        sigma_phase_rad=np.concatenate([p.sigma_phase_rad for p in parts]),
+        input_amplitude=np.concatenate([p.input_amplitude for p in parts]),
+        cycles=sum(p.cycles for p in parts),
+        rate_hz=(min(p.rate_hz[0] for p in parts), min(p.rate_hz[1] for p in parts)),
+        frequencies=np.concatenate([p.w_rad_s for p in parts]))
 
 
 @dataclass(frozen=True)
@@ -182,6 +213,7 @@ class RefinedLoop:
             "std_errors": {k: (None if not math.isfinite(v) else float(v))
                            for k, v in self.std_errors.items()},
             "harmonics": list(self.harmonics), "w0_rad_s": float(self.w0_rad_s),
+            "frequencies_rad_s": [float(w) for w in self.response.w_rad_s],
             "cycles": int(self.cycles), "chi2_reduced": float(self.chi2_reduced),
             "residual_rms": float(self.residual_rms), "input": self.input,
             "output": self.output,
@@ -437,7 +469,7 @@ def fit_soiptd(resp: HarmonicResponse, start: SoiptdModel | None = None, *,
     bad = [k for k in fixed if k not in PARAMETERS]
     if bad:
         raise ValueError(f"unknown parameters {bad}; parameters: {PARAMETERS}")
-    w = resp.w0_rad_s * np.asarray(resp.harmonics, dtype=float)
+    w = resp.w_rad_s
     lg = np.log(resp.response)
     sm, sp = resp.sigma_log_mag, resp.sigma_phase_rad
     free = [i for i, k in enumerate(PARAMETERS) if k not in fixed]
@@ -688,7 +720,6 @@ def refine_series(t_in_s: ArrayLike, u: ArrayLike, t_out_s: ArrayLike, y: ArrayL
     resp = harmonic_response(t_in_s, u, t_out_s, y, bounds_s, input_hold=input_hold,
                              input_delay_s=input_delay_s, output_delay_s=output_delay_s,
                              output_derivative=output_derivative, config=config)
-    fd = fit_soiptd(resp, class_model, config=config)
     if output_derivative or not config.time_domain:  # harmonic stage only
         series = None
     else:
@@ -697,6 +728,24 @@ def refine_series(t_in_s: ArrayLike, u: ArrayLike, t_out_s: ArrayLike, y: ArrayL
                               np.asarray(t_out_s, float) - output_delay_s,
                               np.asarray(y, float), bounds, input_hold, config.sim_dt_s,
                               config.pre_s, config.cycles_per_knot)
+    return refine_response(resp, class_model, series=series, input_name=input_name,
+                           output_name=output_name, priors=priors, config=config)
+
+
+def refine_response(resp: HarmonicResponse, class_model: SoiptdModel | None = None, *,
+                    series: _Series | None = None, fixed: dict[str, float] | None = None,
+                    input_name: str = "input", output_name: str = "output",
+                    priors: dict[str, float] | None = None,
+                    config: RefineConfig = RefineConfig()  # noqa: B008
+                    ) -> RefinedLoop:
+    """The refined model from a measured response (:func:`refine_series`' fit): the
+    harmonic fit, then (``series`` given) the time-domain one; ``fixed`` parameters are held
+    from the start (reported not observed), the others as :func:`refine_series` says."""
+    fixed0 = dict(fixed or {})
+    bad = [k for k in fixed0 if k not in PARAMETERS]
+    if bad:
+        raise ValueError(f"unknown parameters {bad}; parameters: {PARAMETERS}")
+    fd = fit_soiptd(resp, class_model, fixed=fixed0, config=config)
     starts = [fd.model] + ([class_model] if class_model is not None else [])
     prior = ({k: float(getattr(class_model, k)) for k in PARAMETERS}
              if class_model is not None else {})
@@ -712,9 +761,11 @@ def refine_series(t_in_s: ArrayLike, u: ArrayLike, t_out_s: ArrayLike, y: ArrayL
         m, se_, rms, _ = fit_time_domain(series, starts, fixed=fixed, config=config)
         return m, se_, rms
 
-    model, se, rms = fit({})
-    observed = _observed(se, config, model)
-    fixed: dict[str, float] = {}
+    fixed: dict[str, float] = dict(fixed0)
+    model, se, rms = fit(fixed)
+    observed = _observed(se, config, model, fixed)
+    for k in fixed:
+        observed[k] = False
     while True:
         # fix the worst-determined free parameter that has a prior, refit the rest
         open_ = [k for k in PARAMETERS if k not in fixed and not observed[k] and k in prior]
@@ -747,6 +798,7 @@ _AXIS = {"roll": 2, "pitch": 3, "altitude": 1}  # command_series column of the l
 def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str = "auto",
                 command_delay_s: float = 0.0, window_only: bool = True,
                 priors: dict[str, float] | None = None,
+                fixed: dict[str, float] | None = None, probe: bool = True,
                 config: RefineConfig = RefineConfig()  # noqa: B008
                 ) -> RefinedLoop:
     """The refined model of one :class:`~dynest.identification.experiment.ExperimentRecord`.
@@ -760,8 +812,12 @@ def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str =
     output series (angle, height, position minus the reference) at its own stamps. The
     cycles are the relay's steady cycles from the record's identification window
     (:func:`cycle_bounds_s`; ``window_only=False``: every cycle of the excitation, the
-    start-up skipped). ``priors``: as :func:`refine_series`. The model is in the relay's
-    positive-gain convention (``K > 0``; multiply by ``record.loop_sign`` for the loop's)."""
+    start-up skipped). ``priors``: as :func:`refine_series`; ``fixed``: as
+    :func:`refine_response`. ``probe`` (source ``"command"``): where the record has a probe
+    segment (``probe_switches_s``, another beta: :mod:`~dynest.identification.experiment`)
+    with enough cycles, its response joins the classified segment's (two oscillation
+    frequencies; the harmonic stage only). The model is in the relay's positive-gain
+    convention (``K > 0``; multiply by ``record.loop_sign`` for the loop's)."""
     if source == "auto":
         source = "relay" if record.injection in ("actuator", "attitude") else "command"
     if source not in ("relay", "command"):
@@ -787,7 +843,36 @@ def refine_loop(record, class_model: SoiptdModel | None = None, *, source: str =
         raise RefineError("the record has no motor-output (command) series")
     # applied = trim + loop_sign u: the positive-gain input is loop_sign (command - trim)
     u = record.loop_sign * cmd[:, _AXIS[record.loop]]
-    return refine_series(cmd[:, 0] * 1e-6, u, t_out, y, bounds, class_model,
-                         input_hold="samples", input_delay_s=command_delay_s,
-                         input_name="motor outputs (unmixed)", output_name="output series",
-                         priors=priors, config=config)
+    t_in = cmd[:, 0] * 1e-6
+    probe_bounds = probe_cycle_bounds_s(record, config) if probe else None
+    if probe_bounds is None:
+        if fixed:
+            resp = harmonic_response(t_in, u, t_out, y, bounds, input_hold="samples",
+                                     input_delay_s=command_delay_s, config=config)
+            return refine_response(resp, class_model, fixed=fixed, priors=priors,
+                                   input_name="motor outputs (unmixed)",
+                                   output_name="output series", config=config)
+        return refine_series(t_in, u, t_out, y, bounds, class_model,
+                             input_hold="samples", input_delay_s=command_delay_s,
+                             input_name="motor outputs (unmixed)", output_name="output series",
+                             priors=priors, config=config)
+    parts = [harmonic_response(t_in, u, t_out, y, b, input_hold="samples",
+                               input_delay_s=command_delay_s, config=config)
+             for b in (bounds, probe_bounds)]
+    return refine_response(combine_responses(parts), class_model, fixed=fixed, priors=priors,
+                           input_name="motor outputs (unmixed), two relay segments",
+                           output_name="output series", config=config)
+
+
+def probe_cycle_bounds_s(record, config: RefineConfig = RefineConfig()  # noqa: B008
+                         ) -> NDArray[np.float64] | None:
+    """The steady cycles of a record's probe segment (:func:`cycle_bounds_s` with the
+    probe's start-up skipped, ``ExperimentConfig.probe_skip_cycles`` of the record's
+    experiment being at least ``config.skip_cycles``), or None where it has too few."""
+    sw = np.asarray(getattr(record, "probe_switches_s", ()), dtype=float)
+    if sw.size < config.skip_cycles + config.min_cycles + 1:
+        return None
+    try:
+        return cycle_bounds_s(sw, config)
+    except RefineError:
+        return None

@@ -568,3 +568,67 @@ def test_drift_hold_bounds_the_relay_axis_drift_and_keeps_the_identification():
     a, b = (i.provenance.class_index for i in ids)
     assert clf.agree(a, b)  # the same class or a near-equivalent one
     assert ids[1].model.K == pytest.approx(ids[0].model.K, rel=0.1)
+
+
+def _run_rate_loop(exp: MrftExperiment, t_max_s: float = 12.0) -> None:
+    """The experiment through body-rate setpoints on a closed rate loop (first order, 20 ms,
+    5 ms delay) integrated into the roll angle, at 1 kHz."""
+    from dynest.identification.experiment import RateSetpoint
+
+    delay = [0.0] * 5
+    rate, angle, p_cmd = 0.0, 0.0, 0.0
+    for k in range(int(t_max_s * 1000)):
+        out = exp.step(_att(k * 1000, angle))
+        if isinstance(out, Release):
+            return
+        if isinstance(out, RateSetpoint):
+            p_cmd = out.body_rates_frd_rad_s[0]
+        delay.append(p_cmd)
+        rate += (delay.pop(0) - rate) * 1e-3 / 0.02
+        angle += rate * 1e-3
+
+
+def test_rate_injection_probe_segment_runs_at_another_beta_after_the_classified_one():
+    """Behind a closed rate loop the relay goes on at ``probe_beta`` once the classified
+    segment is done: a second, slower oscillation for the open-loop fit; the record's relay
+    grid is the classified segment's alone."""
+    main = MrftExperiment(_rate_config())
+    _run_rate_loop(main)
+    assert main.phase == Phase.DONE, main.reason
+    ref = main.record()
+    assert ref.probe_beta is None and ref.probe_switches_s.size == 0
+
+    exp = MrftExperiment(_rate_config(probe_beta=0.3, probe_skip_cycles=2, probe_cycles=6))
+    _run_rate_loop(exp)
+    assert exp.phase == Phase.DONE, exp.reason
+    rec = exp.record()
+    assert rec.probe_beta == 0.3 and rec.relay.beta == ref.relay.beta  # the classified beta
+    assert rec.probe_switches_s.size == 2 + 6 + 1
+    # the classified segment is the run without a probe, tick for tick
+    assert rec.y.size == ref.y.size and np.array_equal(rec.sign, ref.sign)
+    assert rec.cycles == ref.cycles
+    # the probe starts at the classified segment's last up-switch and oscillates slower
+    t_grid = rec.t_start_us * 1e-6 + np.arange(rec.y.size) * rec.dt_s
+    ups = t_grid[1:][(rec.sign[:-1] < 0) & (rec.sign[1:] > 0)]
+    assert rec.probe_switches_s[0] == pytest.approx(ups[-1])
+    p_main = float(np.median(np.diff(ups[-4:])))
+    p_probe = float(np.median(np.diff(rec.probe_switches_s[2:])))
+    assert p_probe > 1.2 * p_main
+    # the raw series span both segments
+    assert rec.output_series[-1, 0] * 1e-6 >= rec.probe_switches_s[-1] - 2 * rec.dt_s
+
+
+def test_probe_segment_ends_at_its_time_limit_and_keeps_the_classified_record():
+    exp = MrftExperiment(_rate_config(probe_beta=0.3, probe_cycles=50, probe_max_s=0.5))
+    _run_rate_loop(exp)
+    assert exp.phase == Phase.DONE and exp.reason == ""
+    rec = exp.record()
+    assert 1 <= rec.probe_switches_s.size < 50
+    assert rec.probe_switches_s[-1] - rec.probe_switches_s[0] <= 0.5 + 1e-9
+
+
+def test_probe_beta_is_validated():
+    with pytest.raises(ConfigError, match="probe_beta"):
+        _config("roll", probe_beta=0.3)  # actuator injection: no probe
+    with pytest.raises(ConfigError, match="probe_beta"):
+        _rate_config(probe_beta=1.5)

@@ -119,3 +119,36 @@ def test_a_bad_prior_is_refused():
     with pytest.raises(ValueError, match="prior"):
         refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), None,
                       input_hold="zoh", priors={"T_drag_s": -1.0}, config=cfg)
+
+
+def _point(model: SoiptdModel, w0: float, sigma: float = 0.01):
+    from dynest.identification.refine import HarmonicResponse
+
+    s = 1j * w0
+    g = model.K * np.exp(-model.tau_s * s) / ((model.T_prop_s * s + 1)
+                                               * (model.T_drag_s * s + 1) * s)
+    return HarmonicResponse(w0_rad_s=w0, harmonics=(1,), response=np.array([g]),
+                            sigma_log_mag=np.array([sigma]), sigma_phase_rad=np.array([sigma]),
+                            input_amplitude=np.array([1.0]), cycles=6, rate_hz=(200.0, 200.0))
+
+
+def test_two_fundamentals_pin_gain_lag_and_delay_where_one_cannot():
+    """Behind a rate loop only the fundamentals are clean (the probe segment's reason): one
+    fundamental cannot determine K / T_drag, T_prop and tau; the classified segment's and the
+    probe's together do, with T_drag held."""
+    from dynest.identification.refine import combine_responses, fit_soiptd, refine_response
+
+    true = SoiptdModel(146.18, 0.03, 0.25, 0.0035)
+    one = _point(true, 60.3)
+    with pytest.raises(RefineError, match="cannot determine"):
+        fit_soiptd(one, fixed={"T_drag_s": 0.25})
+    both = combine_responses([one, _point(true, 42.7)])
+    assert both.w_rad_s.tolist() == pytest.approx([60.3, 42.7])
+    assert both.w0_rad_s == pytest.approx(60.3) and both.cycles == 12
+    ref = refine_response(both, fixed={"T_drag_s": 0.25})
+    m = ref.model
+    assert m.T_drag_s == 0.25 and ref.observed["T_drag_s"] is False
+    assert m.K == pytest.approx(true.K, rel=1e-3)
+    assert m.T_prop_s == pytest.approx(true.T_prop_s, rel=1e-3)
+    assert m.tau_s == pytest.approx(true.tau_s, abs=2e-5)
+    assert ref.to_mapping()["frequencies_rad_s"] == pytest.approx([60.3, 42.7])

@@ -358,7 +358,8 @@ def test_ardupilot_sets_and_restores_guided_parameters(tmp_path):
     assert sets()[-1] == ("GUID_OPTIONS", 0.0)
     assert not loop.core.ident.inj.thrust_as_thrust
     assert loop.vlink.params.get("GUID_OPTIONS") == 0
-    loop.run(0.5)
+    _excite(loop)  # the x relay's attitude setpoints (after its own quiet window)
+    loop.run(0.3)
     loop.core.abort_identification("test")
     loop.send(loop.core.poll())
     _run_until(loop, lambda: not loop.core.ident.active, 5.0)
@@ -378,10 +379,11 @@ def test_ardupilot_roll_through_body_rates_gets_the_open_loop_model_from_motor_o
         tmp_path):
     """Stock ArduPilot takes no actuator override: the roll relay drives body-rate setpoints,
     the class is the closed rate loop's, and the open-loop model the filters need (mixer
-    command -> angle) is fitted from SERVO_OUTPUT_RAW and the attitude over the same cycles;
-    K and T_drag apart are marked not observed. Its K / T_drag came out 16 % low here (the
-    measured fundamental leads the true model's by 15 deg; the same flight on the bench rig:
-    +1 %): the tolerance states what is achieved, companion/README.md the open question."""
+    command -> angle) is fitted from SERVO_OUTPUT_RAW and the attitude at two oscillation
+    frequencies (the classified segment and the probe at another beta); K and T_drag apart
+    are marked not observed. Measured here: K / T_drag -12.5 %, T_prop -18 %, tau 0 (its
+    bound): T_drag is held at the 0.5 s stand-in (the sim's is 0.25 s), and the streams'
+    stamps put the angle ahead of the true lumped delay (companion/README.md)."""
     from dynest.tools.sim.world import sim_lumped_parameters
 
     loop = _loop(tmp_path, "ardupilot", loops=("roll",))
@@ -394,7 +396,9 @@ def test_ardupilot_roll_through_body_rates_gets_the_open_loop_model_from_motor_o
     assert out.identified.model.wn_rad_s > 0 and out.class_model is None  # closed rate loop
     true = sim_lumped_parameters(loop.sim_cfg)[0].roll
     m = out.model
-    assert m.K / m.T_drag_s == pytest.approx(true.K / true.T_drag_s, rel=0.25)
+    assert len(out.refined.response.w_rad_s) == 2  # the two segments' fundamentals
+    assert out.refined.response.w_rad_s[1] < 0.85 * out.refined.response.w_rad_s[0]
+    assert m.K / m.T_drag_s == pytest.approx(true.K / true.T_drag_s, rel=0.2)
     assert m.T_prop_s == pytest.approx(true.T_prop_s, rel=0.3)
     assert m.tau_s <= 0.5 * math.pi / out.refined.w0_rad_s  # no phase wrapped into the delay
     assert out.observed["K"] is False and out.observed["T_drag_s"] is False

@@ -25,7 +25,6 @@ the flight controller's clock, from the messages' own stamps. Input never raises
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -97,6 +96,7 @@ class ServiceCore:
         model: VehicleModel | None = None,
         load_model: bool = True,
         clock: Callable[[], float] = time.monotonic,
+        watch_model: bool = True,
     ) -> None:
         self.s = settings
         self.filters = filters
@@ -114,6 +114,8 @@ class ServiceCore:
         self.model_error: str | None = None
         self._model_path = Path(settings.parameters_file)
         self._model_checked = -math.inf
+        # look for the parameters file while none is loaded (off: replaying a log)
+        self._watch_model = watch_model
         if model is None and load_model:
             self._try_load_model(startup=True)
         self.decoder: EdgeDecoder | None = None
@@ -343,7 +345,7 @@ class ServiceCore:
         out.extend(self._origin(now))
         if self.ident is not None:
             out.extend(self.to_fc(self.ident.poll(now)))
-        if self.model is None and now - self._model_checked >= 5.0:
+        if self.model is None and self._watch_model and now - self._model_checked >= 5.0:
             self._try_load_model()
         if self._queued:
             out, self._queued = self._queued + out, []
@@ -724,71 +726,16 @@ class ServiceCore:
 
     def _write_results(self, outcomes: list, status: dict[str, Any]) -> str:
         """The identified loops, with the stored model for the others, to the parameters
-        file with their provenance (:func:`~dynest.identification.parameters.write_parameters`:
+        file with their provenance (:func:`~dynest.companion.results.write_identified`:
         atomic, the previous file kept as ``.prev``, a corrupt file never overwritten); the
         filters restart on the new model."""
-        from dynest.identification.parameters import (
-            FoiptdLoopProvenance,
-            FoiptdObserved,
-            LoopsProvenance,
-            Provenance,
-            SoiptdLoopProvenance,
-            SoiptdObserved,
-            write_parameters,
-        )
+        from dynest.companion.results import write_identified
 
-        loops = ("roll", "pitch", "altitude", "x", "y")
-        got = {o.loop: o for o in outcomes if o.ok and o.model is not None}
-        prev = self.model
-        missing = [lp for lp in loops if lp not in got]
-        if missing and prev is None:
-            raise ConfigError(f"loops {missing} not identified and no stored parameters to "
-                              "take them from: parameters file not written")
-        prov = {}
-        for lp, o in got.items():
-            pv = getattr(o.identified, "provenance", None)
-            agree = float(getattr(pv, "agreement", math.nan))
-            how = (f"class {pv.class_index}" if getattr(pv, "class_index", -1) >= 0
-                   else f"{getattr(pv, 'method', 'fit')} (no class)")
-            ref = getattr(o, "refined", None)
-            common = {"model": "class" if ref is None else "refined",
-                      "cycles": max(1, int((ref.cycles if ref is not None else 0)
-                                           or getattr(pv, "cycles_used", 0) or o.cycles or 1)),
-                      "agreement": agree if math.isfinite(agree) else None,
-                      "note": (f"{how}, period {pv.period_s:.3f} s, amplitude "
-                               f"{pv.amplitude:.3g}, {o.injection} injection"
-                               if pv is not None else o.injection)}
-            if lp in ("x", "y"):  # the drag pole lies far below the oscillation frequency
-                obs = getattr(o.identified, "observed", None) or {}
-                seen = {k: bool(obs.get(k, k != "T_s")) for k in ("K", "T_s", "tau_s")}
-                prov[lp] = FoiptdLoopProvenance(observed=FoiptdObserved(**seen), **common)
-            elif ref is not None:  # what the fit's standard errors say it pinned
-                prov[lp] = SoiptdLoopProvenance(
-                    observed=SoiptdObserved(**{k: bool(v) for k, v in ref.observed.items()}),
-                    **common)
-            else:  # a class pins K / T_drag and the response at the oscillation, not T_drag
-                prov[lp] = SoiptdLoopProvenance(observed=SoiptdObserved(T_drag_s=False),
-                                                **common)
         fc = self.fc
-        provenance = Provenance.at(
-            time.time(), vehicle_system_id=fc.system_id if fc else None,
-            autopilot_profile=fc.profile.name if fc else None, loops=LoopsProvenance(**prov))
-        kw = {lp: got[lp].model if lp in got else getattr(prev, lp) for lp in loops}
-        for lp in ("x", "y"):  # an unseen lateral drag: keep the stored one, not a stand-in
-            obs = getattr(getattr(got.get(lp), "identified", None), "observed", None) or {}
-            if lp in got and prev is not None and obs.get("T_s") is False:
-                m, t_prev = kw[lp], getattr(prev, lp).T_s
-                kw[lp] = dataclasses.replace(m, K=m.K / m.T_s * t_prev, T_s=t_prev)
-        unseen = [f"{lp}: {', '.join(p.unobserved)}" for lp, p in prov.items() if p.unobserved]
-        model = VehicleModel(**kw, hover_command=getattr(prev, "hover_command", None),
-                             airframe_mode=getattr(prev, "airframe_mode", None),
-                             imu_noise=getattr(prev, "imu_noise", None), source="identified",
-                             notes=f"identified in flight: {sorted(got)}"
-                             + (f"; from the previous file: {missing}" if missing else "")
-                             + (f"; not observed by the relay (stand-ins for control, left to "
-                                f"the filters' in-flight refinement): {'; '.join(unseen)}"
-                                if unseen else ""))
-        path = write_parameters(model, self._model_path, provenance)
+        path, model = write_identified(
+            outcomes, self.model, self._model_path, unix_time_s=time.time(),
+            vehicle_system_id=fc.system_id if fc else None,
+            autopilot_profile=fc.profile.name if fc else None)
         self.model = model
         self.model_error = None
         self._drop_estimator()

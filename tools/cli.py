@@ -17,6 +17,8 @@ Subcommands (only ones that work exist):
 ``dynest replay``        a flight log (tlog, DataFlash .bin, PX4 .ulg) or a folder of them through
                          the service's decoding edge and filters: estimates, summary, plots
 ``dynest bench replay``  replay speed against real time and against pymavlink's decoding
+``dynest identify``      the relay segments of a flight log identified offline (the product's
+                         classifier and refinement) -> a parameters file and a per-loop table
 
 Every subcommand that reads the configuration takes ``--config PATH`` (default:
 ``./config.yaml`` if present, else the built-in defaults). Input errors never print a
@@ -720,6 +722,94 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0 if res.ok else 1
 
 
+def _loop_list(text: str) -> tuple[str, ...]:
+    """``--loops roll,pitch``: a comma-separated subset of the paper's loops."""
+    from dynest.identification.plan import SEQUENCE
+
+    loops = tuple(p.strip() for p in text.split(",") if p.strip())
+    bad = [lp for lp in loops if lp not in SEQUENCE]
+    if not loops or bad:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give a comma-separated subset of {','.join(SEQUENCE)}")
+    return loops
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    """``dynest identify LOG``: exit 0 when a parameters file was written, 1 when the log gave
+    no identified loop (no relay segments, every segment refused) or the file could not be
+    written, 2 on usage / configuration errors."""
+    from dynest.companion.errors import ConfigError
+    from dynest.companion.settings import load_service_config
+    from dynest.identification.parameters import ParametersFileRefused, load_parameters
+    from dynest.tools.replay.identify import (
+        SUFFIXES,
+        chosen_segments,
+        format_report,
+        identify_log,
+        write_parameters_file,
+    )
+    from dynest.tools.replay.output import _clean, _json_default
+    from dynest.tools.replay.run import _progress_bar
+
+    cfg_path = _config_path(args.config)
+    settings, _ = load_service_config(cfg_path)
+    if not args.log:
+        raise DynestError("argument LOG: give a flight log (.tlog, .bin, .ulg)")
+    src = Path(args.log)
+    if not src.is_file():
+        raise DynestError(f"argument LOG: {src} is not a file")
+    if src.suffix.lower() not in SUFFIXES:
+        raise DynestError(f"argument LOG: {src.name}: not a log identify reads (the suffix "
+                          f"must be one of {', '.join(SUFFIXES)})")
+    out = writable_dir(args.out, "--out") if args.out else None
+    params_out = Path(args.params_out) if args.params_out else (
+        (out / "parameters.yaml") if out is not None else Path("identified-parameters.yaml"))
+    writable_dir(params_out.parent if str(params_out.parent) else Path("."), "--params-out")
+    prev = None
+    prev_path = Path(args.params) if args.params else Path(settings.parameters_file)
+    if args.params or prev_path.is_file():
+        try:
+            prev = load_parameters(prev_path)
+        except (ConfigError, OSError, ValueError) as exc:
+            raise DynestError(f"parameters file {prev_path}: {exc}") from exc
+    progress = None if args.json else _progress_bar(f"identify {src.name}")
+    res = identify_log(src, settings, refine=False if args.no_refine else None,
+                       progress=progress)
+    loops = args.loops
+    if loops:
+        res.segments = [s for s in res.segments if s.loop in loops]
+    chosen = chosen_segments(res, loops)
+    written, error = "", ""
+    if not res.segments:
+        error = ("no relay segments found in the log"
+                 + (f" for loops {', '.join(loops)}" if loops else "")
+                 + (": " + "; ".join(res.problems) if res.problems else
+                    " (no dynest identification markers and no relay-like segment in the "
+                    "data)"))
+    elif not chosen:
+        error = "no loop identified (each segment's reason is in the table)"
+    else:
+        try:
+            written = str(write_parameters_file(res, chosen, prev, params_out))
+        except ParametersFileRefused as exc:
+            error = str(exc)
+        except ConfigError as exc:
+            error = f"{exc} (give the previous parameters with --params FILE)"
+    report = format_report(res, chosen, written, error if res.segments else "")
+    summary = {**res.summary(), "parameters_file": written or None,
+               "chosen": {lp: seg.t_start_s for lp, seg in chosen.items()},
+               "error": error or None}
+    text = json.dumps(_clean(summary), indent=2, default=_json_default) + "\n"
+    if out is not None:
+        (out / "identify.txt").write_text(report, encoding="utf-8")
+        (out / "identify.json").write_text(text, encoding="utf-8")
+    print(json.dumps(_clean(summary), default=_json_default) if args.json else report,
+          end="\n" if args.json else "")
+    if error:
+        print(f"dynest identify: {error}", file=sys.stderr)
+    return 0 if written else 1
+
+
 def _cmd_bench_replay(args: argparse.Namespace) -> int:
     from dynest.tools.bench.replay import print_report, run_replay_bench
 
@@ -994,6 +1084,27 @@ def build_parser() -> argparse.ArgumentParser:
                             "(default: a local cluster of --jobs workers)")
     p_rep.add_argument("--json", action="store_true", help="print the summary as JSON")
     p_rep.set_defaults(func=_cmd_replay)
+
+    p_ident = sub.add_parser(
+        "identify", help="identify offline the relay segments of a flight log (recorded by "
+                         "`dynest run`, or by another relay test) -> a parameters file")
+    common(p_ident)
+    p_ident.add_argument("log", metavar="LOG", nargs="?", help="a log file (.tlog, .bin, .ulg)")
+    p_ident.add_argument("--params-out", metavar="FILE",
+                         help="the parameters file to write (default DIR/parameters.yaml with "
+                              "--out, else ./identified-parameters.yaml); an existing one is "
+                              "kept as FILE.prev")
+    p_ident.add_argument("--params", metavar="FILE", type=readable_file,
+                         help="where the loops the log does not identify come from (default "
+                              "service.parameters_file where it exists)")
+    p_ident.add_argument("--out", metavar="DIR",
+                         help="also write identify.txt (the table) and identify.json here")
+    p_ident.add_argument("--loops", type=_loop_list, metavar="LOOPS",
+                         help="only these loops (comma-separated: altitude,roll,pitch,x,y)")
+    p_ident.add_argument("--no-refine", action="store_true",
+                         help="class models only (skip the refinement's fit)")
+    p_ident.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p_ident.set_defaults(func=_cmd_identify)
 
     p_cfg = sub.add_parser("config", help="validate a configuration and print it with defaults")
     common(p_cfg)

@@ -41,6 +41,7 @@ from dynest.companion.samples import (
     TargetSample,
 )
 from dynest.companion.settings import IdentificationSettings
+from dynest.filters.quat import euler_from_quat
 from dynest.identification.experiment import (
     AltitudeHold,
     MrftExperiment,
@@ -56,7 +57,7 @@ from dynest.identification.plan import (
 )
 
 __all__ = ["TextAssembler", "Marker", "parse_marker", "loop_envelope", "LogSegment",
-           "ServiceSegments", "SERVICE_PREFIX", "cycle_j"]
+           "ServiceSegments", "SERVICE_PREFIX", "cycle_j", "SampleSeries", "data_segments"]
 
 SERVICE_PREFIX = "dynest: "
 _STATUSTEXT_CHUNK = 50
@@ -400,3 +401,143 @@ def cycle_j(outcome: LoopOutcome | None) -> float | None:
     import numpy as np
 
     return float(np.median([jk[a, b] for a, b in zip(classes[:-1], classes[1:], strict=True)]))
+
+
+class SampleSeries:
+    """The decoded streams the data route needs, kept as they come, flat (``now``: the log's
+    stamp of each): attitude ``(now, t_us, roll, pitch)``, height up ``(now, t_us, h)``,
+    motor-output commands ``(now, t_us, thrust, roll, pitch)``, gyro ``(now, t_us, p, q,
+    r)``."""
+
+    def __init__(self) -> None:
+        from array import array
+
+        self.att, self.pos, self.cmd, self.gyro = (array("d"), array("d"), array("d"),
+                                                   array("d"))
+
+    def on_sample(self, now: float, s: Any) -> None:
+        if isinstance(s, CommandSample):
+            self.cmd.extend((now, s.t_us, s.thrust, s.roll, s.pitch))
+        elif isinstance(s, ImuSample):
+            g = s.gyro_frd_rad_s
+            self.gyro.extend((now, s.t_us, g[0], g[1], g[2]))
+        elif isinstance(s, AttitudeSample):
+            q = s.q_ned_from_body
+            n = math.sqrt(sum(c * c for c in q))
+            if 0.5 < n < 1.5:
+                r, p, _ = euler_from_quat(tuple(c / n for c in q))
+                self.att.extend((now, s.t_us, r, p))
+        elif isinstance(s, PositionSample):
+            self.pos.extend((now, s.t_us, -float(s.pos_ned_m[2])))
+
+
+def _stream(flat: Any, width: int) -> Any:
+    """Rows sorted by FC stamp (stable), duplicates of a stamp dropped, non-finite dropped."""
+    import numpy as np
+
+    a = np.frombuffer(flat, dtype=float).reshape(-1, width) if len(flat) else np.zeros(
+        (0, width))
+    a = a[np.all(np.isfinite(a), axis=1)]
+    a = a[np.argsort(a[:, 1], kind="stable")]
+    keep = np.concatenate([[True], np.diff(a[:, 1]) > 0]) if len(a) else np.zeros(0, bool)
+    return a[keep]
+
+
+def data_segments(series: SampleSeries, *, refine: bool = True,
+                  loops: tuple[str, ...] | None = None, config: Any = None) -> list[LogSegment]:
+    """Relay-like segments of the roll, pitch and altitude inputs in the motor outputs
+    (:mod:`dynest.identification.relay_segments`), identified with the loop's classifier and
+    refinement. A loop whose streams are missing, or a run refused, is a segment with the
+    reason (no run at all: nothing for that loop)."""
+    import numpy as np
+
+    from dynest.identification.plan import classifier_for
+    from dynest.identification.relay_segments import (
+        DATA_LOOPS,
+        DetectConfig,
+        align_switches,
+        check_output,
+        find_relay_runs,
+        on_grid,
+        record_from_run,
+    )
+
+    cfg = config or DetectConfig()
+    cmd, att, pos, gyro = (_stream(series.cmd, 5), _stream(series.att, 4),
+                           _stream(series.pos, 3), _stream(series.gyro, 5))
+    out: list[LogSegment] = []
+    if len(cmd) < 10:
+        return out
+    col = {"altitude": 2, "roll": 3, "pitch": 4}
+    for loop in DATA_LOOPS:
+        if loops is not None and loop not in loops:
+            continue
+        plan0 = LoopPlan(loop, "actuator", 0.1)
+        try:
+            clf = classifier_for(plan0.classifier_kind)
+        except Exception as exc:  # noqa: BLE001 - a classifier not shipped
+            out.append(LogSegment(loop, "actuator", math.nan, float(cmd[0, 0]),
+                                  "relay detection", notes=[f"no classifier: {exc}"]))
+            continue
+        dt = 1.0 / clf.sample_rate_hz
+        ticks = np.arange(cmd[0, 1], cmd[-1, 1], dt * 1e6)
+        u = on_grid(cmd[:, 1], cmd[:, col[loop]], ticks)
+        runs = find_relay_runs(u, dt, cfg)
+        ysrc = pos if loop == "altitude" else att
+        ycol = 2 if loop == "altitude" else (2 if loop == "roll" else 3)
+        for run in runs:
+            tk = ticks[run.i0:run.i1]
+            t_s = float(np.interp(tk[0], cmd[:, 1], cmd[:, 0]))
+            t_e = float(np.interp(tk[-1], cmd[:, 1], cmd[:, 0]))
+            seg = LogSegment(loop, "actuator", run.h, t_s, "relay detection", t_end_s=t_e,
+                             fc_start_us=int(tk[0]), fc_end_us=int(tk[-1]))
+            out.append(seg)
+            seg.flight = f"{run.cycles} relay cycles, h {run.h:.3g}, trim {run.trim:.3g}"
+            if len(ysrc) < 10:
+                what = "position" if loop == "altitude" else "attitude"
+                seg.outcome = LoopOutcome(loop, "actuator", False, cycles=run.cycles,
+                                          reason=f"no {what} stream: the output of the "
+                                          "relay cannot be seen")
+                continue
+            y = on_grid(ysrc[:, 1], ysrc[:, ycol], tk, ahead=True)
+            ua = u[run.i0:run.i1]
+            sign = align_switches(np.where(ua >= run.trim, 1, -1), tk, ysrc[:, 1])
+            yd, beta, why = check_output(y, sign, run, dt, cfg)
+            if yd is None:
+                seg.outcome = LoopOutcome(loop, "actuator", False, reason=why,
+                                          cycles=run.cycles)
+                continue
+            if abs(beta - clf.beta) > cfg.beta_tolerance:
+                seg.outcome = LoopOutcome(
+                    loop, "actuator", False, cycles=run.cycles,
+                    reason=f"the relay's beta is {beta:.2f} (from its switching points); the "
+                    f"{plan0.classifier_kind} classifier is trained at {clf.beta:g}: a relay "
+                    "this build cannot classify")
+                continue
+            seg.notes.append(f"beta estimated {beta:.2f} (classifier {clf.beta:g})")
+            # the grid: the output minus its drift (in flight the drift hold moves the
+            # relay's reference, and the record is the output minus it); the raw series:
+            # minus one reference, as the experiment keeps it (the refinement models drift)
+            ref = float(np.mean(y))
+            t0, t1 = tk[0], tk[-1]
+
+            def within(a: Any, lo: float = t0, hi: float = t1) -> Any:
+                return a[(a[:, 1] >= lo) & (a[:, 1] <= hi)] if len(a) else a
+
+            yr = within(ysrc)
+            series_d = {
+                "output": np.column_stack([yr[:, 1], yr[:, ycol] - ref])
+                if len(yr) else np.zeros((0, 2)),
+                "command": within(cmd)[:, 1:5] if len(cmd) else np.zeros((0, 4)),
+                "gyro": within(gyro)[:, 1:5] if len(gyro) else np.zeros((0, 4))}
+            rec = record_from_run(loop, run, tk, yd, ua, clf.relay, dt, beta=clf.beta,
+                                  sign=sign, series=series_d,
+                                  peak_band_fraction=clf.peak_band_fraction)
+            try:
+                plan = LoopPlan(loop, "actuator", run.h)
+            except ValueError as exc:
+                seg.outcome = LoopOutcome(loop, "actuator", False, reason=str(exc))
+                continue
+            seg.outcome = identify_record(plan, rec, refine=refine)
+    out.sort(key=lambda s: s.t_start_s)
+    return out

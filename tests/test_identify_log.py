@@ -242,3 +242,24 @@ def test_cli_usage_errors_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "does not exist" in err or "is not a file" in err
     assert "--loops" in err and "Traceback" not in err
+
+
+def test_the_data_route_on_the_service_tlog_finds_the_relay_without_its_markers(
+        roll_flight, roll_offline):
+    """Relay detection (markers ignored) on the same flight: the roll run found in the motor
+    outputs, the flight's class; the class model's acceleration per command K / T_drag and
+    delay within 10 % of the flight's (measured: -3.7 % and -4.8 %; the detected run starts
+    a few cycles later and its switches are re-timed onto the output samples)."""
+    _, log, _, _ = roll_flight
+    res = identify_log(log, SETTINGS, segments="data", refine=False)
+    [seg] = res.segments
+    assert seg.found_by == "relay detection" and seg.loop == "roll" and seg.ok, seg.reason
+    live = roll_offline.segments[0].outcome
+    m, f = seg.outcome.class_model, live.class_model
+    assert seg.outcome.identified.provenance.class_index == \
+        live.identified.provenance.class_index
+    assert m.K / m.T_drag_s == pytest.approx(f.K / f.T_drag_s, rel=0.1)
+    assert m.tau_s == pytest.approx(f.tau_s, rel=0.1)
+    flight = roll_offline.segments[0]
+    assert flight.t_start_s <= seg.t_start_s < flight.t_end_s
+    assert seg.t_end_s == pytest.approx(flight.t_end_s, abs=0.2)

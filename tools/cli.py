@@ -774,7 +774,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             raise DynestError(f"parameters file {prev_path}: {exc}") from exc
     progress = None if args.json else _progress_bar(f"identify {src.name}")
     res = identify_log(src, settings, refine=False if args.no_refine else None,
-                       progress=progress)
+                       segments=args.segments, progress=progress)
     loops = args.loops
     if loops:
         res.segments = [s for s in res.segments if s.loop in loops]
@@ -1101,6 +1101,11 @@ def build_parser() -> argparse.ArgumentParser:
                          help="also write identify.txt (the table) and identify.json here")
     p_ident.add_argument("--loops", type=_loop_list, metavar="LOOPS",
                          help="only these loops (comma-separated: altitude,roll,pitch,x,y)")
+    p_ident.add_argument("--segments", choices=("auto", "markers", "data"), default="auto",
+                         help="where segments come from: auto (the service's markers where "
+                              "the log has them, else relay detection in the data), markers, "
+                              "or data (relay detection only: roll, pitch, altitude relays on "
+                              "the motor outputs)")
     p_ident.add_argument("--no-refine", action="store_true",
                          help="class models only (skip the refinement's fit)")
     p_ident.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -30,9 +30,11 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from dynest.companion.core import ServiceCore
 from dynest.companion.identify_log import (
     LogSegment,
+    SampleSeries,
     ServiceSegments,
     TextAssembler,
     cycle_j,
+    data_segments,
 )
 from dynest.companion.link.base import LinkStats
 from dynest.companion.link.codec import Codec
@@ -112,9 +114,15 @@ class IdentifyResult:
                 "wall_s": round(self.wall_s, 3)}
 
 
+SEGMENT_SOURCES = ("auto", "markers", "data")
+
+
 def identify_tlog(path: str | Path, settings: ServiceSettings, *, refine: bool | None = None,
+                  segments: str = "auto",
                   progress: Callable[[float], None] | None = None) -> IdentifyResult:
-    """The relay segments of one tlog, identified (module docstring)."""
+    """The relay segments of one tlog, identified (module docstring). ``segments``: ``auto``
+    (the service's markers where the log has them, else relay detection in the data),
+    ``markers`` or ``data`` only."""
     path = Path(path)
     res = IdentifyResult(str(path), "tlog")
     t_wall = time.perf_counter()
@@ -131,7 +139,15 @@ def identify_tlog(path: str | Path, settings: ServiceSettings, *, refine: bool |
                        clock=lambda: now[0], watch_model=False)
     runner = ServiceSegments(settings.identification,
                              position_stale_s=settings.position.stale_timeout_s, refine=refine)
-    tap = SessionTap(lambda t, s: runner.on_sample(t, s))
+    series = SampleSeries() if segments != "markers" else None
+
+    def sink(t: float, s: Any) -> None:
+        if segments != "data":
+            runner.on_sample(t, s)
+        if series is not None:
+            series.on_sample(t, s)
+
+    tap = SessionTap(sink)
     texts = TextAssembler()
     counts: Counter[str] = Counter()
     foreign_texts: Counter[str] = Counter()
@@ -203,8 +219,11 @@ def identify_tlog(path: str | Path, settings: ServiceSettings, *, refine: bool |
                 progress(min(1.0, f.tell() / size))
     for tt, full in texts.flush():
         runner.on_text(tt, full)
-    res.segments = list(runner.finish())
+    res.segments = list(runner.finish()) if segments != "data" else []
     res.markers = len(runner.markers)
+    do_refine = settings.identification.refine if refine is None else refine
+    if series is not None and (segments == "data" or not res.markers):
+        res.segments = data_segments(series, refine=do_refine)
     res.streams = dict(counts)
     if core.fc is not None:
         res.profile, res.system_id = core.fc.profile.name, core.fc.system_id
@@ -250,12 +269,13 @@ def _tlog_problems(res: IdentifyResult, stats: LinkStats, counts: Counter[str],
 
 
 def identify_log(path: str | Path, settings: ServiceSettings, *, refine: bool | None = None,
+                 segments: str = "auto",
                  progress: Callable[[float], None] | None = None) -> IdentifyResult:
     """Dispatch on the suffix (:data:`SUFFIXES`); never raises on the file's content."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix == ".tlog":
-        return identify_tlog(p, settings, refine=refine, progress=progress)
+        return identify_tlog(p, settings, refine=refine, segments=segments, progress=progress)
     res = IdentifyResult(str(p), suffix.lstrip(".") or "unknown")
     res.problems.append(f"{p.name}: not a log identify reads (the suffix must be one of "
                         f"{', '.join(SUFFIXES)})")

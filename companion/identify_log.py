@@ -415,20 +415,23 @@ class SampleSeries:
         self.att, self.pos, self.cmd, self.gyro = (array("d"), array("d"), array("d"),
                                                    array("d"))
 
-    def on_sample(self, now: float, s: Any) -> None:
+    def on_sample(self, now: float, s: Any, t_offset_us: int = 0) -> None:
+        """``t_offset_us`` is added to the sample's stamp (a reboot's clock restart moved
+        past the old boot's stamps)."""
+        t = s.t_us + t_offset_us
         if isinstance(s, CommandSample):
-            self.cmd.extend((now, s.t_us, s.thrust, s.roll, s.pitch))
+            self.cmd.extend((now, t, s.thrust, s.roll, s.pitch))
         elif isinstance(s, ImuSample):
             g = s.gyro_frd_rad_s
-            self.gyro.extend((now, s.t_us, g[0], g[1], g[2]))
+            self.gyro.extend((now, t, g[0], g[1], g[2]))
         elif isinstance(s, AttitudeSample):
             q = s.q_ned_from_body
             n = math.sqrt(sum(c * c for c in q))
             if 0.5 < n < 1.5:
                 r, p, _ = euler_from_quat(tuple(c / n for c in q))
-                self.att.extend((now, s.t_us, r, p))
+                self.att.extend((now, t, r, p))
         elif isinstance(s, PositionSample):
-            self.pos.extend((now, s.t_us, -float(s.pos_ned_m[2])))
+            self.pos.extend((now, t, -float(s.pos_ned_m[2])))
 
 
 def _stream(flat: Any, width: int) -> Any:

@@ -147,3 +147,62 @@ def test_the_data_route_identifies_a_foreign_relay_and_refuses_another_beta():
 
     got = float(re.search(r"beta is (-?[0-9.]+)", seg.reason).group(1))
     assert got == pytest.approx(-0.3, abs=0.1) and "trained at -0.8" in seg.reason
+
+
+def _dataflash_with_relay(beta: float) -> bytes:
+    """An ArduCopter-style DataFlash log of the synthetic flight: IMU 1 kHz, ATT and RCOU
+    at 250 Hz (fast attitude logging), the PWM range and motor functions in PARM; no
+    markers (a relay test dynest did not run)."""
+    from _replay_logs import DataFlashWriter
+
+    from dynest.tools.sim.vehicle.layout import mix
+
+    u, y, _ = _flight(beta)
+    w = DataFlashWriter()
+    t0 = 20_000_000
+    for n, v in (("MOT_PWM_MIN", 1000), ("MOT_PWM_MAX", 2000), ("SERVO1_FUNCTION", 33),
+                 ("SERVO2_FUNCTION", 34), ("SERVO3_FUNCTION", 35), ("SERVO4_FUNCTION", 36)):
+        w.add("PARM", t0, n, v, v)
+    for k in range(u.size):
+        t = t0 + k * 1000
+        w.add("IMU", t, 0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.81)
+        if k % 4 == 0:
+            r = float(np.degrees(y[k]))
+            w.add("ATT", t, r, r, 0.0, 0.0, 0.0, 0.0)
+            pwm = [1000.0 + 1000.0 * m for m in mix(0.5, float(u[k]), 0.0, 0.0)]
+            w.add("RCOU", t, *pwm, *([0] * 10))
+    return w.bytes()
+
+
+def test_a_dataflash_log_of_a_foreign_relay_is_identified_by_detection(tmp_path):
+    from dynest.companion.settings import service_from_mapping
+    from dynest.tools.replay.identify import identify_log
+
+    p = tmp_path / "relay.bin"
+    p.write_bytes(_dataflash_with_relay(-0.8))
+    res = identify_log(p, service_from_mapping({}), refine=False)
+    assert res.format == "dataflash" and res.profile == "ardupilot"
+    [seg] = res.segments
+    assert seg.found_by == "relay detection" and seg.loop == "roll" and seg.ok, seg.reason
+    m = seg.outcome.class_model
+    assert m.K / m.T_drag_s == pytest.approx(300.0 / 0.6, rel=0.25)
+    assert seg.h == pytest.approx(0.1, abs=0.003)
+
+
+@pytest.mark.parametrize("fmt", ["bin", "ulg"])
+def test_autopilot_logs_without_a_relay_are_a_clear_message(tmp_path, capsys, fmt):
+    from _replay_logs import dataflash_log, simulate, ulog_log
+
+    from dynest.tools.cli import main
+
+    if fmt == "ulg":
+        pytest.importorskip("pyulog")
+    f = simulate()
+    p = tmp_path / f"hover.{fmt}"
+    p.write_bytes(dataflash_log(f).bytes() if fmt == "bin" else ulog_log(f))
+    rc = main(["identify", str(p), "--out", str(tmp_path / "o")])
+    cap = capsys.readouterr()
+    assert rc == 1 and "no relay segments found" in cap.err
+    assert "Traceback" not in cap.out + cap.err
+    assert main(["identify", str(p), "--segments", "markers"]) == 1
+    assert "holds no dynest markers" in capsys.readouterr().err

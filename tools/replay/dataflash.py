@@ -59,8 +59,11 @@ def _open(path: Path):
 
 
 def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: FilterConfig,
-                     model: VehicleModel, *, position: str = "auto",
-                     progress: Callable[[float], None] | None = None) -> ReplayResult:
+                     model: VehicleModel | None, *, position: str = "auto",
+                     progress: Callable[[float], None] | None = None,
+                     runner: Callable[..., SampleRunner] = SampleRunner) -> ReplayResult:
+    """Replay one DataFlash log; ``runner(settings, filters, model)`` takes the decoded
+    samples (``dynest identify`` passes one that keeps them)."""
     path = Path(path)
     if position != "auto" and position not in DATAFLASH_POSITIONS:
         raise DynestError(f"--position {position!r}: not a position source of a DataFlash "
@@ -99,7 +102,7 @@ def replay_dataflash(path: str | Path, settings: ServiceSettings, filters: Filte
             return res
         res.counters["dataflash_bytes_skipped"] = skipped
     try:
-        return _replay(r, res, settings, filters, model, position, progress, t_wall)
+        return _replay(r, res, settings, filters, model, position, progress, t_wall, runner)
     finally:
         if tmp is not None:
             with contextlib.suppress(OSError):
@@ -129,7 +132,8 @@ def resync_dataflash(data: bytes) -> tuple[bytes, int]:
     return bytes(out), skipped + (n - i)
 
 
-def _replay(r, res, settings, filters, model, position, progress, t_wall) -> ReplayResult:
+def _replay(r, res, settings, filters, model, position, progress, t_wall,
+            runner=SampleRunner) -> ReplayResult:
     counts = {name: r.counts[i] for name, i in r.name_to_id.items() if r.counts[i]}
     present = set(counts)
     # the motors from the log's parameters
@@ -146,7 +150,7 @@ def _replay(r, res, settings, filters, model, position, progress, t_wall) -> Rep
                             "(service.pwm_min_us / pwm_max_us)")
     ps = s.position
     dec = DataFlashDecoder(om, latency_s=ps.latency_s, std_m=ps.std_m)
-    run = SampleRunner(s, filters, model)
+    run = runner(s, filters, model)
     imu_name = "IMU" if "IMU" in present else ("GYR" if {"GYR", "ACC"} <= present else None)
     src = position if position != "auto" else next(
         (p for p in DATAFLASH_POSITIONS if p in present), None)

@@ -28,6 +28,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from dynest.companion.core import ServiceCore
+from dynest.companion.errors import DynestError
 from dynest.companion.identify_log import (
     LogSegment,
     SampleSeries,
@@ -43,6 +44,7 @@ from dynest.companion.results import write_identified
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
 from dynest.identification.parameters import VehicleModel
+from dynest.tools.replay.samples import SampleRunner
 
 __all__ = ["SessionTap", "IdentifyResult", "identify_tlog", "identify_log", "SUFFIXES",
            "chosen_segments", "write_parameters_file", "format_report"]
@@ -268,6 +270,82 @@ def _tlog_problems(res: IdentifyResult, stats: LinkStats, counts: Counter[str],
             res.problems.append(f"no {need} in the log ({' / '.join(names)})")
 
 
+class _KeepingRunner(SampleRunner):
+    """The replay's sample runner without a model (no filters run), every sample also into
+    a :class:`SampleSeries` on one clock across the FC's reboots (each boot's stamps moved
+    past the last one's)."""
+
+    def __init__(self, settings: ServiceSettings, filters: FilterConfig, model: Any,
+                 series: SampleSeries) -> None:
+        super().__init__(settings, filters, None)
+        self.series = series
+        self.offset_us = 0
+        self._last_us = 0
+
+    def _keep(self, s: Any) -> None:
+        t = s.t_us + self.offset_us
+        self._last_us = max(self._last_us, t)
+        self.series.on_sample(t * 1e-6, s, self.offset_us)
+
+    def imu(self, s: Any) -> None:
+        reboots = self.counters["fc_reboot"]
+        super().imu(s)
+        if self.counters["fc_reboot"] != reboots:
+            self.offset_us = self._last_us + 1_000_000 - s.t_us
+        self._keep(s)
+
+    def outputs(self, s: Any) -> None:
+        self._keep(self.path.command(s))
+
+    def attitude(self, s: Any) -> None:
+        self._keep(s)
+
+    def position(self, s: Any) -> None:
+        self.counters["position_fixes"] += 1
+        self._keep(s)
+
+
+def identify_samples_log(path: Path, settings: ServiceSettings, kind: str, *,
+                         refine: bool | None = None,
+                         progress: Callable[[float], None] | None = None) -> IdentifyResult:
+    """A DataFlash (``kind`` dataflash) or ULog (ulog) log through its replay decoder to the
+    data route (these logs hold no service markers)."""
+    res = IdentifyResult(str(path), kind)
+    t_wall = time.perf_counter()
+    series = SampleSeries()
+    holder: list[_KeepingRunner] = []
+
+    def runner(s: ServiceSettings, f: FilterConfig, m: Any) -> _KeepingRunner:
+        holder.append(_KeepingRunner(s, f, m, series))
+        return holder[-1]
+
+    try:
+        if kind == "dataflash":
+            from dynest.tools.replay.dataflash import replay_dataflash as replay
+        else:
+            from dynest.tools.replay.ulog import replay_ulog as replay
+        rep = replay(path, settings, FilterConfig(), None, progress=progress, runner=runner)
+    except DynestError as exc:  # the ulog extra missing
+        res.problems.append(str(exc))
+        return res
+    res.problems.extend(p for p in rep.problems if not p.startswith("no estimate"))
+    res.streams = {name: int(row.get("count", 0)) for name, row in rep.streams.items()}
+    res.profile = "ardupilot" if kind == "dataflash" else "px4"
+    if holder and holder[0].counters.get("fc_reboot"):
+        res.problems.append(f"the autopilot rebooted {holder[0].counters['fc_reboot']} "
+                            "time(s) in the log: each boot's segments are on one clock here")
+    if series.att or series.cmd or series.pos:
+        res.first_stamp_s = min(a[0] for a in (series.att, series.cmd, series.pos) if a)
+    for need, arr, what in (("attitude", series.att, "ATT / vehicle_attitude"),
+                            ("actuator outputs", series.cmd, "RCOU / actuator_outputs")):
+        if not arr:
+            res.problems.append(f"no {need} in the log ({what}): no relay can be seen")
+    do_refine = settings.identification.refine if refine is None else refine
+    res.segments = data_segments(series, refine=do_refine)
+    res.wall_s = time.perf_counter() - t_wall
+    return res
+
+
 def identify_log(path: str | Path, settings: ServiceSettings, *, refine: bool | None = None,
                  segments: str = "auto",
                  progress: Callable[[float], None] | None = None) -> IdentifyResult:
@@ -276,6 +354,14 @@ def identify_log(path: str | Path, settings: ServiceSettings, *, refine: bool | 
     suffix = p.suffix.lower()
     if suffix == ".tlog":
         return identify_tlog(p, settings, refine=refine, segments=segments, progress=progress)
+    if suffix in (".bin", ".ulg"):
+        kind = "dataflash" if suffix == ".bin" else "ulog"
+        if segments == "markers":
+            res = IdentifyResult(str(p), kind)
+            res.problems.append(f"a {kind} log holds no dynest markers (the service records "
+                                "tlogs): use --segments auto or data")
+            return res
+        return identify_samples_log(p, settings, kind, refine=refine, progress=progress)
     res = IdentifyResult(str(p), suffix.lstrip(".") or "unknown")
     res.problems.append(f"{p.name}: not a log identify reads (the suffix must be one of "
                         f"{', '.join(SUFFIXES)})")

@@ -45,8 +45,11 @@ def load_pyulog():
 
 
 def replay_ulog(path: str | Path, settings: ServiceSettings, filters: FilterConfig,
-                model: VehicleModel, *, position: str = "auto",
-                progress: Callable[[float], None] | None = None) -> ReplayResult:
+                model: VehicleModel | None, *, position: str = "auto",
+                progress: Callable[[float], None] | None = None,
+                runner: Callable[..., SampleRunner] = SampleRunner) -> ReplayResult:
+    """Replay one ULog; ``runner(settings, filters, model)`` takes the decoded samples
+    (``dynest identify`` passes one that keeps them)."""
     ULog = load_pyulog()
     path = Path(path)
     if position != "auto" and position not in ULOG_POSITIONS:
@@ -101,7 +104,7 @@ def replay_ulog(path: str | Path, settings: ServiceSettings, filters: FilterConf
             t, smp = du.gps_samples(d, rej, latency_us=lat_us, std_m=ps.std_m,
                                     origin=du.ekf_origin(topics.get("vehicle_local_position")))
         streams.append(("position", t, smp))
-    run = SampleRunner(s, filters, model)
+    run = runner(s, filters, model)
     sinks = {"imu": run.imu, "outputs": run.outputs, "attitude": run.attitude,
              "position": run.position}
     if streams:

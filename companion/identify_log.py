@@ -371,7 +371,11 @@ class ServiceSegments:
                                       else f"aborted: {reason}",
                                       cycles=rec.cycles if rec is not None else 0)
             return
-        out = identify_record(plan, rec, refine=self.refine)
+        try:
+            out = identify_record(plan, rec, refine=self.refine)
+        except Exception as exc:  # noqa: BLE001 - a log must never crash the tool
+            out = LoopOutcome(plan.loop, plan.injection, False, cycles=rec.cycles,
+                              reason=f"identification failed: {exc!r}")
         if out.ok and out.model is None:  # a rate loop without its open-loop model
             out = dataclasses.replace(out, ok=False, reason=out.reason or (
                 "closed rate loop classified, the open-loop model not fitted (refinement "
@@ -541,6 +545,10 @@ def data_segments(series: SampleSeries, *, refine: bool = True,
             except ValueError as exc:
                 seg.outcome = LoopOutcome(loop, "actuator", False, reason=str(exc))
                 continue
-            seg.outcome = identify_record(plan, rec, refine=refine)
+            try:
+                seg.outcome = identify_record(plan, rec, refine=refine)
+            except Exception as exc:  # noqa: BLE001 - a log must never crash the tool
+                seg.outcome = LoopOutcome(loop, "actuator", False, cycles=run.cycles,
+                                          reason=f"identification failed: {exc!r}")
     out.sort(key=lambda s: s.t_start_s)
     return out

@@ -36,6 +36,7 @@ WORK = (
     ("dynest.tools.replay.run", "replay_log"),
     ("dynest.tools.replay.run", "replay_many"),
     ("dynest.tools.bench.replay", "run_replay_bench"),
+    ("dynest.tools.replay.identify", "identify_log"),
 )
 
 # bad values by validator; each must be refused while parsing
@@ -57,6 +58,7 @@ BAD_BY_TYPE = {
     cli.socket_path: ["", "s" * 108, "/tmp", "/proc/version", "a\0b"],
     cli.position_source: ["nosuch", "gps"],
     cli.scheduler_address: ["nonsense", "tcp://host", "host:0", "host:99999"],
+    cli.loop_list: ["yaw", "", ",", "roll,yaw"],
 }
 
 

@@ -722,7 +722,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0 if res.ok else 1
 
 
-def _loop_list(text: str) -> tuple[str, ...]:
+def loop_list(text: str) -> tuple[str, ...]:
     """``--loops roll,pitch``: a comma-separated subset of the paper's loops."""
     from dynest.identification.plan import SEQUENCE
 
@@ -753,6 +753,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     cfg_path = _config_path(args.config)
     settings, _ = load_service_config(cfg_path)
+    out = writable_dir(args.out, "--out") if args.out else None
     if not args.log:
         raise DynestError("argument LOG: give a flight log (.tlog, .bin, .ulg)")
     src = Path(args.log)
@@ -761,10 +762,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if src.suffix.lower() not in SUFFIXES:
         raise DynestError(f"argument LOG: {src.name}: not a log identify reads (the suffix "
                           f"must be one of {', '.join(SUFFIXES)})")
-    out = writable_dir(args.out, "--out") if args.out else None
     params_out = Path(args.params_out) if args.params_out else (
         (out / "parameters.yaml") if out is not None else Path("identified-parameters.yaml"))
-    writable_dir(params_out.parent if str(params_out.parent) else Path("."), "--params-out")
     prev = None
     prev_path = Path(args.params) if args.params else Path(settings.parameters_file)
     if args.params or prev_path.is_file():
@@ -1090,7 +1089,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "`dynest run`, or by another relay test) -> a parameters file")
     common(p_ident)
     p_ident.add_argument("log", metavar="LOG", nargs="?", help="a log file (.tlog, .bin, .ulg)")
-    p_ident.add_argument("--params-out", metavar="FILE",
+    p_ident.add_argument("--params-out", metavar="FILE", type=writable_file,
                          help="the parameters file to write (default DIR/parameters.yaml with "
                               "--out, else ./identified-parameters.yaml); an existing one is "
                               "kept as FILE.prev")
@@ -1099,7 +1098,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "service.parameters_file where it exists)")
     p_ident.add_argument("--out", metavar="DIR",
                          help="also write identify.txt (the table) and identify.json here")
-    p_ident.add_argument("--loops", type=_loop_list, metavar="LOOPS",
+    p_ident.add_argument("--loops", type=loop_list, metavar="LOOPS",
                          help="only these loops (comma-separated: altitude,roll,pitch,x,y)")
     p_ident.add_argument("--segments", choices=("auto", "markers", "data"), default="auto",
                          help="where segments come from: auto (the service's markers where "

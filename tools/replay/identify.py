@@ -225,7 +225,7 @@ def identify_tlog(path: str | Path, settings: ServiceSettings, *, refine: bool |
     res.markers = len(runner.markers)
     do_refine = settings.identification.refine if refine is None else refine
     if series is not None and (segments == "data" or not res.markers):
-        res.segments = data_segments(series, refine=do_refine)
+        res.segments = _detect(res, series, do_refine)
     res.streams = dict(counts)
     if core.fc is not None:
         res.profile, res.system_id = core.fc.profile.name, core.fc.system_id
@@ -268,6 +268,16 @@ def _tlog_problems(res: IdentifyResult, stats: LinkStats, counts: Counter[str],
                         ("IMU", ("HIGHRES_IMU", "SCALED_IMU", "RAW_IMU"))):
         if not any(counts.get(n) for n in names):
             res.problems.append(f"no {need} in the log ({' / '.join(names)})")
+
+
+def _detect(res: IdentifyResult, series: SampleSeries, refine: bool) -> list[LogSegment]:
+    """Relay detection; a failure on the log's data is a problem of the result, not a
+    traceback."""
+    try:
+        return data_segments(series, refine=refine)
+    except Exception as exc:  # noqa: BLE001 - a log must never crash the tool
+        res.problems.append(f"relay detection failed on this log's data: {exc!r}")
+        return []
 
 
 class _KeepingRunner(SampleRunner):
@@ -341,7 +351,7 @@ def identify_samples_log(path: Path, settings: ServiceSettings, kind: str, *,
         if not arr:
             res.problems.append(f"no {need} in the log ({what}): no relay can be seen")
     do_refine = settings.identification.refine if refine is None else refine
-    res.segments = data_segments(series, refine=do_refine)
+    res.segments = _detect(res, series, do_refine)
     res.wall_s = time.perf_counter() - t_wall
     return res
 

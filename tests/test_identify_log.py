@@ -263,3 +263,21 @@ def test_the_data_route_on_the_service_tlog_finds_the_relay_without_its_markers(
     flight = roll_offline.segments[0]
     assert flight.t_start_s <= seg.t_start_s < flight.t_end_s
     assert seg.t_end_s == pytest.approx(flight.t_end_s, abs=0.2)
+
+
+def test_a_rate_loop_behind_ardupilot_round_trips_too(tmp_path):
+    """Stock ArduPilot (the simulator's personality): roll through body-rate setpoints, its
+    probe segment, the open-loop model fitted from the motor outputs: the same model offline
+    (the experiment's configuration comes from the product's ``experiment_config``, as the
+    session's)."""
+    loop = identified_flight(tmp_path, ("roll",), "ardupilot")
+    live = loop.core.ident.outcomes[0]
+    assert live.ok and live.injection == "rate", live.reason
+    log = loop.write(tmp_path / "ap.tlog")
+    res = identify_log(log, service_from_mapping({"profile": "ardupilot"}))
+    [seg] = res.segments
+    assert seg.ok and seg.injection == "rate" and seg.h == 0.5, seg.reason
+    for name in ("K", "T_prop_s", "T_drag_s", "tau_s"):
+        assert getattr(seg.outcome.model, name) == pytest.approx(getattr(live.model, name),
+                                                                 rel=1e-12)
+    assert seg.outcome.observed == live.observed

@@ -57,6 +57,15 @@ class FilterConfig:
     # tilt error of the attitude source (rad^2/s random walk): the autopilot's attitude
     # leans toward the apparent vertical in accelerated flight; position fixes observe it
     trans_tilt_psd: float = 1e-5
+    # the same tilt error driven by the horizontal acceleration: the attitude source leans
+    # toward the apparent vertical at its accelerometer-correction gain k (rad/s per rad), a
+    # lean rate k a_h / g of correlation time tau: PSD k^2 tau (a_h / g)^2 added to
+    # trans_tilt_psd each step (rad^2/s per (a_h/g)^2). Prior: k = 0.5 rad/s (a complementary
+    # filter's typical gain), tau = 0.2 s; scaled in flight with trans_tilt_psd
+    # (adapt_tilt_noise). Measured on the family bench's 0.57 kg member: the autopilot's
+    # attitude 0.1 rad off within 0.3 s of a 4.5 m/s^2 turn, which the 1e-5 random walk
+    # alone (3 mrad per sqrt(s)) could not follow: 7 fixes gated out, one reset
+    trans_tilt_accel_psd: float = 0.05
     # -- airframe mode ---------------------------------------------------------------------
     # model the identified airframe mode (VehicleModel.airframe_mode) as a measurement
     # disturbance (filters.resonator) of the gyro x/y and of the accelerometer; no effect
@@ -86,6 +95,22 @@ class FilterConfig:
     # ``init_vel_std_m_s**2``; counted in the position status' ``reset_counter``.
     position_reset_timeout_s: float = 0.5
     position_reset_min_rejections: int = 3
+    # -- in-flight noise adaptation (filters.adaptation; issue 13 item 1) ---------------------
+    # windowed innovation covariance matching, each window NIS-tested first; frozen on a
+    # gate rejection, a position reset or a fault; every scale bounded (P stays positive
+    # definite). The tilt PSD from the horizontal position innovations, the accelerometer
+    # variances (x the measured ones) from the accelerometer innovations.
+    adapt_tilt_noise: bool = True
+    adapt_accel_noise: bool = True
+    adapt_window_s: float = 1.0  # window (fix measurement time / IMU samples)
+    adapt_min_fixes: int = 5  # fused fixes a tilt window needs
+    adapt_nis_sigmas: float = 2.0  # NIS band: 1 +- this x sqrt(2 / dof)
+    adapt_q_scale_min: float = 0.1  # trans_tilt_psd x [min, max]
+    adapt_q_scale_max: float = 1000.0
+    adapt_r_scale_min: float = 0.25  # measured accelerometer variance x [min, max]
+    adapt_r_scale_max: float = 4.0
+    accel_stuck_samples: int = 8  # identical consecutive samples: "accel_stuck", not fused
+    accel_fault_samples: int = 50  # consecutive gate rejections: "accel_rejected" fault
     # -- initial 1-sigma ------------------------------------------------------------------
     init_angle_std_rad: float = 0.05
     init_omega_std_rad_s: float = 0.1
@@ -120,6 +145,12 @@ class FilterConfig:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be None or in [0, 1] s, got {v!r}")
+        for lo, hi in (("adapt_q_scale_min", "adapt_q_scale_max"),
+                       ("adapt_r_scale_min", "adapt_r_scale_max")):
+            if not getattr(self, lo) <= 1.0 <= getattr(self, hi):
+                raise ValueError(f"{lo} must be <= 1 <= {hi}")
+        if self.accel_stuck_samples < 2:
+            raise ValueError("accel_stuck_samples must be >= 2")
         if self.max_gap_s * self.imu_rate_hz < 2.0:
             raise ValueError("max_gap_s must cover at least two nominal IMU steps")
         if self.history_s * self.imu_rate_hz < 4.0:

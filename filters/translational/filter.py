@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from dynest.filters.adaptation import AccelNoiseAdapter, AdaptationStatus, TiltNoiseAdapter
 from dynest.filters.config import FilterConfig
 from dynest.filters.discretise import StepCache
 from dynest.filters.layout import Trans
@@ -115,6 +116,13 @@ class TranslationalFilter:
         self.status_position = AidSourceStatus("position")
         self.n_acc_updates = 0
         self._models: StepCache[tuple] = StepCache()
+        # in-flight noise adaptation (filters.adaptation): hooks in set_step, fuse_accel,
+        # fuse_position; None when off
+        self.adaptation = AdaptationStatus()
+        self.tilt_adapter = (TiltNoiseAdapter(vehicle, cfg, self.adaptation)
+                             if cfg.adapt_tilt_noise else None)
+        self.accel_adapter = (AccelNoiseAdapter(self.r3_acc, cfg, self.adaptation)
+                              if cfg.adapt_accel_noise else None)
         self.dt_us = 0
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
         self.head = 0
@@ -186,6 +194,8 @@ class TranslationalFilter:
         self.dt_s = dt = m.dt_s
         self.drag = m.drag
         self.Q = m.Q
+        if self.tilt_adapter is not None:
+            self.Q = self.tilt_adapter.q_matrix(dt_us, m.Q)
         td = self.cfg.trans_dist_tau_s
         self.dt_dist = td * (1.0 - math.exp(-dt / td))
         self.thrust_int = ints
@@ -212,6 +222,12 @@ class TranslationalFilter:
         if dt_us != self.dt_us:
             self.set_step(dt_us)
         predict(self, R, u_t, a_w)
+        ta = self.tilt_adapter
+        if ta is not None and a_w is not None:  # acceleration-driven tilt noise
+            q = ta.accel_q_dt * (a_w[0] * a_w[0] + a_w[1] * a_w[1])
+            pd = self.pdiag
+            pd[Trans.TILT_N] += q
+            pd[Trans.TILT_E] += q
         h = self.head + 1
         if h == self.ring_len:
             h = 0
@@ -222,9 +238,19 @@ class TranslationalFilter:
         self.n_acc_updates = 0
 
     def fuse_accel(self, t_us: int, R, z: tuple[float, float, float]) -> int:
+        ad = self.accel_adapter
+        if ad is not None and not ad.before(z):  # a stuck sensor (filters.adaptation)
+            st = self.status_accel
+            st.timestamp_us = t_us
+            st.rejected = True
+            st.fused = False
+            return 0
         if R is not self.rows_R:  # predict wrote the rows for its R
             set_accel_rows(self, R)
-        return fuse_accel(self, t_us, z)
+        n = fuse_accel(self, t_us, z)
+        if ad is not None:
+            ad.after(self)
+        return n
 
     def end_tick(self, t_us: int) -> None:
         h = self.head
@@ -255,7 +281,10 @@ class TranslationalFilter:
         return None
 
     def fuse_position(self, t_meas_us: int, z, r: float) -> str | None:
-        return fuse_position(self, t_meas_us, z, r)
+        reason = fuse_position(self, t_meas_us, z, r)
+        if self.tilt_adapter is not None:
+            self.tilt_adapter.after_fix(self, t_meas_us, r, reason)
+        return reason
 
     def reset_position(self, z: tuple[float, float, float], var: float) -> None:
         """Set the position to a fix (first fix): cross-covariances of p zeroed."""

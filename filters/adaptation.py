@@ -18,7 +18,12 @@ with Applications to Tracking and Navigation*, 2001, Sec. 5.4):
   ``1 +- adapt_nis_sigmas sqrt(2 / dof)``; outside it, the PSD's scale is multiplied by
   the covariance-matching ratio ``sum(nu^2 - r) / sum(S - r)`` (the observed over the
   predicted prior position variance; limited to 1/4 .. 4 per window) within
-  ``adapt_q_scale_min`` .. ``adapt_q_scale_max``.
+  ``adapt_q_scale_min`` .. ``adapt_q_scale_max``, but only where the fixes can tell: when
+  the predicted prior variance is at least the fixes' own (``sum(S - r) >= sum(r)``, e.g.
+  10 Hz fixes), the scale may grow; with 300 Hz fixes the innovations are mostly the
+  fixes' noise (and stamp jitter times speed) and a larger Q fitted to them would be a
+  misfitted R (the window is then ``frozen = "position_noise_dominates"``); an NIS below
+  its band (S overstated) still lowers it.
 - **Accelerometer noise** (the measured per-axis variances, :class:`AccelNoiseAdapter`).
   Per window of ``adapt_window_s`` of IMU samples and per axis, ``r = var(nu) - mean(S - r)``
   (innovation variance about the window's mean, so a bias does not read as noise) within
@@ -83,7 +88,7 @@ class TiltNoiseAdapter:
     """Windowed covariance matching of the tilt-error PSD from the position fixes."""
 
     __slots__ = ("status", "accel_q_dt", "_cfg", "_A", "_cache", "_s", "_lo", "_hi", "_win_us", "_min_n",
-                 "_k", "_t0", "_n", "_nis", "_e", "_d", "_taint")
+                 "_k", "_t0", "_n", "_nis", "_e", "_d", "_r", "_taint")
 
     def __init__(self, vehicle: VehicleModel, cfg: FilterConfig,
                  status: AdaptationStatus) -> None:
@@ -105,7 +110,7 @@ class TiltNoiseAdapter:
     def _reset_window(self, t0: int | None) -> None:
         self._t0 = t0
         self._n = 0
-        self._nis = self._e = self._d = 0.0
+        self._nis = self._e = self._d = self._r = 0.0
         self._taint: str | None = None
 
     def _set_accel_q(self, dt_s: float) -> None:
@@ -142,6 +147,7 @@ class TiltNoiseAdapter:
             self._nis += v0 * v0 / s0 + v1 * v1 / s1
             self._e += v0 * v0 + v1 * v1 - 2.0 * r
             self._d += s0 + s1 - 2.0 * r
+            self._r += 2.0 * r
         else:
             self._taint = "position_" + reason
         if t_us - self._t0 >= self._win_us and (self._n >= self._min_n or self._taint):
@@ -159,9 +165,12 @@ class TiltNoiseAdapter:
         nis = self._nis / dof
         st.position_nis = nis
         st.frozen = None
-        if _band(nis, dof, self._k) or self._d <= 0.0:
+        if _band(nis, dof, self._k):
             return
         ratio = min(_MAX_STEP, max(1.0 / _MAX_STEP, max(self._e, 0.0) / self._d))
+        if ratio > 1.0 and self._d < self._r:  # the fixes' own noise dominates S
+            st.frozen = "position_noise_dominates"
+            return
         s = min(self._hi, max(self._lo, self._s * ratio))
         if s != self._s:
             self._s = s

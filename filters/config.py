@@ -82,6 +82,10 @@ class FilterConfig:
     # gyro_std_rad_s / accel_std_m_s2 when present; those two then only apply without one
     use_measured_imu_noise: bool = True
     position_std_m: float = 0.001  # used when the sample carries no std_m (mocap class)
+    # the model's measured position noise and stamp jitter (VehicleModel.position_noise,
+    # from a hover's fixes) replace position_std_m when present: variance
+    # std_m^2 + (stamp_jitter_std_s max_i |v_i|)^2 per fix (filters.noise)
+    use_measured_position_noise: bool = True
     # -- innovation gates (sigmas) ---------------------------------------------------------
     gyro_gate: float = 5.0
     attitude_gate: float = 5.0

@@ -37,6 +37,7 @@ from dynest.companion.samples import AttitudeSample, CommandSample, ImuSample, P
 from dynest.filters.config import FilterConfig
 from dynest.filters.delay import DelayLine
 from dynest.filters.layout import Rot, Trans
+from dynest.filters.noise import position_variance_terms
 from dynest.filters.orientation import MahonyOrientation
 from dynest.filters.quat import qexp_mul, qnormalize
 from dynest.filters.resonator import AirframeResonator
@@ -123,7 +124,7 @@ class DynamicEstimator:
         self._max_gap_us = int(round(cfg.max_gap_s * 1e6))
         self._pos_latency_us = int(round(cfg.position_latency_s * 1e6))
         self._att_max_age_us = int(round(cfg.attitude_max_age_s * 1e6))
-        self._r_pos = cfg.position_std_m**2
+        self._r_pos, self._pos_j2 = position_variance_terms(model, cfg)
         self._t_us: int | None = None
         self._t_cmd_us: int | None = None
         self._t_pos_us: int | None = None  # stamp of the last accepted fix (as received)
@@ -229,7 +230,7 @@ class DynamicEstimator:
         if (t_now is not None and t_meas <= t_now and not self._pending
                 and self._pos_initialised):  # due now, nothing queued: fused at once
             reason = self.trans.fuse_position(
-                t_meas, s.pos_ned_m, self._r_pos if std is None else std * std)
+                t_meas, s.pos_ned_m, self._pos_var(std))
             if reason is not None:
                 self.rejections[f"position_{reason}"] += 1
             return
@@ -320,12 +321,24 @@ class DynamicEstimator:
                 rot.fuse_attitude(t, q)
         return self._estimate(t, R)
 
+    def _pos_var(self, std: float | None) -> float:
+        """A fix's variance: its own std, else the measured or configured noise plus the
+        stamp jitter times the current speed (filters.noise.position_variance_terms)."""
+        if std is not None:
+            return std * std
+        j2 = self._pos_j2
+        if not j2:
+            return self._r_pos
+        _, _, _, v0, v1, v2 = self.trans.x[:6].tolist()
+        m = max(v0 * v0, v1 * v1, v2 * v2)
+        return self._r_pos + j2 * m
+
     def _fuse_due_positions(self, t_now: int) -> None:
         pend = self._pending
         trans = self.trans
         while pend and pend[0].t_us <= t_now:
             s = pend.popleft()
-            r = self._r_pos if s.std_m is None else s.std_m * s.std_m
+            r = self._pos_var(s.std_m)
             if not self._pos_initialised:
                 # first fix: start the position there (moved to now with the velocity)
                 dt = (t_now - s.t_us) * 1e-6

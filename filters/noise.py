@@ -14,7 +14,7 @@ from __future__ import annotations
 from dynest.filters.config import FilterConfig
 from dynest.identification.parameters import VehicleModel
 
-__all__ = ["gyro_variances", "accel_variances"]
+__all__ = ["gyro_variances", "accel_variances", "position_variance_terms"]
 
 
 def gyro_variances(vehicle: VehicleModel, cfg: FilterConfig) -> tuple[float, float]:
@@ -34,3 +34,14 @@ def accel_variances(vehicle: VehicleModel, cfg: FilterConfig) -> tuple[float, fl
         return (a[0] ** 2, a[1] ** 2, a[2] ** 2)
     r = cfg.accel_std_m_s2**2
     return (r, r, r)
+
+
+def position_variance_terms(vehicle: VehicleModel, cfg: FilterConfig) -> tuple[float, float]:
+    """``(r0, j2)``: a fix that states no std gets the variance ``r0 + j2 max_i v_i^2``
+    (m^2; ``v`` the filter's NED velocity): the measured position noise and stamp jitter
+    (``VehicleModel.position_noise``, from a hover) when present and
+    ``FilterConfig.use_measured_position_noise`` is on, else ``position_std_m^2`` and 0."""
+    n = vehicle.position_noise
+    if n is not None and cfg.use_measured_position_noise:
+        return n.std_m**2, n.stamp_jitter_std_s**2
+    return cfg.position_std_m**2, 0.0

@@ -15,6 +15,8 @@ from::
                                   # optional: the low-frequency airframe vibration mode
     imu_noise: {accel_std_m_s2: [x, y, z], gyro_std_rad_s: [x, y, z]}
                                   # optional: the IMU's noise per axis, measured at hover
+    position_noise: {std_m: ..., stamp_jitter_std_s: ...}
+                                  # optional: the position source's noise, measured at hover
     provenance:                   # optional: where identified parameters came from
       date: "2025-06-01T12:00:00+00:00"     # ISO-8601 with a UTC offset
       vehicle_system_id: 1
@@ -71,6 +73,7 @@ __all__ = [
     "FoiptdModel",
     "AirframeMode",
     "ImuNoise",
+    "PositionNoise",
     "VehicleModel",
     "SoiptdObserved",
     "FoiptdObserved",
@@ -179,6 +182,27 @@ class ImuNoise:
             for e in v:
                 if not (math.isfinite(e) and e > 0.0):
                     raise ValueError(f"{name} entries must be finite and > 0, got {e!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class PositionNoise:
+    """The position source's (motion capture's) noise as the filters see it: the white
+    position noise per fix and axis, and the white error of its stamps about the source's
+    regular capture grid (which a moving vehicle turns into a position error of
+    ``speed x jitter``). Measured from the fixes of a hover
+    (:func:`dynest.identification.position_noise.measure_position_noise`); the filters use
+    ``std_m^2 + (v_i stamp_jitter_std_s)^2`` as a fix's variance when it states none
+    (``FilterConfig.use_measured_position_noise``)."""
+
+    std_m: float
+    stamp_jitter_std_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.std_m) and 0.0 < self.std_m <= 10.0):
+            raise ValueError(f"std_m must be in (0, 10] m, got {self.std_m!r}")
+        j = self.stamp_jitter_std_s
+        if not (math.isfinite(j) and 0.0 <= j <= 0.1):
+            raise ValueError(f"stamp_jitter_std_s must be in [0, 0.1] s, got {j!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -309,6 +333,7 @@ class VehicleModel:
     hover_command: float | None = None
     airframe_mode: AirframeMode | None = None
     imu_noise: ImuNoise | None = None
+    position_noise: PositionNoise | None = None
     source: Literal["identified", "simulator_truth", "manual"] = "manual"
     format: str = FORMAT
     notes: str = ""

@@ -46,6 +46,7 @@ from dynest.tools.bench.scenario import (
     EstimateArrays,
     ScenarioRecord,
     ScenarioSpec,
+    hover_position_noise,
     identified_hover_imu,
     record_scenario,
     replay,
@@ -236,10 +237,11 @@ def bench_accuracy(
     ref_key = ("figure_eight", 300.0) if ("figure_eight", 300.0) in records else next(
         iter(records))
 
-    mode, noise, mode_info = None, None, None
+    mode, noise, mode_info, pos_noise = None, None, None, None
     if include_dynest and (airframe_mode or imu_noise):
         fit, noise, mode_info = identified_hover_imu(seed, base_config=base_config)
         mode = fit.mode if airframe_mode else None
+        pos_noise = hover_position_noise(mode_info) if imu_noise else None
         noise = noise if imu_noise else None
         mode_info = {**mode_info, "used": {"airframe_mode": airframe_mode,
                                            "imu_noise": imu_noise}}
@@ -251,7 +253,7 @@ def bench_accuracy(
         fac: dict[str, Callable[[], Any]] = {"raw": base["raw"]}
         if include_dynest:
             model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode,
-                                        imu_noise=noise)
+                                        imu_noise=noise, position_noise=pos_noise)
             fac["dynest"] = dynest_factory(model, filter_config)
         fac["kinematic_ekf"] = base["kinematic_ekf"]
         runs[key] = _run(rec, fac, warmup_s)

@@ -37,6 +37,7 @@ import numpy as np
 from dynest.filters import metrics as M
 from dynest.tools.bench.scenario import (
     ScenarioSpec,
+    hover_position_noise,
     identified_hover_imu,
     record_scenario,
     replay,
@@ -93,12 +94,13 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
     t0 = time.perf_counter()
     cfg = member.config
     fcfg = FilterConfig(imu_rate_hz=cfg.imu.rate_hz)
-    mode = noise = None
+    mode = noise = pos_noise = None
     hover_info: dict[str, Any] = {"used": False}
     if hover_imu:
         try:
             fit, noise, info = identified_hover_imu(cfg.seed, base_config=cfg)
             mode = fit.mode
+            pos_noise = hover_position_noise(info)
             hover_info = {**info, "used": True}
         except Exception as exc:  # noqa: BLE001 - reported, the bench goes on without
             hover_info = {"used": False, "error": f"{type(exc).__name__}: {exc}"}
@@ -112,7 +114,8 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
                                            seed=cfg.seed, duration_s=duration_s),
                               base_config=cfg)
         disturbances = _disturbances_on(rec.disturbances)
-        model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode, imu_noise=noise)
+        model = dataclasses.replace(rec.lumped_model(), airframe_mode=mode, imu_noise=noise,
+                                    position_noise=pos_noise)
         dyn = _rmse(replay(rec, dynest_factory(model, fcfg), "dynest"), rec, warmup_s)
         kin = _rmse(replay(rec, lambda: KinematicEkf(None, kin_cfg), "kinematic_ekf"), rec,
                     warmup_s)

@@ -386,7 +386,10 @@ def identified_hover_imu(seed: int, *, base_config=None, duration_s: float = 10.
     ``duration_s`` hover of the same airframe (seed ``seed + 1000``, every disturbance on),
     from its IMU samples alone after ``skip_s`` of take-over
     (:func:`dynest.identification.airframe_mode.identify_airframe_mode`, 4 s segments, and
-    :func:`dynest.identification.imu_noise.measure_imu_noise`). Returns
+    :func:`dynest.identification.imu_noise.measure_imu_noise`), and the position source's
+    noise and stamp jitter from the same hover's fixes
+    (:func:`dynest.identification.position_noise.measure_position_noise`; in
+    ``info["position_noise"]``, read it with :func:`hover_position_noise`). Returns
     ``(mode_fit, noise, info)``."""
     from dynest.identification.airframe_mode import AirframeModeConfig, identify_airframe_mode
     from dynest.identification.imu_noise import measure_imu_noise
@@ -399,6 +402,16 @@ def identified_hover_imu(seed: int, *, base_config=None, duration_s: float = 10.
     fit = identify_airframe_mode(t, acc, gyr, AirframeModeConfig(segment_s=4.0))
     noise = measure_imu_noise(t, acc, gyr, fit.mode)
     mode = fit.mode
+    from dynest.identification.classifier import IdentificationError
+    from dynest.identification.position_noise import measure_position_noise
+
+    mp = rec.pos_t_us >= int(round(skip_s * 1e6))
+    try:
+        pn = measure_position_noise(rec.pos_t_us[mp], rec.pos[mp])
+        pos_info: dict = {"std_m": pn.std_m, "stamp_jitter_std_s": pn.stamp_jitter_std_s,
+                          "source": f"the hover's {int(mp.sum())} position fixes"}
+    except IdentificationError as exc:
+        pos_info = {"error": str(exc)}
     info = {
         "freq_hz": round(mode.freq_hz, 3),
         "damping": round(mode.damping, 4),
@@ -408,7 +421,19 @@ def identified_hover_imu(seed: int, *, base_config=None, duration_s: float = 10.
         "resolution_limited": fit.resolution_limited,
         "imu_noise": {"accel_std_m_s2": [round(v, 4) for v in noise.accel_std_m_s2],
                       "gyro_std_rad_s": [round(v, 4) for v in noise.gyro_std_rad_s]},
+        "position_noise": pos_info,
         "source": (f"identified from the IMU of a {fit.duration_s:.1f} s hover "
                    f"(seed {hover_seed}, disturbances on)"),
     }
     return fit, noise, info
+
+
+def hover_position_noise(info: dict | None):
+    """The :class:`~dynest.identification.parameters.PositionNoise` that
+    :func:`identified_hover_imu` measured (None when it could not)."""
+    from dynest.identification.parameters import PositionNoise
+
+    d = (info or {}).get("position_noise") or {}
+    if "std_m" not in d:
+        return None
+    return PositionNoise(std_m=d["std_m"], stamp_jitter_std_s=d["stamp_jitter_std_s"])

@@ -782,7 +782,9 @@ class ServiceCore:
         unseen = [f"{lp}: {', '.join(p.unobserved)}" for lp, p in prov.items() if p.unobserved]
         model = VehicleModel(**kw, hover_command=getattr(prev, "hover_command", None),
                              airframe_mode=getattr(prev, "airframe_mode", None),
-                             imu_noise=getattr(prev, "imu_noise", None), source="identified",
+                             imu_noise=getattr(prev, "imu_noise", None),
+                             position_noise=getattr(prev, "position_noise", None),
+                             source="identified",
                              notes=f"identified in flight: {sorted(got)}"
                              + (f"; from the previous file: {missing}" if missing else "")
                              + (f"; not observed by the relay (stand-ins for control, left to "

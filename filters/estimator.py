@@ -397,6 +397,12 @@ class DynamicEstimator:
         return self._status
 
     @property
+    def adaptation(self):
+        """What the in-flight noise adaptation learned, its frozen windows and the sensor
+        faults it flagged (:class:`dynest.filters.adaptation.AdaptationStatus`)."""
+        return self.trans.adaptation
+
+    @property
     def reset_counter(self) -> int:
         """Discontinuities of the published state: position resets after a gate lock-out."""
         return self.trans.status_position.reset_counter

@@ -35,7 +35,9 @@ not used (``frozen`` says why); a stuck accelerometer (``accel_stuck_samples`` i
 consecutive samples) is flagged and not fused until it moves again, and a streak of
 ``accel_fault_samples`` gate rejections (a bias the gate refuses) is flagged as
 ``accel_rejected``: a fault is reported (:class:`AdaptationStatus`), never learned as
-noise. Every scale is bounded, so the covariance stays positive definite whatever the
+noise; a position source that repeats its last fix (``position_stuck_fixes``,
+:class:`PositionStuckCheck`) is refused as ``position_stuck`` and cannot drive the gate
+lock-out reset onto a frozen position. Every scale is bounded, so the covariance stays positive definite whatever the
 data (the Q and R stay within fixed positive factors of their priors).
 """
 
@@ -55,7 +57,7 @@ from dynest.identification.parameters import VehicleModel
 if TYPE_CHECKING:
     from dynest.filters.translational.filter import TranslationalFilter
 
-__all__ = ["AdaptationStatus", "TiltNoiseAdapter", "AccelNoiseAdapter"]
+__all__ = ["AdaptationStatus", "TiltNoiseAdapter", "AccelNoiseAdapter", "PositionStuckCheck"]
 
 _MAX_STEP = 4.0  # per-window change of a scale, either way
 
@@ -74,7 +76,8 @@ class AdaptationStatus:
     accel_nis: tuple[float, float, float] | None = None  # last window's, per axis
     frozen: str | None = None  # why the last window closed was not used
     n_frozen: int = 0
-    fault: str | None = None  # active fault ("accel_stuck", "accel_rejected")
+    fault: str | None = None  # the latest active fault ("accel_stuck", "accel_rejected",
+    # "position_stuck"); None once it cleared
     n_faults: int = 0  # fault onsets
     accel_not_fused: int = 0  # samples not fused because of a fault
 
@@ -183,7 +186,8 @@ class AccelNoiseAdapter:
     """Windowed covariance matching of the accelerometer variances; fault flags."""
 
     __slots__ = ("status", "_r0", "_lo", "_hi", "_win", "_k", "_stuck_n", "_fault_n", "_n",
-                 "_sv", "_sv2", "_sd", "_snis", "_taint", "_last", "_same", "_scale")
+                 "_sv", "_sv2", "_sd", "_snis", "_taint", "_last", "_same", "_scale",
+                 "_stuck_on", "_rej_on")
 
     def __init__(self, r0: tuple[float, float, float], cfg: FilterConfig,
                  status: AdaptationStatus) -> None:
@@ -197,6 +201,7 @@ class AccelNoiseAdapter:
         self._fault_n = cfg.accel_fault_samples
         self._last: tuple[float, float, float] | None = None
         self._same = 0
+        self._stuck_on = self._rej_on = False
         self._reset()
 
     def _reset(self) -> None:
@@ -213,7 +218,8 @@ class AccelNoiseAdapter:
             self._same += 1
             if self._same >= self._stuck_n:
                 st = self.status
-                if st.fault != "accel_stuck":
+                if not self._stuck_on:
+                    self._stuck_on = True
                     st.fault = "accel_stuck"
                     st.n_faults += 1
                 st.accel_not_fused += 1
@@ -221,8 +227,10 @@ class AccelNoiseAdapter:
                 return False
             return True
         self._last = z
-        if self._same >= self._stuck_n and self.status.fault == "accel_stuck":
-            self.status.fault = None
+        if self._stuck_on:
+            self._stuck_on = False
+            if self.status.fault == "accel_stuck":
+                self.status.fault = None
         self._same = 0
         return True
 
@@ -231,11 +239,14 @@ class AccelNoiseAdapter:
         st = f.status_accel
         if st.rejected:
             self._taint = "accel_gate"
-            if st.consecutive_rejected >= self._fault_n and self.status.fault is None:
+            if st.consecutive_rejected >= self._fault_n and not self._rej_on:
+                self._rej_on = True
                 self.status.fault = "accel_rejected"
                 self.status.n_faults += 1
-        elif self.status.fault == "accel_rejected":
-            self.status.fault = None
+        elif self._rej_on:
+            self._rej_on = False
+            if self.status.fault == "accel_rejected":
+                self.status.fault = None
         (v0, v1, v2), (s0, s1, s2) = st.innovation, st.innovation_variance
         r0, r1, r2 = f.r3_acc
         sv, sv2, sd, snis = self._sv, self._sv2, self._sd, self._snis
@@ -285,3 +296,38 @@ class AccelNoiseAdapter:
             st.accel_updates += 1
             st.accel_r_scale = (self._scale[0], self._scale[1], self._scale[2])
             f.r3_acc = tuple(r * s for r, s in zip(self._r0, self._scale, strict=True))
+
+
+class PositionStuckCheck:
+    """A position source that repeats its last fix exactly (a tracker that lost the body
+    and resends its last pose) is not fused, and not allowed to drive the gate lock-out
+    reset onto a frozen position: after ``position_stuck_fixes`` identical consecutive
+    fixes each is refused (``"stuck"``, ``fault = "position_stuck"``) until one moves."""
+
+    __slots__ = ("status", "_n", "_last", "_same", "_active")
+
+    def __init__(self, cfg: FilterConfig, status: AdaptationStatus) -> None:
+        self.status = status
+        self._n = cfg.position_stuck_fixes
+        self._last: tuple[float, float, float] | None = None
+        self._same = 0
+        self._active = False
+
+    def refuse(self, z: tuple[float, float, float]) -> bool:
+        st = self.status
+        if z == self._last:
+            self._same += 1
+            if self._same >= self._n - 1:
+                if not self._active:
+                    self._active = True
+                    st.fault = "position_stuck"
+                    st.n_faults += 1
+                return True
+            return False
+        self._last = tuple(z)  # type: ignore[assignment]
+        self._same = 0
+        if self._active:
+            self._active = False
+            if st.fault == "position_stuck":
+                st.fault = None
+        return False

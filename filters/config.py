@@ -115,6 +115,9 @@ class FilterConfig:
     adapt_r_scale_max: float = 4.0
     accel_stuck_samples: int = 8  # identical consecutive samples: "accel_stuck", not fused
     accel_fault_samples: int = 50  # consecutive gate rejections: "accel_rejected" fault
+    # identical consecutive position fixes: "position_stuck", refused until one moves (a
+    # coarsely quantised source at rest may repeat legitimately: raise it there)
+    position_stuck_fixes: int = 5
     # -- initial 1-sigma ------------------------------------------------------------------
     init_angle_std_rad: float = 0.05
     init_omega_std_rad_s: float = 0.1
@@ -155,6 +158,8 @@ class FilterConfig:
                 raise ValueError(f"{lo} must be <= 1 <= {hi}")
         if self.accel_stuck_samples < 2:
             raise ValueError("accel_stuck_samples must be >= 2")
+        if self.position_stuck_fixes < 2:
+            raise ValueError("position_stuck_fixes must be >= 2")
         if self.max_gap_s * self.imu_rate_hz < 2.0:
             raise ValueError("max_gap_s must cover at least two nominal IMU steps")
         if self.history_s * self.imu_rate_hz < 4.0:

@@ -140,3 +140,27 @@ def test_adaptation_off_leaves_the_filter_as_configured():
     assert est.trans.adaptation.tilt_windows == 0
     assert est.trans.r3_acc == (0.09, 0.09, 0.16000000000000003)
     assert Trans.TILT_N == 11
+
+
+def test_stuck_position_source_is_refused_and_reported_not_reset_onto():
+    """A tracker that resends its last pose while the vehicle moves: refused after
+    ``position_stuck_fixes`` repeats, no lock-out reset onto the frozen position."""
+    est = DynamicEstimator(NOISY)
+    rng = np.random.default_rng(8)
+    t = _fly(est, 1000, 2000, rng)
+    for k in range(30):  # 3 s of the same fix at 10 Hz while the accelerometer says 1 m/s^2
+        tk = t + k * 100_000
+        for j in range(100):
+            ti = tk + j * 1000
+            est.push_command(CommandSample(ti, 0.474, 0.0, 0.0, 0.0))
+            est.push_imu(ImuSample(ti, tuple(float(v) for v in rng.normal(0, 0.3, 3)
+                                             + (1.0, 0.0, -G)), (0.0, 0.0, 0.0)))
+        est.push_position(PositionSample(tk, (0.0, 0.0, -1.5)))
+    a = est.adaptation
+    assert a.fault == "position_stuck" and a.n_faults == 1
+    assert est.rejections["position_stuck"] >= 25
+    assert est.reset_counter == 0
+    assert est.estimate.pos_ned_m[0] > 1.0  # the model carried on, not snapped back
+    _pd(est)
+    est.push_position(PositionSample(t + 2_950_000, (4.0, 0.0, -1.5)))  # due: fused now
+    assert a.fault is None

@@ -12,7 +12,12 @@ import math
 
 import numpy as np
 
-from dynest.filters.adaptation import AccelNoiseAdapter, AdaptationStatus, TiltNoiseAdapter
+from dynest.filters.adaptation import (
+    AccelNoiseAdapter,
+    AdaptationStatus,
+    PositionStuckCheck,
+    TiltNoiseAdapter,
+)
 from dynest.filters.config import FilterConfig
 from dynest.filters.discretise import StepCache
 from dynest.filters.layout import Trans
@@ -123,6 +128,7 @@ class TranslationalFilter:
                              if cfg.adapt_tilt_noise else None)
         self.accel_adapter = (AccelNoiseAdapter(self.r3_acc, cfg, self.adaptation)
                               if cfg.adapt_accel_noise else None)
+        self.position_stuck = PositionStuckCheck(cfg, self.adaptation)
         self.dt_us = 0
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
         self.head = 0
@@ -281,6 +287,8 @@ class TranslationalFilter:
         return None
 
     def fuse_position(self, t_meas_us: int, z, r: float) -> str | None:
+        if self.position_stuck.refuse(z):
+            return "stuck"  # a frozen source (filters.adaptation): not fused, no reset
         reason = fuse_position(self, t_meas_us, z, r)
         if self.tilt_adapter is not None:
             self.tilt_adapter.after_fix(self, t_meas_us, r, reason)

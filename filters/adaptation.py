@@ -35,9 +35,9 @@ not used (``frozen`` says why); a stuck accelerometer (``accel_stuck_samples`` i
 consecutive samples) is flagged and not fused until it moves again, and a streak of
 ``accel_fault_samples`` gate rejections (a bias the gate refuses) is flagged as
 ``accel_rejected``: a fault is reported (:class:`AdaptationStatus`), never learned as
-noise; a position source that repeats its last fix (``position_stuck_fixes``,
-:class:`PositionStuckCheck`) is refused as ``position_stuck`` and cannot drive the gate
-lock-out reset onto a frozen position. Every scale is bounded, so the covariance stays positive definite whatever the
+noise; a position source that repeats its last fused fix while the gate rejects it
+(``position_stuck_fixes``, :class:`PositionStuckCheck`) is refused as ``position_stuck``
+and cannot drive the gate lock-out reset onto a frozen position. Every scale is bounded, so the covariance stays positive definite whatever the
 data (the Q and R stay within fixed positive factors of their priors).
 """
 
@@ -299,35 +299,42 @@ class AccelNoiseAdapter:
 
 
 class PositionStuckCheck:
-    """A position source that repeats its last fix exactly (a tracker that lost the body
-    and resends its last pose) is not fused, and not allowed to drive the gate lock-out
-    reset onto a frozen position: after ``position_stuck_fixes`` identical consecutive
-    fixes each is refused (``"stuck"``, ``fault = "position_stuck"``) until one moves."""
+    """A position source that freezes (a tracker that lost the body and resends its last
+    pose) must not drive the gate lock-out reset onto the frozen position. Once a fix
+    repeats the last fused one exactly for ``position_stuck_fixes`` fixes and the gate has
+    rejected it, each further repeat is refused (``"stuck"``, ``fault =
+    "position_stuck"``) until a different fix arrives. Repeats the gate accepts (a
+    noise-free or quantised source at rest) and a new constant position (a re-origined
+    frame, which the lock-out reset is for) are not affected."""
 
     __slots__ = ("status", "_n", "_last", "_same", "_active")
 
     def __init__(self, cfg: FilterConfig, status: AdaptationStatus) -> None:
         self.status = status
         self._n = cfg.position_stuck_fixes
-        self._last: tuple[float, float, float] | None = None
+        self._last: tuple[float, float, float] | None = None  # the last fused fix
         self._same = 0
         self._active = False
 
-    def refuse(self, z: tuple[float, float, float]) -> bool:
-        st = self.status
+    def refuse(self, z: tuple[float, float, float], rejected: bool) -> bool:
+        """Before fusing ``z``; ``rejected``: the gate rejected the previous attempt."""
         if z == self._last:
             self._same += 1
-            if self._same >= self._n - 1:
+            if self._active or (self._same >= self._n - 1 and rejected):
                 if not self._active:
                     self._active = True
-                    st.fault = "position_stuck"
-                    st.n_faults += 1
+                    self.status.fault = "position_stuck"
+                    self.status.n_faults += 1
                 return True
             return False
-        self._last = tuple(z)  # type: ignore[assignment]
         self._same = 0
         if self._active:
             self._active = False
-            if st.fault == "position_stuck":
-                st.fault = None
+            if self.status.fault == "position_stuck":
+                self.status.fault = None
         return False
+
+    def fused(self, z: tuple[float, float, float]) -> None:
+        if z != self._last:
+            self._last = tuple(z)  # type: ignore[assignment]
+            self._same = 0

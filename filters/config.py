@@ -115,8 +115,9 @@ class FilterConfig:
     adapt_r_scale_max: float = 4.0
     accel_stuck_samples: int = 8  # identical consecutive samples: "accel_stuck", not fused
     accel_fault_samples: int = 50  # consecutive gate rejections: "accel_rejected" fault
-    # identical consecutive position fixes: "position_stuck", refused until one moves (a
-    # coarsely quantised source at rest may repeat legitimately: raise it there)
+    # fixes repeating the last fused one exactly this many times, once the gate rejects
+    # them: "position_stuck", refused until one differs (no lock-out reset onto a frozen
+    # tracker; repeats the gate accepts are fused as usual)
     position_stuck_fixes: int = 5
     # -- initial 1-sigma ------------------------------------------------------------------
     init_angle_std_rad: float = 0.05

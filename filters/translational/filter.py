@@ -287,9 +287,12 @@ class TranslationalFilter:
         return None
 
     def fuse_position(self, t_meas_us: int, z, r: float) -> str | None:
-        if self.position_stuck.refuse(z):
+        ps = self.position_stuck
+        if ps.refuse(z, self.status_position.rejected):
             return "stuck"  # a frozen source (filters.adaptation): not fused, no reset
         reason = fuse_position(self, t_meas_us, z, r)
+        if reason is None:
+            ps.fused(z)
         if self.tilt_adapter is not None:
             self.tilt_adapter.after_fix(self, t_meas_us, r, reason)
         return reason

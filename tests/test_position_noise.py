@@ -79,3 +79,19 @@ def test_fix_variance_is_the_measured_noise_plus_jitter_times_speed():
     off.trans.x[Trans.VEL_N] = 2.0
     assert off._pos_var(None) == pytest.approx(FilterConfig().position_std_m ** 2)
     est.push_position(PositionSample(1000, (0.0, 0.0, -1.5)))  # no crash before any IMU
+
+
+def test_an_identification_keeps_the_stored_noise_models():
+    """The relay identifies loops, not the sensors: the parameters written after an
+    identification keep the stored file's measured position and IMU noise."""
+    from types import SimpleNamespace
+
+    from dynest.companion.results import identified_model
+
+    prev = dataclasses.replace(MODEL, position_noise=PositionNoise(0.0004, 0.0002))
+    roll = SimpleNamespace(loop="roll", ok=True, model=MODEL.roll, identified=None,
+                           refined=None, injection="actuator", cycles=8)
+    model, loops = identified_model([roll], prev)
+    assert model.position_noise == prev.position_noise
+    assert model.imu_noise == prev.imu_noise
+    assert model.roll == MODEL.roll and loops.roll is not None

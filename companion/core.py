@@ -50,7 +50,7 @@ from dynest.companion.profiles import (
 )
 from dynest.companion.publish import OdometryBuilder, OdometryState
 from dynest.companion.identify_session import IdentificationSession
-from dynest.companion.samples import TargetSample
+from dynest.companion.samples import AttitudeSample, ImuSample, MotorOutputSample, TargetSample
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
 from dynest.filters.estimator import DynamicEstimator, Estimate
@@ -69,6 +69,8 @@ _ID = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE",
     "ODOMETRY", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT",
     "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "COMMAND_LONG", "ATTITUDE_TARGET")}
+_HEARTBEAT = _ID["HEARTBEAT"]
+_COMMAND_LONG = _ID["COMMAND_LONG"]
 _RATE_LADDER = (1000.0, 500.0, 400.0, 250.0, 200.0, 100.0, 50.0)
 _FIX_MAX_AHEAD_US = 200_000  # a fix stamped later than the FC's newest time by more
 _FIX_MAX_AGE_US = 2_000_000  # or older than this is on another clock
@@ -144,6 +146,9 @@ class ServiceCore:
         # from a sender other than the FC (LOCAL_POSITION_NED is the FC's own estimate)
         self._ext_pos_msg = (None if settings.position.source == "local_position_ned"
                              else self._pos_msg)
+        self._ext_pos_id = (None if self._ext_pos_msg is None
+                            else _ID[self._ext_pos_msg])
+        self._own = (settings.link.system_id, settings.link.component_id)
         self.published = Counter()
         self.ready = False  # the FC's streams flow (systemd READY=1)
         self.last_estimate: Estimate | None = None
@@ -218,11 +223,13 @@ class ServiceCore:
     # -- entry points ------------------------------------------------------------------
     def _build_handlers(self) -> dict[int, Callable[[Any, float], Outgoing | None]]:
         return {
-            _ID["HIGHRES_IMU"]: self._imu, _ID["SCALED_IMU"]: self._imu,
-            _ID["RAW_IMU"]: self._imu,
-            _ID["ATTITUDE_QUATERNION"]: self._attitude, _ID["ATTITUDE"]: self._attitude,
-            _ID["SERVO_OUTPUT_RAW"]: self._actuators,
-            _ID["ACTUATOR_OUTPUT_STATUS"]: self._actuators,
+            # one handler per message (the decoder method it needs): no chains of checks
+            _ID["HIGHRES_IMU"]: self._highres_imu, _ID["SCALED_IMU"]: self._scaled_imu,
+            _ID["RAW_IMU"]: self._raw_imu,
+            _ID["ATTITUDE_QUATERNION"]: self._attitude_quaternion,
+            _ID["ATTITUDE"]: self._attitude_euler,
+            _ID["SERVO_OUTPUT_RAW"]: self._servo_output_raw,
+            _ID["ACTUATOR_OUTPUT_STATUS"]: self._actuator_output_status,
             _ID["TIMESYNC"]: self._timesync, _ID["COMMAND_ACK"]: self._command_ack,
             _ID["PARAM_VALUE"]: self._param_value, _ID["STATUSTEXT"]: self._statustext,
             _ID["SYSTEM_TIME"]: self._system_time, _ID["LOCAL_POSITION_NED"]: self._local_pos,
@@ -249,22 +256,23 @@ class ServiceCore:
             return []
 
     def _handle(self, msg: Any, now: float) -> Outgoing | None:
-        src_sys = msg.get_srcSystem()
-        src_comp = msg.get_srcComponent()
-        ls = self.s.link
-        if src_sys == ls.system_id and src_comp == ls.component_id:
+        hdr = msg._header  # get_srcSystem() etc. read it (hot path: one lookup)
+        src_sys = hdr.srcSystem
+        src_comp = hdr.srcComponent
+        own_sys, own_comp = self._own
+        if src_sys == own_sys and src_comp == own_comp:
             self.counters["own_echo"] += 1
             return None
-        mid = msg.get_msgId()
-        if mid == _ID["COMMAND_LONG"]:
+        mid = hdr.msgId
+        if mid == _COMMAND_LONG:
             return self._command_long(msg, now)
         fc = self.fc
         if fc is None:
-            if mid == _ID["HEARTBEAT"]:
+            if mid == _HEARTBEAT:
                 return self._discover(msg, now)
             self.counters["before_fc"] += 1
             return None
-        self.rx_counts[msg.get_type()] += 1
+        self.rx_counts[msg._type] += 1
         if src_sys == fc.system_id and src_comp == fc.component_id:
             self._last_msg_s = now
             ident = self.ident
@@ -272,7 +280,7 @@ class ServiceCore:
                 ident.on_fc_message(now)
             if not self.connected:
                 return self._reconnected(now)
-            if mid == _ID["HEARTBEAT"]:
+            if mid == _HEARTBEAT:
                 self._last_hb_in = now
                 if self._hb_missing:
                     self._hb_missing = False
@@ -282,7 +290,7 @@ class ServiceCore:
                 return None
             h = self._handlers.get(mid)
             return h(msg, now) if h is not None else None
-        if self._ext_pos_msg is not None and msg.get_type() == self._ext_pos_msg:
+        if mid == self._ext_pos_id:
             return self._position(msg, src_sys, src_comp)
         if src_sys != fc.system_id:
             self.counters["foreign_system"] += 1
@@ -501,15 +509,16 @@ class ServiceCore:
             int(round(o.altitude_m * 1000.0)), fc_t))]
 
     # -- handlers ----------------------------------------------------------------------
-    def _imu(self, m: Any, now: float) -> Outgoing | None:
-        dec = self.decoder
-        mid = m.get_msgId()
-        if mid == _ID["HIGHRES_IMU"]:
-            s = dec.highres_imu(m)
-        elif mid == _ID["SCALED_IMU"]:
-            s = dec.scaled_imu(m)
-        else:
-            s = dec.raw_imu(m)
+    def _highres_imu(self, m: Any, now: float) -> Outgoing | None:
+        return self._imu(self.decoder.highres_imu(m), now)
+
+    def _scaled_imu(self, m: Any, now: float) -> Outgoing | None:
+        return self._imu(self.decoder.scaled_imu(m), now)
+
+    def _raw_imu(self, m: Any, now: float) -> Outgoing | None:
+        return self._imu(self.decoder.raw_imu(m), now)
+
+    def _imu(self, s: ImuSample | None, now: float) -> Outgoing | None:
         if s is None:
             return None
         self._last_imu_s = now
@@ -535,12 +544,13 @@ class ServiceCore:
             return self._publish(e, path.estimator)
         return None
 
-    def _attitude(self, m: Any, now: float) -> None:
-        dec = self.decoder
-        if m.get_msgId() == _ID["ATTITUDE_QUATERNION"]:
-            s = dec.attitude_quaternion(m)
-        else:
-            s = dec.attitude(m)
+    def _attitude_quaternion(self, m: Any, now: float) -> Outgoing | None:
+        return self._attitude(self.decoder.attitude_quaternion(m), now)
+
+    def _attitude_euler(self, m: Any, now: float) -> Outgoing | None:
+        return self._attitude(self.decoder.attitude(m), now)
+
+    def _attitude(self, s: AttitudeSample | None, now: float) -> Outgoing | None:
         if s is None:
             return None
         self.path.attitude(s)
@@ -548,16 +558,21 @@ class ServiceCore:
             return self.to_fc(self.ident.on_sample(now, s))
         return None
 
-    def _actuators(self, m: Any, now: float) -> None:
-        dec = self.decoder
-        if not self.outputs_ready:
-            return
-        s = (dec.servo_output_raw(m) if m.get_msgId() == _ID["SERVO_OUTPUT_RAW"]
-             else dec.actuator_output_status(m))
+    def _servo_output_raw(self, m: Any, now: float) -> Outgoing | None:
+        if not self.path.outputs_ready:
+            return None
+        return self._actuators(self.decoder.servo_output_raw(m), now)
+
+    def _actuator_output_status(self, m: Any, now: float) -> Outgoing | None:
+        if not self.path.outputs_ready:
+            return None
+        return self._actuators(self.decoder.actuator_output_status(m), now)
+
+    def _actuators(self, s: MotorOutputSample | None, now: float) -> Outgoing | None:
         if s is None:
             return None
         ident = self.ident
-        if self.estimator is None and (ident is None or ident.state != "experiment"):
+        if self.path.estimator is None and (ident is None or ident.state != "experiment"):
             return None
         c = self.path.command(s)
         if ident is not None and ident.state == "experiment":

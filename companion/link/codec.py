@@ -239,6 +239,29 @@ class Codec:
         takes the general path.
         """
         n = len(data)
+        if (n >= 12 and data[0] == _V2 and not data[2] and n == data[1] + 12
+                and self.mav.signing.secret_key is None):
+            # the hot case (module docstring) in one piece: fast_decode, then _handle's
+            # duplicate check and delivery; the parser state is neither read nor touched
+            # (the reset below only matters after stream bytes left a partial packet)
+            m = fast_decode(data)
+            if m is not None:
+                st = self.stats
+                st.bytes_rx += n
+                mav = self.mav
+                if mav.buf or mav.have_prefix_error or mav.expected_length != _EXPECTED0:
+                    self.reset()
+                key = (data[5] << 8) | data[6]
+                tag = (data[4] << 16) | m._crc
+                recent = self._recent.get(key)
+                if recent is None:
+                    recent = self._recent[key] = deque(maxlen=DUPLICATE_WINDOW)
+                elif tag in recent:
+                    st.duplicates += 1
+                    return 0
+                recent.append(tag)
+                deliver(m)
+                return 1
         if n >= 8:
             b0 = data[0]
             if b0 == _V2 and n >= 12 and not data[2] & ~_SIGNED:

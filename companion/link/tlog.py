@@ -65,7 +65,7 @@ class TlogScanner:
     def __init__(self, codec: Any, stats: Any) -> None:
         self.codec = codec
         self.stats = stats
-        self.buf = bytearray()
+        self.buf = b""
         self.pos = 0
         self._n = 0
         self._resyncing = False
@@ -76,11 +76,31 @@ class TlogScanner:
         return len(self.buf) - self.pos < 8 + 280
 
     def feed(self, chunk: bytes) -> None:
-        del self.buf[:self.pos]
+        # immutable bytes: a record's packet is then one slice (one copy), not a bytearray
+        # slice copied again into bytes
+        self.buf = self.buf[self.pos:] + chunk
         self.pos = 0
-        self.buf += chunk
 
     def peek(self, eof: bool) -> int:
+        # hot path: a whole well-framed record at pos (the header bytes as packet_length
+        # reads them); everything else (short, corrupt, resynchronising) below
+        buf = self.buf
+        pos = self.pos
+        j = pos + 8
+        if not self._resyncing and len(buf) > j + 2:
+            magic = buf[j]
+            if magic == _V2:
+                n = 12 + buf[j + 1] + (_SIG_LEN if buf[j + 2] & _SIGNED else 0)
+            elif magic == _V1:
+                n = 8 + buf[j + 1]
+            else:
+                n = 0
+            if n and len(buf) >= j + n:
+                self._n = n
+                return _STAMP.unpack_from(buf, pos)[0]
+        return self._peek(eof)
+
+    def _peek(self, eof: bool) -> int:
         buf = self.buf
         while True:
             pos = self.pos
@@ -112,7 +132,7 @@ class TlogScanner:
         st.datagrams_rx += 1
         self.records += 1
         before = st.unknown_msgid + st.duplicates
-        got = self.codec.feed_datagram(bytes(buf[pos + 8:pos + 8 + n]), deliver)
+        got = self.codec.feed_datagram(buf[pos + 8:pos + 8 + n], deliver)
         if not got and st.unknown_msgid + st.duplicates == before:
             # a bad packet: its length byte may be wrong too, so resynchronise unless
             # a good record follows at the framed boundary

@@ -134,14 +134,12 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
         stats = LinkStats()
         codec = Codec(stats, ls.system_id, ls.component_id)
         sc = TlogScanner(codec, stats)
-        counts: Counter[str] = Counter()
-        first: dict[str, float] = {}
-        last: dict[str, float] = {}
+        seen: dict[int, list] = {}  # msgid -> [name, count, first stamp, last stamp]
         recorded: list[Any] = []
         replayed: list[Any] = []
         ref_pos: list[tuple] = []
         ref_att: list[tuple] = []
-        state = {"e": None, "next_poll": -math.inf, "params": None}
+        last_e = last_params = None
         # the autopilot's parameter values seen so far: after a reboot the service reads
         # them again, and the log holds no answer to a request it never saw
         param_values: dict[str, tuple[float, int]] = {}
@@ -150,39 +148,41 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
         handle = core.handle
         add = rows.add
         published = _PUBLISHED
-        lpn_id = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-        att_id = M.MAVLINK_MSG_ID_ATTITUDE
-        attq_id = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+        # the autopilot's own estimates (the reference) and its parameter values
+        reference_ids = {M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE,
+                         M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
 
         def deliver(m: Any) -> None:
+            nonlocal last_e, last_params
             t = now[0]
-            name = m._type
-            counts[name] += 1
-            if name not in first:
-                first[name] = t
-            last[name] = t
             hdr = m._header
+            mid = hdr.msgId
+            rec = seen.get(mid)
+            if rec is None:
+                seen[mid] = [m._type, 1, t, t]
+            else:
+                rec[1] += 1
+                rec[3] = t
             if hdr.srcSystem == own_sys and hdr.srcComponent == own_comp:
-                if m.id in published:
+                if mid in published:
                     recorded.append(m)
                 return
             out = handle(m, t)
             pr = core.params
-            if pr is not state["params"]:
-                state["params"] = pr
+            if pr is not last_params:
+                last_params = pr
                 if pr is not None:
                     for k, (v, ty) in param_values.items():
                         pr.on_param_value(k, v, ty)
             e = core.last_estimate
-            if e is not state["e"]:
-                state["e"] = e
+            if e is not last_e:
+                last_e = e
                 add(e, epath.estimator, core.reset_counter, epath.last_imu)
             if out:
                 for _, o in out:
                     if o.id in published:
                         replayed.append(o)
-            mid = m.id
-            if mid == lpn_id or mid == att_id or mid == attq_id:
+            if mid in reference_ids:
                 _reference(core, m, mid, ref_pos, ref_att)
             elif mid == pv_id:
                 name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(
@@ -191,28 +191,32 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
 
         eof = False
         since = 0
+        next_poll = -math.inf
+        want, peek, consume, poll = sc.want, sc.peek, sc.consume, core.poll
         while True:
-            if not eof and sc.want():
+            if not eof and want():
                 chunk = f.read(_CHUNK)
                 if chunk:
                     sc.feed(chunk)
                 else:
                     eof = True
-            stamp = sc.peek(eof)
-            if stamp == END:
-                break
-            if stamp == NEED_MORE:
-                continue
+            stamp = peek(eof)
+            if stamp < 0:
+                if stamp == END:
+                    break
+                if stamp == NEED_MORE:
+                    continue
             t = stamp * 1e-6
             now[0] = t
-            sc.consume(deliver)
-            if t >= state["next_poll"] or t < state["next_poll"] - 2 * _POLL_S:
-                state["next_poll"] = t + _POLL_S
-                core.poll(t)
-            since += 1
-            if progress is not None and since >= 20000:
-                since = 0
-                progress(min(1.0, f.tell() / size))
+            consume(deliver)
+            if t >= next_poll or t < next_poll - 2 * _POLL_S:
+                next_poll = t + _POLL_S
+                poll(t)
+            if progress is not None:
+                since += 1
+                if since >= 20000:
+                    since = 0
+                    progress(min(1.0, f.tell() / size))
     if progress is not None:
         progress(1.0)
 
@@ -227,6 +231,9 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
     }
     if src == "local_position_ned" and res.used["position"]:
         res.used["reference"] = None  # the source itself: not a comparison
+    counts = Counter({name: n for name, n, _, _ in seen.values()})  # one name per msgid
+    first = {name: t0 for name, _, t0, _ in seen.values()}
+    last = {name: t1 for name, _, _, t1 in seen.values()}
     res.streams = stream_table(counts, first, last, TLOG_FEEDS)
     res.counters = {**{f"link_{k}": v for k, v in dataclasses.asdict(stats).items()
                        if v and k in ("malformed", "bad_crc", "truncated", "unknown_msgid",

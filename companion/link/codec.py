@@ -239,12 +239,17 @@ class Codec:
         takes the general path.
         """
         n = len(data)
+        tried = False  # fast_decode already ran (and said: not for me)
         if (n >= 12 and data[0] == _V2 and not data[2] and n == data[1] + 12
                 and self.mav.signing.secret_key is None):
+            tried = True
             # the hot case (module docstring) in one piece: fast_decode, then _handle's
             # duplicate check and delivery; the parser state is neither read nor touched
             # (the reset below only matters after stream bytes left a partial packet)
-            m = fast_decode(data)
+            try:
+                m = fast_decode(data)
+            except Exception:  # noqa: BLE001 - never expected; the general path decides
+                m = tried = None
             if m is not None:
                 st = self.stats
                 st.bytes_rx += n
@@ -274,7 +279,8 @@ class Codec:
                 self.stats.bytes_rx += n
                 mav = self.mav
                 try:
-                    m = fast_decode(data) if mav.signing.secret_key is None else None
+                    m = (fast_decode(data) if not tried and mav.signing.secret_key is None
+                         else None)
                     if m is None:
                         m = mav.decode(bytearray(data))
                 except mavlink2.MAVError as exc:

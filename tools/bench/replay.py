@@ -20,6 +20,10 @@ Figures (``--json`` keys):
 * ``jobs2_speedup``: ``logs`` such logs (hard links of the one file) replayed one after
   the other in this process vs on two worker processes (``dynest replay DIR --jobs 2``'s
   executor), outputs written (CSV, no plots) as the command does;
+* ``serial_cpu_s`` / ``jobs2_cpu_s``: the CPU time those two runs took (this process's, the
+  workers'), and ``load_serial`` / ``load_jobs2`` the 1-minute load average after each: a
+  speed-up below 2 with about equal CPU time means the second core was not free (other
+  work on the machine), more CPU time means overhead in the workers;
 * ``cpu_count`` and the load average, since the machine's other work slows every figure.
 """
 
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -133,12 +138,17 @@ def run_replay_bench(duration_s: float = 600.0, logs: int = 4,
         jobs = [ReplayJob(str(folder / f"flight{k}.tlog"), str(tmp / "many" / str(k)),
                           params=str(params), config=str(cfg), plot=False)
                 for k in range(logs)]
-        t3 = time.perf_counter()
+        t3, c3 = time.perf_counter(), time.process_time()
         one = replay_many(jobs, ProcessExecutor(1))
-        serial_s = time.perf_counter() - t3
+        serial_s, serial_cpu = time.perf_counter() - t3, time.process_time() - c3
+        load_serial = os.getloadavg()[0]
+        c4 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t4 = time.perf_counter()
         two = replay_many(jobs, ProcessExecutor(2))
         jobs2_s = time.perf_counter() - t4
+        c5 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        jobs2_cpu = (c5.ru_utime + c5.ru_stime) - (c4.ru_utime + c4.ru_stime)
+        load_jobs2 = os.getloadavg()[0]
     ok = res.ok and all(r["ok"] for r in one + two)
     return {
         "flight_s": round(res.duration_s, 1),
@@ -155,6 +165,10 @@ def run_replay_bench(duration_s: float = 600.0, logs: int = 4,
         "serial_s": round(serial_s, 2),
         "jobs2_s": round(jobs2_s, 2),
         "jobs2_speedup": round(serial_s / jobs2_s, 3),
+        "serial_cpu_s": round(serial_cpu, 2),
+        "jobs2_cpu_s": round(jobs2_cpu, 2),
+        "load_serial": round(load_serial, 2),
+        "load_jobs2": round(load_jobs2, 2),
         "ok": ok,
         "generate_s": round(gen_s, 1),
         "cpu_count": os.cpu_count(),
@@ -174,7 +188,8 @@ def print_report(r: dict[str, Any]) -> str:
         f"{r['decode_ratio']:.2f} (target <= 2.0)",
         f"  writing the estimate table and summary: {r['write_s']:.1f} s",
         f"  {r['logs']} logs: {r['serial_s']:.1f} s in one process, {r['jobs2_s']:.1f} s with "
-        f"--jobs 2: jobs2_speedup {r['jobs2_speedup']:.2f}",
+        f"--jobs 2: jobs2_speedup {r['jobs2_speedup']:.2f} (CPU {r['serial_cpu_s']:.1f} s / "
+        f"{r['jobs2_cpu_s']:.1f} s, load {r['load_serial']:.1f} / {r['load_jobs2']:.1f})",
         f"  machine: {r['cpu_count']} CPUs, load average {r['load_average']}"
         + ("" if r["ok"] else "  (A REPLAY FAILED)"),
     ])

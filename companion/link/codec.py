@@ -87,7 +87,7 @@ def _field_builder(cls: type) -> Callable[[tuple], Any]:
 
 
 _FAST = {
-    i: (c, c.crc_extra, c.unpacker, c.unpacker.size, _field_builder(c))
+    i: (c, c.crc_extra, c.unpacker, c.unpacker.size, _field_builder(c), bytes((c.crc_extra,)))
     for i in FAST_DECODE_IDS
     for c in (mavlink2.mavlink_map[i],)
 }
@@ -106,9 +106,12 @@ def fast_decode(data: bytes) -> Any | None:
     entry = _FAST.get(mid)
     if entry is None:
         return None
-    cls, extra, unpacker, size, fields = entry
+    cls, extra, unpacker, size, fields, extra_b = entry
     crc = data[n - 2] | (data[n - 1] << 8)
-    if _crc(data[1 : n - 2], extra) != crc:
+    if _mcrf4xx is not None:  # _crc_fastcrc inlined, the extra byte prebuilt (hot path)
+        if _mcrf4xx(extra_b, _mcrf4xx(data[1 : n - 2], 0xFFFF)) != crc:
+            return None
+    elif _crc(data[1 : n - 2], extra) != crc:
         return None
     mlen = n - 12
     if mlen >= size:

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dynest.filters.npcall import dot as _dot
+
 __all__ = ["ScalarFuser", "joseph_general"]
 
 
@@ -43,8 +45,8 @@ class ScalarFuser:
 
     def prepare_row(self, P: np.ndarray, h: np.ndarray, r: float) -> float:
         """Load ``c = P h^T``; return ``S = h c + r``."""
-        np.dot(P, h, out=self.c)
-        return float(np.dot(h, self.c)) + r
+        _dot(P, h, out=self.c)
+        return float(_dot(h, self.c)) + r
 
     def fuse(self, P: np.ndarray, x: np.ndarray, innov: float, S: float) -> np.ndarray:
         """Apply the prepared update: ``x += K innov``, ``P -= c c^T / S``; returns ``K``.

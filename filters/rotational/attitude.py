@@ -21,9 +21,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from dynest.filters.layout import Rot
+from dynest.filters.npcall import dot as _dot
 from dynest.filters.quat import Quat, qerror, qexp_mul
 from dynest.filters.status import fill_status, mark_fused
 
@@ -67,9 +66,9 @@ def fuse_attitude(f: RotationalFilter, t_us: int, q_meas: Quat) -> bool:
         e2 = i20 * n0 + i21 * n1 + i22 * n2
         f.att_G_flat[:] = (i00, 0.0, 0.0, i10, i11, 0.0, i20, i21, i22,
                            e0 * i00 + e1 * i10 + e2 * i20, e1 * i11 + e2 * i21, e2 * i22)
-        np.dot(f.att_G, f.P_theta, out=f.att_Y4)  # [Y; dx^T]
+        _dot(f.att_G, f.P_theta, out=f.att_Y4)  # [Y; dx^T]
         W = f.work
-        np.dot(f.att_Y_T, f.att_Y, out=W)
+        _dot(f.att_Y_T, f.att_Y, out=W)
         P -= W
         f.xk += f.att_dkin  # the correction injected (RotationalFilter.inject, dx = 0)
         rx, ry, rz = f.att_dtheta.tolist()

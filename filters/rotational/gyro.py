@@ -19,9 +19,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from dynest.filters.layout import Rot
+from dynest.filters.npcall import dot as _dot
 from dynest.filters.quat import qexp_mul
 from dynest.filters.status import fill_status, mark_fused
 
@@ -33,7 +32,6 @@ __all__ = ["fuse_gyro"]
 _WX = Rot.OMEGA_X - Rot.KIN0
 _WY = Rot.OMEGA_Y - Rot.KIN0
 _OX, _OY = Rot.OMEGA_X, Rot.OMEGA_Y
-_dot = np.dot
 _sqrt = math.sqrt
 
 

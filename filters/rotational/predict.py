@@ -13,9 +13,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from dynest.filters.layout import Rot
+from dynest.filters.npcall import dot as _dot
 
 if TYPE_CHECKING:
     from dynest.filters.rotational.filter import RotationalFilter
@@ -67,7 +66,7 @@ def predict(f: RotationalFilter, u_roll: float, u_pitch: float, gyro_z: float) -
     xu[: Rot.N_KIN] = xk
     xu[Rot.N_KIN] = u_roll
     xu[Rot.N_KIN + 1] = u_pitch
-    np.dot(f.phi_gamma, xu, out=xk)
+    _dot(f.phi_gamma, xu, out=xk)
     wx = 0.5 * (wx0 + xk.item(_WX))
     wy = 0.5 * (wy0 + xk.item(_WY))
     # q <- q (x) exp([rx, ry, rz] / 2), normalised (quat.qexp_mul)
@@ -110,8 +109,8 @@ def predict(f: RotationalFilter, u_roll: float, u_pitch: float, gyro_z: float) -
     )
     f.F_att[...] = f.F_att_src
     P, T = f.P, f.work
-    np.dot(f.F, P, out=T)
-    np.dot(T, f.F_T, out=P)
+    _dot(f.F, P, out=T)
+    _dot(T, f.F_T, out=P)
     P += m.Q
     f.n_since_sym += 1
     if f.n_since_sym >= SYMMETRISE_EVERY:

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dynest.filters.layout import Trans
+from dynest.filters.npcall import dot as _dot
 from dynest.filters.status import fill_status, mark_fused
 
 if TYPE_CHECKING:
@@ -56,7 +57,7 @@ def _fuse_sequential(f: TranslationalFilter, t_us: int, z: tuple[float, float, f
     c, o, cc, cr, tmp = fu.c, fu.outer, fu._cc, fu._cr, f.xtmp
     slot = f.head
     ring_k, ring_h = f.ring_K[slot], f.ring_H[slot]
-    dot, mul = np.dot, np.multiply
+    dot, mul = _dot, np.multiply
     g2 = gate * gate
     innovs, svars = [], []
     n = 0
@@ -105,9 +106,9 @@ def fuse_accel(f: TranslationalFilter, t_us: int, z: tuple[float, float, float])
     """
     (r0, r1, r2), gate = f.r3_acc, f.gate_acc
     Cx = f.Cx
-    np.dot(f.Px, f.H_T, out=Cx)  # [P H^T; (H x)^T]
+    _dot(f.Px, f.H_T, out=Cx)  # [P H^T; (H x)^T]
     (s00, s01, s02), (_, s11, s12), (_, _, s22), (h0, h1, h2) = (
-        np.dot(f.Ha, Cx, out=f.S4).tolist())
+        _dot(f.Ha, Cx, out=f.S4).tolist())
     s00 += r0
     s11 += r1
     s22 += r2
@@ -130,10 +131,10 @@ def fuse_accel(f: TranslationalFilter, t_us: int, z: tuple[float, float, float])
     i12 = (s01 * s02 - s00 * s12) * det
     i22 = (s00 * s11 - s01 * s01) * det
     f.sinv_flat[:] = (i00, i01, i02, i01, i11, i12, i02, i12, i22)
-    np.dot(f.sinv, f.C_T, out=Kt)  # K^T = S^-1 C^T
+    _dot(f.sinv, f.C_T, out=Kt)  # K^T = S^-1 C^T
     Cx[Trans.N] = (-v0, -v1, -v2)
     O12 = f.O12
-    np.dot(Cx, Kt, out=O12)
+    _dot(Cx, Kt, out=O12)
     f.Px -= O12
     f.ring_Hb[slot] = f.H
     f.ring_block[slot] = True

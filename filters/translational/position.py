@@ -56,6 +56,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dynest.filters.layout import Trans
+from dynest.filters.npcall import dot as _dot
 from dynest.filters.status import AidSourceStatus, fill_status
 
 if TYPE_CHECKING:
@@ -85,7 +86,7 @@ def _correct_slot(f: TranslationalFilter, m: int) -> None:
     for e in pend:
         if t_m > e[4]:
             Ek = f.pos_E_k[e[0]][(m - e[1]) % f.ring_len]
-            np.dot(Ek, Ek[:_N].T, out=f.pos_u)
+            _dot(Ek, Ek[:_N].T, out=f.pos_u)
             f.ring_Px_k[m] -= f.pos_u
             e[4] = t_m
 
@@ -100,7 +101,7 @@ def _flush_oldest(f: TranslationalFilter) -> None:
     while f.ring_t[k] <= t1:
         if f.ring_t[k] > done:
             Ek = E[off]
-            np.dot(Ek, Ek[:_N].T, out=f.pos_u)
+            _dot(Ek, Ek[:_N].T, out=f.pos_u)
             f.ring_Px_k[k] -= f.pos_u
         if f.ring_t[k] == t1:
             break
@@ -138,7 +139,7 @@ def fuse_position(
     tau = (t_meas_us - f.ring_t[m]) * 1e-6
     f.pos_Ht_tau[:] = tau
     D = f.pos_D
-    np.dot(f.Px if m == f.head else f.ring_Px[m], f.pos_Ht, out=D[0])
+    _dot(f.Px if m == f.head else f.ring_Px[m], f.pos_Ht, out=D[0])
     rows = D[0].tolist()
     (c00, c01, c02), (_, c11, c12), (_, _, c22), (v00, v01, v02), (_, v11, v12), (_, _, v22) = (
         rows[:6])
@@ -213,7 +214,7 @@ def fuse_position(
     C = Cs[0]
     t3, t13 = f.pos_t3, f.pos_t13
     ring_F, ring_block, ring_Hb, ring_K = f.ring_F_k, f.ring_block, f.ring_Hb_k, f.ring_K_k
-    dot = np.dot
+    dot = _dot
     k = m
     i = 0
     while k != head:

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dynest.filters.layout import Trans
+from dynest.filters.npcall import dot as _dot
 
 if TYPE_CHECKING:
     from dynest.filters.translational.filter import TranslationalFilter
@@ -42,7 +43,6 @@ SYMMETRISE_EVERY = 8  # F P F^T leaves ~1e-16 relative asymmetry; cleaned every 
 
 __all__ = ["predict", "step_model"]
 
-_dot = np.dot
 _add = np.add
 
 

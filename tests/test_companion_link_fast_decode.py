@@ -123,3 +123,35 @@ def test_codec_delivers_the_same_messages_with_and_without_the_fast_path(monkeyp
     ref, st_ref = run()
     assert fast == ref and len(fast) == len(packets) - 1
     assert st_fast == st_ref and st_fast.bad_crc == 1
+
+
+def test_fast_path_counts_duplicates_and_drops_stream_leftovers_as_the_general_path(
+        monkeypatch):
+    """Given hot packets, each sent twice, and half packets fed to the stream parser before
+    some of them, when the codec takes them with and without the fast path, then the same
+    messages are delivered, the same duplicates counted, and every half packet is dropped
+    by the next datagram either way (nothing left to count as truncated at the end)."""
+    rng = random.Random(13)
+    packets = [_packet(rng, mid, M.mavlink_map[mid].unpacker.size)
+               for _ in range(10) for mid in FAST_DECODE_IDS]
+
+    def run() -> tuple[list[str], LinkStats]:
+        st = LinkStats()
+        c = Codec(st, 255, 190)
+        out: list[str] = []
+        for i, p in enumerate(packets):
+            if i % 3 == 0:
+                c.feed(packets[(i + 7) % len(packets)][:9], out.append)
+            for _ in range(2):
+                c.feed_datagram(p, lambda m: out.append(_state(m)))
+        c.feed(packets[1][:5], out.append)
+        c.feed_datagram(packets[2], lambda m: out.append(_state(m)))
+        c.end_of_stream()
+        return out, st
+
+    fast, st_fast = run()
+    monkeypatch.setattr(codec, "fast_decode", lambda data: None)
+    ref, st_ref = run()
+    assert fast == ref and len(fast) == len(packets)
+    assert st_fast == st_ref
+    assert st_fast.duplicates == len(packets) + 1 and st_fast.truncated == 0

@@ -129,3 +129,23 @@ def test_filters_survive_deepcopy_with_their_views():
     P0 = r.P.copy()
     rc.fuse_gyro(1000, gx, gy)
     np.testing.assert_array_equal(r.P, P0)
+
+
+def test_npcall_dot_is_numpys_dot_bit_for_bit():
+    """Given the shapes the filters multiply (plain, transposed views, matrix-vector), when
+    the hot paths' dispatcher-free ``dot`` writes into ``out``, then it returns ``out`` holding
+    exactly numpy's ``np.dot``."""
+    from dynest.filters.npcall import dot
+
+    rng = np.random.default_rng(3)
+    for sa, sb in (((11, 11), (11, 11)), ((3, 2), (2, 11)), ((14, 13), (13, 13)),
+                   ((8, 10), (10,)), ((4, 3), (3, 11))):
+        a, b = rng.normal(size=sa), rng.normal(size=sb)
+        for x, y in ((a, b), (np.ascontiguousarray(a.T).T, b)):
+            out = np.empty(np.dot(x, y).shape)
+            assert dot(x, y, out=out) is out
+            assert np.array_equal(out, np.dot(x, y))
+        if sa[0] == sb[0] == sa[1]:
+            out = np.empty(sa)
+            dot(a, b.T, out=out)  # the F P F^T shape: a transposed view as the right factor
+            assert np.array_equal(out, np.dot(a, b.T))

@@ -87,7 +87,7 @@ def _field_builder(cls: type) -> Callable[[tuple], Any]:
 
 
 _FAST = {
-    i: (c, c.crc_extra, c.unpacker, c.unpacker.size, _field_builder(c))
+    i: (c, c.crc_extra, c.unpacker, c.unpacker.size, _field_builder(c), bytes((c.crc_extra,)))
     for i in FAST_DECODE_IDS
     for c in (mavlink2.mavlink_map[i],)
 }
@@ -106,9 +106,12 @@ def fast_decode(data: bytes) -> Any | None:
     entry = _FAST.get(mid)
     if entry is None:
         return None
-    cls, extra, unpacker, size, fields = entry
+    cls, extra, unpacker, size, fields, extra_b = entry
     crc = data[n - 2] | (data[n - 1] << 8)
-    if _crc(data[1 : n - 2], extra) != crc:
+    if _mcrf4xx is not None:  # _crc_fastcrc inlined, the extra byte prebuilt (hot path)
+        if _mcrf4xx(extra_b, _mcrf4xx(data[1 : n - 2], 0xFFFF)) != crc:
+            return None
+    elif _crc(data[1 : n - 2], extra) != crc:
         return None
     mlen = n - 12
     if mlen >= size:
@@ -239,6 +242,34 @@ class Codec:
         takes the general path.
         """
         n = len(data)
+        tried = False  # fast_decode already ran (and said: not for me)
+        if (n >= 12 and data[0] == _V2 and not data[2] and n == data[1] + 12
+                and self.mav.signing.secret_key is None):
+            tried = True
+            # the hot case (module docstring) in one piece: fast_decode, then _handle's
+            # duplicate check and delivery; the parser state is neither read nor touched
+            # (the reset below only matters after stream bytes left a partial packet)
+            try:
+                m = fast_decode(data)
+            except Exception:  # noqa: BLE001 - never expected; the general path decides
+                m = tried = None
+            if m is not None:
+                st = self.stats
+                st.bytes_rx += n
+                mav = self.mav
+                if mav.buf or mav.have_prefix_error or mav.expected_length != _EXPECTED0:
+                    self.reset()
+                key = (data[5] << 8) | data[6]
+                tag = (data[4] << 16) | m._crc
+                recent = self._recent.get(key)
+                if recent is None:
+                    recent = self._recent[key] = deque(maxlen=DUPLICATE_WINDOW)
+                elif tag in recent:
+                    st.duplicates += 1
+                    return 0
+                recent.append(tag)
+                deliver(m)
+                return 1
         if n >= 8:
             b0 = data[0]
             if b0 == _V2 and n >= 12 and not data[2] & ~_SIGNED:
@@ -251,7 +282,8 @@ class Codec:
                 self.stats.bytes_rx += n
                 mav = self.mav
                 try:
-                    m = fast_decode(data) if mav.signing.secret_key is None else None
+                    m = (fast_decode(data) if not tried and mav.signing.secret_key is None
+                         else None)
                     if m is None:
                         m = mav.decode(bytearray(data))
                 except mavlink2.MAVError as exc:

@@ -308,6 +308,11 @@ def _refine(record, class_model, priors=None, fixed=None, probe=False, **config)
         return None, f"refinement not run: {exc}"
 
 
+def _gain_not_pinned(ref) -> str:
+    return ("the motor outputs over its cycles do not pin the open-loop gain (K / T_drag's "
+            f"standard error {ref.std_errors['K']:.0%} > {RATE_GAIN_MAX_SE:.0%})")
+
+
 def _refine_open_loop(record):
     """The open-loop model behind a closed rate loop, from the motor outputs (the harmonic
     fit alone: the input is no square wave, and on the simulated vehicles the time-domain
@@ -333,9 +338,7 @@ def _refine_open_loop(record):
         if ref is None:
             return None, note
         if not ref.std_errors["K"] <= RATE_GAIN_MAX_SE:
-            return None, ("the motor outputs over its cycles do not pin the open-loop gain "
-                          f"(K / T_drag's standard error {ref.std_errors['K']:.0%} > "
-                          f"{RATE_GAIN_MAX_SE:.0%})")
+            return None, _gain_not_pinned(ref)
         return dataclasses.replace(ref, observed={**ref.observed, "K": False}), ""
     ref, note = _refine(record, None, time_domain=False)
     if ref is None:
@@ -347,9 +350,7 @@ def _refine_open_loop(record):
         if ref is None:
             return None, note
         if not ref.std_errors["K"] <= RATE_GAIN_MAX_SE:
-            return None, ("the motor outputs over its cycles do not pin the open-loop gain "
-                          f"(K / T_drag's standard error {ref.std_errors['K']:.0%} > "
-                          f"{RATE_GAIN_MAX_SE:.0%})")
+            return None, _gain_not_pinned(ref)
         m = ref.model
         t = RATE_T_DRAG_PRIOR_S
         ref = dataclasses.replace(

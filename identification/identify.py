@@ -62,9 +62,10 @@
    ``gain_settle``.
 6. **Fit checks.** The model must reproduce the measured period within
    ``period_tolerance`` (the regression's period at the chosen scale, or the clipped one's)
-   and the normalised cycle shape within ``shape_tolerance`` (RMS of the process-output
-   row, median over cycles, beyond what a held output stream's staircase explains: the
-   row's RMS slope times the held samples' RMS age, ``1 / (fs sqrt 3)``). When the most
+   and the normalised cycle shape within ``shape_tolerance`` (RMS of the cycles' mean
+   process-output row against the class's, beyond what a held output stream's staircase
+   explains: the row's RMS slope times the held samples' RMS age over the mean,
+   ``sqrt(1/4 + 1/(12 n)) / fs``). When the most
    probable class fails, the next ones (at most
    ``fallback_classes``, each with at least ``fallback_probability``) are fitted in turn; the
    first that passes is identified (``provenance.candidates`` lists those tried). When none
@@ -217,7 +218,7 @@ class Provenance:
     period_s: float  # measured (mean over the cycles used)
     amplitude: float  # measured, half peak-to-peak (mean)
     period_error: float  # classified model simulated under the same relay vs measured
-    shape_rms: float  # normalised output row, median over the cycles
+    shape_rms: float  # the cycles' mean normalised output row against the class's
     time_scale: float  # class representative's time constants multiplied by this
     gain_method: str
     gain_describing_function: float  # the harmonic-balance estimate, for comparison
@@ -701,16 +702,22 @@ def _fit_class(clf: Classifier, c: int, m: _Measured, relay: MrftConfig, dt_s: f
             f"are {p_lo:.3f}-{p_hi:.3f} s, x/÷ {config.box_margin:g} allowed): the loop is "
             "outside the classifier's box or not a SOIPTD")
     ref = sim.rows[len(sim.rows) // 2].mean(axis=0)
-    shape = float(np.median(np.sqrt(np.mean((m.x[:, 0] - ref[None]) ** 2, axis=1))))
+    # the shape the class was chosen on: the cycles' mean row (a disturbance that varies
+    # from cycle to cycle averages out there, a shape the class lacks does not; the median
+    # of the single cycles' RMS refused a calm roll loop at 0.056 whose mean cycle matched
+    # its class within 0.021)
+    n_rows = m.x.shape[0]
+    shape = float(np.sqrt(np.mean((m.x[:, 0].mean(axis=0) - ref) ** 2)))
     # a held output stream (attitude at 200-250 Hz on a 1 kHz grid) makes each cycle a
     # staircase whose steps fall at another phase each cycle: a sample held for a uniform
-    # 0 .. 1/fs moves the row by its slope times that age, RMS slope / (fs sqrt 3) in time
-    # (the row has ref.size points per period); the test is on the measured deviation
-    # beyond it (no hold: spread 0, the plain RMS)
+    # 0 .. 1/fs moves the row by its slope times that age; over the mean of n rows its
+    # mean 1 / (2 fs) stays and its spread (1 / (fs sqrt 12)) drops by sqrt(n): RMS slope
+    # times sqrt(1/4 + 1/(12 n)) / fs in time (the row has ref.size points per period); the
+    # test is on the measured deviation beyond it (no hold: spread 0, the plain RMS)
     spread = 0.0
     if output_rate_hz is not None:
         slope = float(np.sqrt(np.mean(np.gradient(ref) ** 2))) * ref.size / period
-        spread = slope / (output_rate_hz * math.sqrt(3.0))
+        spread = slope * math.sqrt(0.25 + 1.0 / (12.0 * n_rows)) / output_rate_hz
     excess = math.sqrt(max(shape * shape - spread * spread, 0.0))
     if excess > config.shape_tolerance:
         held = (f", {spread:.3f} of it explained by the output stream's hold"

@@ -209,3 +209,27 @@ def test_coherent_average_cuts_noise_and_keeps_the_relay_two_level():
     assert 97 <= int(np.sum(avg[1] > 0)) <= 103
     with pytest.raises(InputError, match="shape"):
         coherent_average(x[:, :1])
+
+
+def test_a_disturbance_that_varies_from_cycle_to_cycle_is_judged_on_the_mean_cycle(clf):
+    """The shape check is on the cycles' mean (what the class was chosen on): a distortion
+    that changes from cycle to cycle (here a second harmonic of each cycle, of alternating
+    sign, which leaves the peaks and the switches where they were) is off the class in
+    every cycle alone but averages out of their mean: the run is identified as the clean
+    one is. The median of the single cycles' misfit refused it."""
+    t1, t2, tau = 0.03, 0.25, 0.0035
+    y, u, sign, relay = _run(t1, t2, tau, gain=146.0, h=0.1, bias_h=0.2, noise=0.02, seed=2,
+                             periods=24.0)
+    clean = identify_loop(y, u, DT, relay, sign=sign, classifier=clf)
+    amp = clean.provenance.amplitude
+    ups = np.nonzero((sign[:-1] < 0) & (sign[1:] > 0))[0] + 1
+    bent = y.copy()
+    for c, (a, b) in enumerate(zip(ups[:-1], ups[1:], strict=True)):
+        theta = 2 * np.pi * np.arange(b - a) / (b - a)
+        bent[a:b] += (-1) ** c * 0.1 * amp * np.sin(2 * theta)  # 0.117 RMS per cycle
+    out = identify_loop(bent, u, DT, relay, sign=sign, classifier=clf)
+    p = out.provenance
+    assert p.shape_rms <= IdentifyConfig().shape_tolerance
+    assert p.class_index == clean.provenance.class_index
+    assert _j(out.model, t1, t2, tau, 146.0) <= 1.10
+

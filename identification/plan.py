@@ -89,9 +89,10 @@ _LOOP_CLASSIFIER = {"altitude": "altitude"}
 #: per-loop experiment settings: altitude records 8 cycles past the steady one, so that the
 #: identification averages ~10 cycles (vertical gusts move each one's shape by 5-10 %)
 _EXPERIMENT_KW: dict[str, dict[str, Any]] = {"altitude": {"cycles_after_steady": 8}}
-#: per-loop identification settings: altitude's shape check (median over the steady cycles
-#: of each one's RMS from the class model) at 0.1: measured 0.06-0.08 in the default world's
-#: vertical gusts on the simulated vehicles, whose loops are SOIPTDs of the box
+#: per-loop identification settings: altitude's shape check at 0.1, chosen when the check
+#: was the median of the single cycles' RMS from the class model (0.06-0.08 measured in the
+#: default world's vertical gusts on the simulated vehicles, SOIPTDs of the box); it is on
+#: the cycles' mean now (identification.identify), where gusts weigh less: not re-measured
 _IDENTIFY_KW: dict[str, dict[str, Any]] = {"altitude": {"shape_tolerance": 0.1}}
 #: which injection each loop gets on an autopilot that takes actuator overrides, or not
 _BY_OVERRIDE = {
@@ -190,6 +191,10 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
     kw = {**_EXPERIMENT_KW.get(plan.loop, {}), **kw}
     if plan.injection == "rate":
         kw.setdefault("probe_beta", RATE_PROBE_BETA)
+        # its cycles are short (0.1-0.16 s on the simulated vehicles): 40 of them are 4-6 s
+        # of a 30 s loop budget, and in gusts the rate loop's cycles may take that long to
+        # agree (the heavy preset's pitch behind PX4 did not within 40)
+        kw.setdefault("max_excite_cycles", RATE_MAX_EXCITE_CYCLES)
     if plan.loop in ("x", "y"):
         kw.setdefault("excite_budget_s", LATERAL_EXCITE_BUDGET_S)
         kw.setdefault("disturbance_ff_bw_rad_s", LATERAL_GUST_FF_BW_RAD_S)
@@ -213,6 +218,8 @@ RATE_T_DRAG_PRIOR_S = 0.5
 #: about 0.7 times the first frequency, a second clean fundamental for the open-loop fit;
 #: identification.experiment, "Probe segment")
 RATE_PROBE_BETA = 0.3
+#: relay cycles behind a rate loop before "no steady oscillation" (the default 40 elsewhere)
+RATE_MAX_EXCITE_CYCLES = 60
 #: the open-loop K / T_drag behind a rate loop is refused above this standard error (the
 #: model is then no better than none; the parameters file marks K as not observed anyway)
 RATE_GAIN_MAX_SE = 0.3

@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import struct
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 from dynest.companion.errors import ConfigError
@@ -74,6 +75,27 @@ class TlogScanner:
     def want(self) -> bool:
         """Fewer bytes buffered than a whole record needs at most."""
         return len(self.buf) - self.pos < 8 + 280
+
+    def stamps(self, f: Any, chunk: int = 1 << 20) -> Iterator[int]:
+        """The stamp (µs) of each record of the binary file ``f`` as it reaches the front
+        (read ``chunk`` bytes at a time), until the end of the file; the caller
+        :meth:`consume` s it before asking for the next (the synchronous readers' loop; the
+        async link reads through its executor instead)."""
+        eof = False
+        want, peek, feed = self.want, self.peek, self.feed
+        while True:
+            if not eof and want():
+                data = f.read(chunk)
+                if data:
+                    feed(data)
+                else:
+                    eof = True
+            stamp = peek(eof)
+            if stamp < 0:
+                if stamp == END:
+                    return
+                continue  # NEED_MORE
+            yield stamp
 
     def feed(self, chunk: bytes) -> None:
         # immutable bytes: a record's packet is then one slice (one copy), not a bytearray

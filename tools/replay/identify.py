@@ -39,7 +39,7 @@ from dynest.companion.identify_log import (
 )
 from dynest.companion.link.base import LinkStats
 from dynest.companion.link.codec import Codec
-from dynest.companion.link.tlog import END, NEED_MORE, TlogScanner
+from dynest.companion.link.tlog import TlogScanner
 from dynest.companion.results import write_identified
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
@@ -193,20 +193,8 @@ def identify_tlog(path: str | Path, settings: ServiceSettings, *, refine: bool |
 
     with f:
         size = max(1, path.stat().st_size)
-        eof = False
         since = 0
-        while True:
-            if not eof and sc.want():
-                chunk = f.read(_CHUNK)
-                if chunk:
-                    sc.feed(chunk)
-                else:
-                    eof = True
-            stamp = sc.peek(eof)
-            if stamp == END:
-                break
-            if stamp == NEED_MORE:
-                continue
+        for stamp in sc.stamps(f, _CHUNK):
             t = stamp * 1e-6
             if res.first_stamp_s is None:
                 res.first_stamp_s = t

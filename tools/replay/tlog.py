@@ -28,7 +28,7 @@ from dynest.companion.core import ServiceCore
 from dynest.companion.errors import DynestError
 from dynest.companion.link.base import LinkStats
 from dynest.companion.link.codec import Codec
-from dynest.companion.link.tlog import END, NEED_MORE, TlogScanner, packet_length
+from dynest.companion.link.tlog import TlogScanner, packet_length
 from dynest.companion.settings import ServiceSettings
 from dynest.filters.config import FilterConfig
 from dynest.filters.quat import euler_from_quat
@@ -189,23 +189,10 @@ def replay_tlog(path: str | Path, settings: ServiceSettings, filters: FilterConf
                     errors="replace")
                 param_values[name.rstrip("\x00")] = (float(m.param_value), int(m.param_type))
 
-        eof = False
         since = 0
         next_poll = -math.inf
-        want, peek, consume, poll = sc.want, sc.peek, sc.consume, core.poll
-        while True:
-            if not eof and want():
-                chunk = f.read(_CHUNK)
-                if chunk:
-                    sc.feed(chunk)
-                else:
-                    eof = True
-            stamp = peek(eof)
-            if stamp < 0:
-                if stamp == END:
-                    break
-                if stamp == NEED_MORE:
-                    continue
+        consume, poll = sc.consume, core.poll
+        for stamp in sc.stamps(f, _CHUNK):
             t = stamp * 1e-6
             now[0] = t
             consume(deliver)

@@ -343,8 +343,17 @@ class IdentificationSession:
         return self.flush()
 
     def on_command_ack(self, now: float, command: int, result: int) -> list[Any]:
-        if command == M.MAV_CMD_DO_SET_MODE and self.active and result not in (
-                M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_IN_PROGRESS) and self.state == "entering":
+        if command != M.MAV_CMD_DO_SET_MODE or not self.active or self.state != "entering":
+            return self.flush()
+        if result == M.MAV_RESULT_ACCEPTED and self._mode_sent > -math.inf:
+            # ArduPilot and PX4 acknowledge DO_SET_MODE once the mode has changed; the
+            # heartbeat that shows it comes up to a second later (1 Hz). Every heartbeat
+            # after this ACK on the link must show the mode, else the test aborts
+            self._in_control = True
+            self._say(now, f"in {self.profile.mode_name(self.profile.control_mode)} "
+                      "(acknowledged)")
+            self._next_loop(now)
+        elif result not in (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_IN_PROGRESS):
             self._abort(now, f"the autopilot refused the mode switch (result {result})",
                         command_mode=False)
         return self.flush()

@@ -49,10 +49,14 @@ def loop_provenance(o: Any, note: str = "") -> SoiptdLoopProvenance | FoiptdLoop
         seen = {k: bool(obs.get(k, k != "T_s")) for k in ("K", "T_s", "tau_s")}
         return FoiptdLoopProvenance(observed=FoiptdObserved(**seen), **common)
     if ref is not None:  # what the fit's standard errors say it pinned
+        follows = getattr(ref, "follows", None) or {}
+        if follows:  # a parameter carried by a held one is a stand-in too: say which
+            common["note"] += "; " + ", ".join(f"{k} follows the held {j}"
+                                               for k, j in follows.items())
         return SoiptdLoopProvenance(
             observed=SoiptdObserved(**{k: bool(v) for k, v in ref.observed.items()}), **common)
-    # a class pins K / T_drag and the response at the oscillation, not T_drag
-    return SoiptdLoopProvenance(observed=SoiptdObserved(T_drag_s=False), **common)
+    # a class pins K / T_drag and the response at the oscillation, not T_drag (nor K apart)
+    return SoiptdLoopProvenance(observed=SoiptdObserved(K=False, T_drag_s=False), **common)
 
 
 def identified_model(outcomes: Sequence[Any], prev: VehicleModel | None, *,

@@ -69,7 +69,9 @@ the final band is in :attr:`ExperimentRecord.relay` (the identification simulate
 classifier's feature settings: ``skip_cycles`` start-up cycles, then ``steady_cycles``
 cycles agreeing with their predecessor) finds a steady cycle and ``cycles_after_steady``
 further cycles stay within its period / amplitude tolerances of it, as the identification
-will check. A disturbed cycle (a gust) that breaks the run moves the window past it; the
+will check (or, with ``record_after_steady_s``, at least ``min_cycles_after_steady`` once the
+run spans that long: the altitude loop, whose cycles last 0.5-1.2 s on the simulated
+vehicles). A disturbed cycle (a gust) that breaks the run moves the window past it; the
 record keeps everything and :meth:`ExperimentRecord.window` gives the part to identify
 (``skip_cycles`` relay cycles before the steady run, so start-up is still skipped).
 
@@ -259,6 +261,11 @@ class ExperimentConfig:
     rate_hz: float = 1000.0  # relay grid = the classifier's sample rate
     cycles: CycleConfig = field(default_factory=CycleConfig)  # steadiness (the manifest's)
     cycles_after_steady: int = 3  # further complete cycles recorded once steady
+    # or fewer, at least min_cycles_after_steady, once the steady run spans this long (0 =
+    # off): gusts average out over time, not over cycles, so a slow loop's few long cycles
+    # hold as much of them as a fast loop's many short ones
+    record_after_steady_s: float = 0.0
+    min_cycles_after_steady: int = 3
     settle_min_s: float = 0.5  # quiet window: the output's peak-to-peak over it
     quiet_band: float = 0.02  # output units: max peak-to-peak over the quiet window
     max_settle_s: float = 5.0
@@ -339,6 +346,10 @@ class ExperimentConfig:
             raise ConfigError(f"experiment.trim must be finite or None, got {self.trim!r}")
         if self.cycles_after_steady < 0 or self.max_excite_cycles < 2:
             raise ConfigError("experiment: cycles_after_steady >= 0, max_excite_cycles >= 2")
+        if not (math.isfinite(self.record_after_steady_s) and self.record_after_steady_s >= 0
+                and 0 <= self.min_cycles_after_steady <= self.cycles_after_steady):
+            raise ConfigError("experiment: record_after_steady_s finite and >= 0, "
+                              "0 <= min_cycles_after_steady <= cycles_after_steady")
         if not 0 <= self.peak_band_fraction < 1 or not self.band_noise_factor >= 0:
             raise ConfigError("experiment: 0 <= peak_band_fraction < 1, band_noise_factor >= 0")
         if not 0 <= self.max_bias_compensation <= 1:
@@ -1059,7 +1070,8 @@ class MrftExperiment:
         while they stay within the period / amplitude tolerances of the first steady one (as
         ``identify.steady_cycle_run``). A cycle that breaks the run moves the window so that
         the next cycle is its first compared one. Done once ``cycles_after_steady + 1``
-        cycles of one run are in."""
+        cycles of one run are in, or ``min_cycles_after_steady + 1`` spanning
+        ``record_after_steady_s``."""
         c = self.config
         cc = c.cycles
         if len(self._periods) - self._win_cycle < cc.skip_cycles + cc.steady_cycles + 1:
@@ -1083,7 +1095,10 @@ class MrftExperiment:
                 self._find_window()
                 return
             count += 1
-        if count >= c.cycles_after_steady + 1:
+        span_s = float(np.sum(per[first:first + count]))
+        if count >= c.cycles_after_steady + 1 or (
+                c.record_after_steady_s > 0 and count >= c.min_cycles_after_steady + 1
+                and span_s >= c.record_after_steady_s):
             if c.probe_beta is not None:
                 self._start_probe()
                 return

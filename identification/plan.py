@@ -77,7 +77,7 @@ DEFAULT_H: dict[tuple[str, str], float] = {
 #: x / y: seconds of excitation after which the lateral relay ends, steady or not, and its
 #: record goes to the lateral fit (identification.lateral_fit): in gusts the position cycles
 #: of the relay rarely become steady; the issue's budget is 60 s for five loops
-LATERAL_EXCITE_BUDGET_S = 8.0
+LATERAL_EXCITE_BUDGET_S = 6.0
 #: x / y: bandwidth of the gust feedforward's disturbance observer (rad/s;
 #: identification.lateral_observer): fast enough to follow gusts of a few seconds, slow
 #: enough for a 10 Hz position source (exp(-bw dt) = 0.67 there)
@@ -87,8 +87,13 @@ _CLASSIFIER_KIND = {"actuator": "soiptd", "thrust": "soiptd", "rate": "rate",
 #: loops whose classifier is their own, whatever the injection
 _LOOP_CLASSIFIER = {"altitude": "altitude"}
 #: per-loop experiment settings: altitude records 8 cycles past the steady one, so that the
-#: identification averages ~10 cycles (vertical gusts move each one's shape by 5-10 %)
-_EXPERIMENT_KW: dict[str, dict[str, Any]] = {"altitude": {"cycles_after_steady": 8}}
+#: identification averages ~10 cycles (vertical gusts move each one's shape by 5-10 %), or 3
+#: once the run spans ALTITUDE_RECORD_S: what averages gusts out is the time recorded (8
+#: cycles of small_1kg's 0.55 s; a 1.2 s cycle, heavy_4kg's, spans it in 4)
+ALTITUDE_RECORD_S = 4.5
+_EXPERIMENT_KW: dict[str, dict[str, Any]] = {
+    "altitude": {"cycles_after_steady": 8, "record_after_steady_s": ALTITUDE_RECORD_S,
+                 "min_cycles_after_steady": 3}}
 #: per-loop identification settings: altitude's shape check at 0.1, chosen when the check
 #: was the median of the single cycles' RMS from the class model (0.06-0.08 measured in the
 #: default world's vertical gusts on the simulated vehicles, SOIPTDs of the box); it is on
@@ -195,6 +200,11 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
         # of a 30 s loop budget, and in gusts the rate loop's cycles may take that long to
         # agree (the heavy preset's pitch behind PX4 did not within 40)
         kw.setdefault("max_excite_cycles", RATE_MAX_EXCITE_CYCLES)
+        # the whole attitude is the service's: the other tilt holds the position as firmly
+        # as the drift hold does the relay axis (the default 1.0 / 1.5 / 0.1 rad let a gust
+        # carry small_1kg 1.5 m sideways during the pitch relay behind PX4, seed 0)
+        for k, v in RATE_OFF_AXIS_HOLD.items():
+            kw.setdefault(k, v)
     if plan.loop in ("x", "y"):
         kw.setdefault("excite_budget_s", LATERAL_EXCITE_BUDGET_S)
         kw.setdefault("disturbance_ff_bw_rad_s", LATERAL_GUST_FF_BW_RAD_S)
@@ -220,6 +230,9 @@ RATE_T_DRAG_PRIOR_S = 0.5
 RATE_PROBE_BETA = 0.3
 #: relay cycles behind a rate loop before "no steady oscillation" (the default 40 elsewhere)
 RATE_MAX_EXCITE_CYCLES = 60
+#: behind a rate loop, the position hold of the other horizontal axis (its tilt reference):
+#: the drift hold's gains and limit (identification.experiment.ExperimentConfig)
+RATE_OFF_AXIS_HOLD = {"off_axis_kp": 2.0, "off_axis_kd": 2.4, "off_axis_max_rad": 0.2}
 #: the open-loop K / T_drag behind a rate loop is refused above this standard error (the
 #: model is then no better than none; the parameters file marks K as not observed anyway)
 RATE_GAIN_MAX_SE = 0.3

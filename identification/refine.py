@@ -47,7 +47,12 @@ and the drag pole's memory spans cycles), stage (2) models it exactly.
 A parameter whose standard error exceeds ``max_rel_se`` (``tau``: ``max_tau_se_s``) is not
 observed by these cycles: it is fixed at the class model's value (when given) and the others
 refitted, and the result says ``observed: False`` for it (e.g. the lateral drag, whose pole
-lies far below the oscillation frequency; left to the filters' in-flight refinement).
+lies far below the oscillation frequency; left to the filters' in-flight refinement). The
+refit's standard errors are conditional on the fixed value: a parameter that moves with a
+fixed one (the first fit's regression of one on the other: it would shift by more than its
+``max_*_se`` if the prior were off by ``prior_error``; e.g. ``K`` with ``T_drag`` when only
+``K / T_drag`` is seen) follows that prior, not the data, and is reported not observed too
+(``RefinedLoop.follows`` names what it follows).
 
 No I/O, no wall clock: time is the samples' stamps.
 """
@@ -103,6 +108,10 @@ class RefineConfig:
     sigma_floor: float = 0.003  # log-magnitude (relative) and phase (rad) floor per harmonic
     max_rel_se: float = 0.1  # relative standard error above: parameter not observed
     max_tau_se_s: float = 0.002  # tau's standard error above: not observed
+    # a parameter that would move by more than its max_*_se if a prior the refit holds were
+    # off by this much (log units: 0.5 = x1.65; tau in s) follows that prior, not the data
+    prior_error: float = 0.5
+    prior_error_tau_s: float = 0.002
     tau_max_s: float = 0.2
     grid: int = 14  # per time constant of the start grid (tau: grid + 1)
     starts: int = 3  # best grid points refined (plus the class model)
@@ -128,6 +137,8 @@ class RefineConfig:
                 raise ValueError(f"{name} must be > 0")
         if self.grid < 3 or self.starts < 1:
             raise ValueError("grid >= 3 and starts >= 1 required")
+        if not (self.prior_error > 0 and self.prior_error_tau_s > 0):
+            raise ValueError("prior_error and prior_error_tau_s must be > 0")
 
 
 @dataclass(frozen=True)
@@ -184,6 +195,8 @@ class SoiptdFit:
     residual_rms: float  # unweighted RMS of the complex log residual
     residual_mag: NDArray[np.float64]  # per harmonic: log |G_model / G_k|
     residual_phase_rad: NDArray[np.float64]  # arg G_model - arg G_k
+    # correlations of the free parameters' estimates, (a, b) and (b, a)
+    correlation: dict[tuple[str, str], float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -202,6 +215,9 @@ class RefinedLoop:
     input: str  # which streams: e.g. "relay grid", "motor outputs"
     output: str
     response: HarmonicResponse = field(repr=False)
+    # a parameter reported not observed because its estimate moves with a fixed one: the
+    # fixed parameter it follows (module docstring)
+    follows: dict[str, str] = field(default_factory=dict)
 
     def to_mapping(self) -> dict:
         """Plain YAML-ready mapping (the parameters file's provenance of the loop)."""
@@ -210,6 +226,7 @@ class RefinedLoop:
             "model": {k: float(v) for k, v in asdict(self.model).items()},
             "class_model": None if cm is None else {k: float(v) for k, v in asdict(cm).items()},
             "observed": dict(self.observed),
+            "follows": dict(self.follows),
             "std_errors": {k: (None if not math.isfinite(v) else float(v))
                            for k, v in self.std_errors.items()},
             "harmonics": list(self.harmonics), "w0_rad_s": float(self.w0_rad_s),
@@ -510,21 +527,41 @@ def fit_soiptd(resp: HarmonicResponse, start: SoiptdModel | None = None, *,
         cov = np.linalg.pinv(jac.T @ jac) * max(1.0, chi2)
         se_free = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except np.linalg.LinAlgError:  # pragma: no cover - pinv does not fail on finite input
+        cov = np.full((len(free), len(free)), np.nan)
         se_free = np.full(len(free), np.inf)
     se = {k: math.nan for k in PARAMETERS}
     for j, i in enumerate(free):
         se[PARAMETERS[i]] = float(se_free[j])
     t1, t2 = math.exp(th[1]), math.exp(th[2])
-    if t1 > t2:  # T_prop is the faster pole
+    swapped = t1 > t2
+    if swapped:  # T_prop is the faster pole
         t1, t2 = t2, t1
         se["T_prop_s"], se["T_drag_s"] = se["T_drag_s"], se["T_prop_s"]
+    corr = _correlations(cov, free, swapped)
     model = SoiptdModel(K=math.exp(th[0]), T_prop_s=t1, T_drag_s=t2, tau_s=float(th[3]))
     d = _log_model(th, w) - lg
     dph = np.angle(np.exp(1j * d.imag))
     return SoiptdFit(model=model, std_errors=se,
                      free=tuple(PARAMETERS[i] for i in free), chi2_reduced=chi2,
                      residual_rms=float(np.sqrt(np.mean(d.real**2 + dph**2))),
-                     residual_mag=d.real, residual_phase_rad=dph)
+                     residual_mag=d.real, residual_phase_rad=dph, correlation=corr)
+
+
+def _correlations(cov: NDArray[np.float64], free: list[int], swapped: bool
+                  ) -> dict[tuple[str, str], float]:
+    """Named correlations of the free parameters from their covariance (the two lags'
+    names exchanged where the fit's poles came out in the other order)."""
+    names = [PARAMETERS[i] for i in free]
+    if swapped:
+        ex = {"T_prop_s": "T_drag_s", "T_drag_s": "T_prop_s"}
+        names = [ex.get(n, n) for n in names]
+    d = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    out: dict[tuple[str, str], float] = {}
+    for a in range(len(names)):
+        for b in range(len(names)):
+            if a != b and d[a] > 0 and d[b] > 0 and np.isfinite(cov[a, b]):
+                out[(names[a], names[b])] = float(np.clip(cov[a, b] / (d[a] * d[b]), -1, 1))
+    return out
 
 
 # ---------------------------------------------------------------------------- time domain
@@ -628,12 +665,14 @@ def _time_series(t_in, u, t_out, y, bounds, hold: str, dt: float, pre_s: float,
 def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
                     fixed: dict[str, float] | None = None,
                     config: RefineConfig = RefineConfig()  # noqa: B008
-                    ) -> tuple[SoiptdModel, dict[str, float], float, float]:
+                    ) -> tuple[SoiptdModel, dict[str, float], float, float,
+                               dict[tuple[str, str], float]]:
     """Output-error fit: the SOIPTD driven by the recorded input, plus an unknown initial
     state and a piecewise-linear input disturbance (knots at the cycle bounds; a gust's
     moment or force), matched to the output samples (variable projection: the nuisance is
     linear). Returns the model, standard errors (``cov = (J'J)^-1 s^2``, ``s^2`` the residual
-    variance times its correlation factor), the residual RMS and the correlation factor."""
+    variance times its correlation factor), the residual RMS, the correlation factor and the
+    free parameters' correlations (:attr:`SoiptdFit.correlation`)."""
     fixed = dict(fixed or {})
     free = [i for i, k in enumerate(PARAMETERS) if k not in fixed]
     starts = [_keep_high_frequency_gain(st, fixed) for st in starts]
@@ -673,11 +712,13 @@ def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
     for j, i in enumerate(free):
         se[PARAMETERS[i]] = float(se_free[j])
     t1, t2 = math.exp(th[1]), math.exp(th[2])
-    if t1 > t2:
+    swapped = t1 > t2
+    if swapped:
         t1, t2 = t2, t1
         se["T_prop_s"], se["T_drag_s"] = se["T_drag_s"], se["T_prop_s"]
     model = SoiptdModel(K=math.exp(th[0]), T_prop_s=t1, T_drag_s=t2, tau_s=float(th[3]))
-    return model, se, float(np.sqrt(np.mean(res**2))), factor
+    return (model, se, float(np.sqrt(np.mean(res**2))), factor,
+            _correlations(cov, free, swapped))
 
 
 #: a time constant this close to the fit's bounds (1e-4 .. 100 s) is where the data left
@@ -757,12 +798,13 @@ def refine_response(resp: HarmonicResponse, class_model: SoiptdModel | None = No
     def fit(fixed):
         if series is None:
             f = fit_soiptd(resp, class_model, fixed=fixed, config=config)
-            return f.model, f.std_errors, f.residual_rms
-        m, se_, rms, _ = fit_time_domain(series, starts, fixed=fixed, config=config)
-        return m, se_, rms
+            return f.model, f.std_errors, f.residual_rms, f.correlation
+        m, se_, rms, _, corr_ = fit_time_domain(series, starts, fixed=fixed, config=config)
+        return m, se_, rms, corr_
 
     fixed: dict[str, float] = dict(fixed0)
-    model, se, rms = fit(fixed)
+    model, se, rms, corr0 = fit(fixed)
+    se0 = dict(se)
     observed = _observed(se, config, model, fixed)
     for k in fixed:
         observed[k] = False
@@ -777,18 +819,37 @@ def refine_response(resp: HarmonicResponse, class_model: SoiptdModel | None = No
         if len(fixed) == len(PARAMETERS):
             model = SoiptdModel(**fixed)
             break
-        model, se_new, rms = fit(fixed)
+        model, se_new, rms, _ = fit(fixed)
         now = _observed(se_new, config, model, fixed)
         for k in PARAMETERS:
             if k in fixed:
                 observed[k] = False
             else:
                 observed[k], se[k] = now[k], se_new[k]
+    # a refit's standard errors hold the fixed values as known: what moved with one of them
+    # in the first fit now follows it (module docstring)
+    follows: dict[str, str] = {}
+    for k in PARAMETERS:
+        if k in fixed or not observed[k]:
+            continue
+        lim = config.max_tau_se_s if k == "tau_s" else config.max_rel_se
+        for j in fixed:
+            if j in fixed0 or not (se0[j] > 0 and math.isfinite(se0[j])):
+                continue
+            # the first fit's regression of k on j: k's shift for a prior off by
+            # prior_error (log units; tau: prior_error_tau_s)
+            slope = corr0.get((k, j), 0.0) * se0[k] / se0[j]
+            shift = abs(slope) * (config.prior_error_tau_s if j == "tau_s"
+                                  else config.prior_error)
+            if shift > lim:
+                observed[k] = False
+                follows[k] = j
+                break
     return RefinedLoop(class_model=class_model, model=model, observed=observed,
                        std_errors=se, harmonics=resp.harmonics, w0_rad_s=resp.w0_rad_s,
                        cycles=resp.cycles, chi2_reduced=fd.chi2_reduced,
                        residual_rms=rms, input=input_name, output=output_name,
-                       response=resp)
+                       response=resp, follows=follows)
 
 
 # ---------------------------------------------------------------------------- records

@@ -286,6 +286,31 @@ def test_completes_on_a_linear_loop_and_identifies_it():
     assert out.model.K / out.model.T_drag_s == pytest.approx(k_true / t2_true, rel=0.25)
 
 
+def test_a_steady_run_that_spans_the_record_time_ends_before_its_cycle_count():
+    # the roll loop's cycles are ~0.1 s: 8 after the steady one span ~0.9 s; with 0.45 s
+    # asked for, 4 (the minimum) suffice, and with 5 s the count decides
+    by_count = MrftExperiment(_config(h=0.05, cycles_after_steady=8))
+    by_time = MrftExperiment(_config(h=0.05, cycles_after_steady=8, record_after_steady_s=0.45,
+                                     min_cycles_after_steady=3))
+    long = MrftExperiment(_config(h=0.05, cycles_after_steady=8, record_after_steady_s=5.0,
+                                  min_cycles_after_steady=3))
+    n = {}
+    for name, exp in (("count", by_count), ("time", by_time), ("long", long)):
+        _run_linear(exp)
+        assert exp.phase == Phase.DONE, exp.reason
+        y, _, sign = exp.record().window()
+        st = detect_steady_cycle(y, sign, 1e-3, exp.config.cycles)
+        n[name] = exp.record().cycles - st.cycles_to_steady
+        if name == "time":
+            assert float(np.sum(st.periods_s[st.cycles_to_steady - 1:])) >= 0.45 - 0.12
+    assert n["count"] == n["long"] >= 8
+    assert 3 <= n["time"] < n["count"]
+    with pytest.raises(ConfigError):
+        _config(cycles_after_steady=2, min_cycles_after_steady=3, record_after_steady_s=1.0)
+    with pytest.raises(ConfigError):
+        _config(record_after_steady_s=float("nan"))
+
+
 def test_non_uniform_samples_are_held_on_the_relay_grid():
     rng = np.random.default_rng(3)
     exp = MrftExperiment(_config(h=0.05))

@@ -56,7 +56,7 @@ def test_refine_recovers_every_parameter_from_clean_cycles():
     start = SoiptdModel(TRUE.K * 0.7, TRUE.T_prop_s * 1.2, TRUE.T_drag_s * 0.6, 0.002)
     r = refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), start,
                       input_hold="zoh", config=cfg)
-    assert all(r.observed.values())
+    assert all(r.observed.values()) and r.follows == {}
     m = r.model
     assert m.K == pytest.approx(TRUE.K, rel=1e-3)
     assert m.T_prop_s == pytest.approx(TRUE.T_prop_s, rel=1e-3)
@@ -75,6 +75,7 @@ def test_an_unseen_drag_pole_is_reported_and_keeps_the_class_value():
     r = refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), start,
                       input_hold="zoh", config=cfg)
     assert r.observed["T_drag_s"] is False
+    assert r.observed["K"] is False and r.follows.get("K") == "T_drag_s"
     assert r.model.T_drag_s == pytest.approx(start.T_drag_s, rel=1e-9)
     assert r.model.accel_per_command == pytest.approx(slow.accel_per_command, rel=0.03)
     assert r.observed["T_prop_s"]
@@ -108,7 +109,10 @@ def test_a_drag_prior_far_from_the_fit_keeps_the_fitted_gain_per_drag():
     r = refine_series(t, u, t[::4], y[::4], cycle_bounds_s(ups, cfg), None,
                       input_hold="zoh", priors={"T_drag_s": 2.0}, config=cfg)
     assert r.observed["T_drag_s"] is False and r.model.T_drag_s == 2.0
-    assert r.observed["K"]
+    # K comes from the held T_drag (5x off here) times the K / T_drag the cycles pin: it
+    # follows the prior, not the data, so it is not reported as observed
+    assert r.observed["K"] is False and r.follows == {"K": "T_drag_s"}
+    assert r.to_mapping()["follows"] == {"K": "T_drag_s"}
     assert r.model.accel_per_command == pytest.approx(slow.accel_per_command, rel=0.05)
     assert r.model.T_prop_s == pytest.approx(slow.T_prop_s, rel=0.15)
 

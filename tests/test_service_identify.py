@@ -192,10 +192,12 @@ def test_loopback_identifies_and_estimates_on_the_result(tmp_path):
     prov = model.provenance  # where it came from, and what the relay could not see
     assert prov.autopilot_profile == "loopback" and prov.vehicle_system_id == 1
     # the refined model (the fit on the cycles), T_drag left at the class value: its pole
-    # lies far below the oscillation, the standard error says the cycles do not pin it
+    # lies far below the oscillation, the standard error says the cycles do not pin it; K
+    # then follows that value (only K / T_drag is seen) and is not claimed either
     out = loop.core.ident.outcomes[0]
     assert prov.loops.roll.model == "refined" and prov.loops.roll.cycles >= 2
-    assert "T_drag_s" in prov.loops.roll.unobserved and "K" not in prov.loops.roll.unobserved
+    assert {"T_drag_s", "K"} <= set(prov.loops.roll.unobserved)
+    assert out.refined.follows == {"K": "T_drag_s"}
     assert out.refined is not None and out.model.T_drag_s == out.class_model.T_drag_s
     assert st["outcomes"][0]["model_kind"] == "refined" and "class_model" in st["outcomes"][0]
     assert prov.loops.pitch is None  # not identified in this run: from the stored model
@@ -293,6 +295,35 @@ def test_mode_change_by_someone_else_aborts_without_fighting_it(tmp_path):
              if t >= ident.abort_s and m.get_type() == "COMMAND_LONG"]
     assert not after  # the pilot's mode is left alone
     assert loop.world.mode == FlightMode.LOITER
+
+
+def test_the_mode_switch_is_taken_on_its_ack_not_the_next_heartbeat(tmp_path):
+    loop = _loop(tmp_path)
+    _start(loop)
+    _run_until(loop, lambda: loop.core.ident.state == "settle", 3.0)
+    t_mode = [t for t, m in zip(loop.sent_at, loop.to_vehicle, strict=True)
+              if m.get_type() == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE][0]
+    ident = loop.core.ident
+    t_in = [t for t, e in ident.events if "(acknowledged)" in e]
+    assert t_in and t_in[0] - t_mode < 0.05  # the ACK's round trip, not the 1 Hz heartbeat
+    assert loop.world.mode == FlightMode.GUIDED
+    # a heartbeat after the ACK that shows another mode: someone else changed it
+    ident.on_heartbeat(loop.now(), M.MAV_MODE_FLAG_SAFETY_ARMED, int(FlightMode.LOITER))
+    assert ident.state in ("aborted", "finishing") and "mode changed" in ident.reason
+
+
+def test_a_refused_mode_switch_aborts_with_the_result():
+    s = _session()
+    s.on_heartbeat(0.0, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    now = _feed_hover(s, 0.0)
+    s.on_heartbeat(now, M.MAV_MODE_FLAG_SAFETY_ARMED, 5)
+    assert s.request(now)[0]
+    for k in range(5):
+        s.poll(now + 0.1 * k)
+    assert s.state == "entering"
+    s.on_command_ack(now + 0.5, M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_DENIED)
+    assert not s.active or s.state in ("aborted", "finishing")
+    assert "refused the mode switch" in s.reason
 
 
 def test_disarm_aborts(tmp_path):

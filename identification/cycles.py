@@ -35,7 +35,9 @@ __all__ = [
     "SteadyCycle",
     "coherent_average",
     "detect_steady_cycle",
+    "held_stream_config",
     "network_input",
+    "stream_rate_hz",
     "remove_drift",
     "up_switches",
 ]
@@ -83,6 +85,38 @@ class SteadyCycle:
     @property
     def frequency_rad_s(self) -> float:
         return 2 * np.pi / self.period_s
+
+
+def held_stream_config(cfg: CycleConfig, stream_rate_hz: float | None, period_s: float
+                       ) -> CycleConfig:
+    """The steadiness tolerances for an output streamed at ``stream_rate_hz`` and held on
+    the relay's grid. The relay sees a crossing up to one stream sample late, so each of a
+    cycle's two switches moves by up to ``1 / rate``: the period by up to ``q = 2 / (rate
+    period)`` of itself, and the amplitude of a loop that is about a double integrator at
+    its oscillation (the integrator, the drag pole far below) by about ``2 q``. Both
+    tolerances are widened by that; unchanged for a stream at the grid's rate. Measured:
+    small_1kg's loopback pitch relay on its 250 Hz attitude, calm air, period 0.17 s:
+    periods on the 4 ms sample grid (168-184 ms), amplitudes 0.86-1.19 of their median,
+    longer cycles larger; ``q`` 0.047."""
+    if (stream_rate_hz is None or not np.isfinite(stream_rate_hz) or stream_rate_hz <= 0
+            or stream_rate_hz >= cfg.rate_hz * (1.0 - 1e-6) or not period_s > 0):
+        return cfg
+    q = 2.0 / (float(stream_rate_hz) * float(period_s))
+    return replace(cfg, period_tolerance=cfg.period_tolerance + q,
+                   amplitude_tolerance=cfg.amplitude_tolerance + 2.0 * q)
+
+
+def stream_rate_hz(stamps_us: ArrayLike) -> float | None:
+    """A stream's rate from its sample stamps (us): the median interval's inverse; ``None``
+    with fewer than 8 samples."""
+    t = np.asarray(stamps_us, dtype=float)
+    if t.ndim != 1 or t.size < 8:
+        return None
+    dt = np.diff(t)
+    dt = dt[dt > 0]
+    if dt.size < 4:
+        return None
+    return float(1e6 / np.median(dt))
 
 
 def up_switches(sign: ArrayLike) -> NDArray[np.int64]:

@@ -132,7 +132,13 @@ from dynest.companion.samples import (
     TargetSample,
 )
 from dynest.filters.quat import euler_from_quat, quat_from_euler
-from dynest.identification.cycles import CycleConfig, CycleError, detect_steady_cycle
+from dynest.identification.cycles import (
+    CycleConfig,
+    CycleError,
+    detect_steady_cycle,
+    held_stream_config,
+    stream_rate_hz,
+)
 from dynest.identification.lateral_observer import LateralObserver
 from dynest.identification.relay import MrftBatch, MrftConfig
 
@@ -1076,6 +1082,10 @@ class MrftExperiment:
         cc = c.cycles
         if len(self._periods) - self._win_cycle < cc.skip_cycles + cc.steady_cycles + 1:
             return
+        # a held output stream moves each switch by up to a sample (as the identification
+        # will widen its check: identify.steady_cycle_run)
+        stamps = [t for t, _ in self._out_series[-256:]]
+        cc = held_stream_config(cc, stream_rate_hz(stamps), float(np.median(self._periods)))
         k0 = max(0, self._ups[self._win_cycle] - 1)  # keep the -h sample before the switch
         try:
             st = detect_steady_cycle(np.asarray(self._y[k0:]), np.asarray(self._sign[k0:]),

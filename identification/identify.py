@@ -100,6 +100,7 @@ from dynest.identification.cycles import (
     SteadyCycle,
     coherent_average,
     detect_steady_cycle,
+    held_stream_config,
     remove_drift,
     up_switches,
 )
@@ -279,11 +280,17 @@ def sign_from_relay_output(u: ArrayLike, h: float) -> NDArray[np.int8]:
 
 
 def steady_cycle_run(y: NDArray, sign: NDArray, dt_s: float, clf: Classifier,
-                     max_cycles: int) -> list[SteadyCycle]:
+                     max_cycles: int, stream_rate_hz: float | None = None
+                     ) -> list[SteadyCycle]:
     """The first steady cycle and the complete cycles after it while they stay within the
-    manifest's period / amplitude tolerances of it (at most ``max_cycles``)."""
-    first = detect_steady_cycle(y, sign, dt_s, clf.feature_config)
+    manifest's period / amplitude tolerances of it (at most ``max_cycles``), widened for an
+    output streamed slower than the grid (``stream_rate_hz``,
+    :func:`~dynest.identification.cycles.held_stream_config`)."""
     up = up_switches(sign)
+    fc = clf.feature_config
+    if stream_rate_hz is not None and up.size >= 2:
+        fc = held_stream_config(fc, stream_rate_hz, float(np.median(np.diff(up))) * dt_s)
+    first = detect_steady_cycle(y, sign, dt_s, fc)
     k0 = int(np.searchsorted(up, first.start))
     out = [first]
     for k in range(k0 + 1, len(up) - 1):
@@ -292,8 +299,8 @@ def steady_cycle_run(y: NDArray, sign: NDArray, dt_s: float, clf: Classifier,
         a, b = int(up[k]), int(up[k + 1])
         seg = y[a:b]
         period, amp = (b - a) * dt_s, float(0.5 * np.ptp(seg))
-        if (abs(period / first.period_s - 1) > clf.feature_config.period_tolerance
-                or abs(amp / first.amplitude - 1) > clf.feature_config.amplitude_tolerance):
+        if (abs(period / first.period_s - 1) > fc.period_tolerance
+                or abs(amp / first.amplitude - 1) > fc.amplitude_tolerance):
             break
         out.append(replace(first, start=a, stop=b, period_s=period, amplitude=amp,
                            centre=float(0.5 * (seg.max() + seg.min())),
@@ -414,7 +421,8 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
                   classifier: Classifier | None = None,
                   config: IdentifyConfig = IdentifyConfig(),  # noqa: B008
                   force_class: int | None = None,
-                  output_rate_hz: float | None = None) -> IdentifiedLoop:
+                  output_rate_hz: float | None = None,
+                  stream_rate_hz: float | None = None) -> IdentifiedLoop:
     """Identify a SOIPTD loop from one MRFT run (see the module docstring).
 
     ``y``: measured process output; ``u``: relay output as applied (with its bias
@@ -429,6 +437,9 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     model is simulated with the same sample-and-hold
     (:func:`~dynest.identification.relay.simulate_mrft`), so the period and gain matching
     see the relay the vehicle saw. Refused below the classifier's trained stream rates.
+    ``stream_rate_hz``: the output stream's measured rate, for the steadiness tolerances only
+    (:func:`~dynest.identification.cycles.held_stream_config`; default ``output_rate_hz``),
+    also where the classifier was trained at the grid's rate.
     """
     t_wall = time.perf_counter()
     clf = classifier or default_classifier()
@@ -454,7 +465,8 @@ def identify_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfig, *,
     out_rate = _output_rate(output_rate_hz, rate, clf, config)
     sg = (sign_from_relay_output(u, relay.h) if sign is None else np.asarray(sign))
     try:
-        cycles = steady_cycle_run(y, sg, dt_s, clf, config.max_cycles)
+        cycles = steady_cycle_run(y, sg, dt_s, clf, config.max_cycles,
+                                  stream_rate_hz if stream_rate_hz is not None else out_rate)
         if config.remove_drift:
             pairs = [remove_drift(y, cy, config.drift_samples) for cy in cycles]
             cycles = [cy for _, cy in pairs]

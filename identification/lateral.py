@@ -251,10 +251,13 @@ def identify_lateral_fit(record, *, beta: float | None = None,
     per = np.diff(ups) * record.dt_s
     w0 = 2.0 * math.pi / float(np.median(per))
     # the drag pole counts as seen when its fit is tight and it turns the phase at the
-    # oscillation by at least min_drag_phase_deg (else the gust knots absorb it)
+    # oscillation by at least min_drag_phase_deg over T's 2-sigma interval, not at the fitted
+    # T alone (else the gust knots absorb it: a fitted T 2.5x too short passed at its own
+    # value, 15.5 deg; heavy_4kg y behind ArduPilot, seed 1, J 1.65)
     t_fit = 1.0 / tr.inv_t if tr.inv_t > 0 else math.inf
+    t_hi = t_fit * (1.0 + 2.0 * tr.t_rel_se)
     t_seen = bool(tr.t_rel_se <= config.max_rel_se and math.degrees(
-        math.atan(1.0 / (w0 * t_fit))) >= config.min_drag_phase_deg)
+        math.atan(1.0 / (w0 * t_hi))) >= config.min_drag_phase_deg)
     t_c = t_fit if t_seen else config.t_unobserved_s
     observed = {"K_over_T": True, "T_s": t_seen, "K": t_seen,
                 "inner_lag_s": bool(inner.std_errors.get("lag_s", math.inf)

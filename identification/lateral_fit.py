@@ -26,7 +26,8 @@ wrong or a tight fit is off by more than ``max_kappa_mismatch``): in the default
 error was several of its standard errors (the gust is not piecewise linear over a cycle).
 ``T`` counts as observed only when its relative standard error is at most ``max_rel_se`` and
 the drag pole turns the phase at the oscillation by ``min_drag_phase_deg`` (``atan(1 / (W0
-T))``); else the gust knots can absorb it (a 2x wrong ``T`` came out "tight" in gusts). Not
+T))``) at the top of T's 2-sigma interval; else the gust knots can absorb it (a 2x wrong
+``T`` came out "tight" in gusts). Not
 observed, the model for control takes ``T = t_unobserved_s`` (the lateral box's slowest
 drag, the least the box admits: a controller designed for less drag than the vehicle has
 stays stable on it, one designed for more may not; measured J 1.03-1.04 on the presets) and

@@ -196,14 +196,14 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
     kw = {**_EXPERIMENT_KW.get(plan.loop, {}), **kw}
     if plan.injection == "rate":
         kw.setdefault("probe_beta", RATE_PROBE_BETA)
-        # its cycles are short (0.1-0.16 s on the simulated vehicles): 40 of them are 4-6 s
-        # of a 30 s loop budget, and in gusts the rate loop's cycles may take that long to
-        # agree (the heavy preset's pitch behind PX4 did not within 40)
-        kw.setdefault("max_excite_cycles", RATE_MAX_EXCITE_CYCLES)
-        # the whole attitude is the service's: the other tilt holds the position as firmly
-        # as the drift hold does the relay axis (the default 1.0 / 1.5 / 0.1 rad let a gust
-        # carry small_1kg 1.5 m sideways during the pitch relay behind PX4, seed 0)
-        for k, v in RATE_OFF_AXIS_HOLD.items():
+    if plan.loop in ("roll", "pitch"):
+        kw.setdefault("max_excite_cycles", ATTITUDE_MAX_EXCITE_CYCLES)
+    if plan.injection in ("rate", "thrust"):
+        # the whole attitude is the service's: the position hold on the tilt it commands is
+        # as firm as the relay axis' drift hold (the default 1.0 / 1.5 / 0.1 rad let a gust
+        # carry small_1kg 1.5 m sideways during the pitch relay behind PX4, seed 0, and
+        # every stock-autopilot run's altitude relay, seed 1)
+        for k, v in POSITION_HOLD.items():
             kw.setdefault(k, v)
     if plan.loop in ("x", "y"):
         kw.setdefault("excite_budget_s", LATERAL_EXCITE_BUDGET_S)
@@ -228,11 +228,15 @@ RATE_T_DRAG_PRIOR_S = 0.5
 #: about 0.7 times the first frequency, a second clean fundamental for the open-loop fit;
 #: identification.experiment, "Probe segment")
 RATE_PROBE_BETA = 0.3
-#: relay cycles behind a rate loop before "no steady oscillation" (the default 40 elsewhere)
-RATE_MAX_EXCITE_CYCLES = 60
-#: behind a rate loop, the position hold of the other horizontal axis (its tilt reference):
-#: the drift hold's gains and limit (identification.experiment.ExperimentConfig)
-RATE_OFF_AXIS_HOLD = {"off_axis_kp": 2.0, "off_axis_kd": 2.4, "off_axis_max_rad": 0.2}
+#: roll / pitch relay cycles before "no steady oscillation" (the default 40 elsewhere): their
+#: cycles are short (0.1-0.4 s on the simulated vehicles), so 40 are 4-16 s of a 30 s loop
+#: budget, and in gusts they may take that long to agree (the heavy preset's pitch behind PX4
+#: did not within 40, nor small_1kg's loopback pitch on seed 1)
+ATTITUDE_MAX_EXCITE_CYCLES = 60
+#: where the service commands the attitude (body rates, thrust injection), the position hold
+#: on the horizontal axes it is not exciting: the drift hold's gains and limit
+#: (identification.experiment.ExperimentConfig)
+POSITION_HOLD = {"off_axis_kp": 2.0, "off_axis_kd": 2.4, "off_axis_max_rad": 0.2}
 #: the open-loop K / T_drag behind a rate loop is refused above this standard error (the
 #: model is then no better than none; the parameters file marks K as not observed anyway)
 RATE_GAIN_MAX_SE = 0.3
@@ -298,20 +302,24 @@ class LoopOutcome:
         return out
 
 
+def _record_stream_rate_hz(record) -> float | None:
+    """The measured rate of a record's output stream (its stamps), ``None`` unknown."""
+    from dynest.identification.cycles import stream_rate_hz
+
+    out = np.asarray(getattr(record, "output_series", ()), dtype=float)
+    if out.ndim != 2 or out.shape[0] < 8:
+        return None
+    return stream_rate_hz(out[:, 0])
+
+
 def _output_rate_hz(record, clf) -> float | None:
     """The output stream's measured rate where the classifier was trained on held streams
     (``None``: a fresh sample per grid tick, as the older manifests assume)."""
     lo, _ = clf.output_rate_range_hz
     if lo >= clf.sample_rate_hz * (1 - 1e-6):
         return None
-    out = np.asarray(getattr(record, "output_series", ()), dtype=float)
-    if out.ndim != 2 or out.shape[0] < 8:
-        return None
-    dt = np.diff(out[:, 0]) * 1e-6
-    dt = dt[dt > 0]
-    if dt.size < 4:
-        return None
-    return float(min(1.0 / np.median(dt), clf.sample_rate_hz))
+    r = _record_stream_rate_hz(record)
+    return None if r is None else float(min(r, clf.sample_rate_hz))
 
 
 def _refine(record, class_model, priors=None, fixed=None, probe=False, **config):
@@ -428,16 +436,19 @@ def classify_record(plan: LoopPlan, record, classifier=None) -> LoopOutcome:
 
         cfg = IdentifyConfig(**_IDENTIFY_KW.get(plan.loop, {}))
         rate = _output_rate_hz(record, clf)
+        # the steadiness check widens for a held stream whatever the classifier's training
+        stream = _record_stream_rate_hz(record)
         if plan.classifier_kind == "rate":
             from dynest.identification.rate_loop import identify_rate_loop
 
             ident = identify_rate_loop(y, u, record.dt_s, record.relay, sign=sign,
-                                       classifier=clf, config=cfg, output_rate_hz=rate)
+                                       classifier=clf, config=cfg, output_rate_hz=rate,
+                                       stream_rate_hz=stream)
             return LoopOutcome(ok=True, identified=ident, **base)
         from dynest.identification.identify import identify_loop
 
         ident = identify_loop(y, u, record.dt_s, record.relay, sign=sign, classifier=clf,
-                              config=cfg, output_rate_hz=rate)
+                              config=cfg, output_rate_hz=rate, stream_rate_hz=stream)
         m = ident.model
         cm = SoiptdModel(record.loop_sign * m.K, m.T_prop_s, m.T_drag_s, m.tau_s)
         return LoopOutcome(ok=True, model=cm, identified=ident, class_model=cm, **base)

@@ -104,7 +104,8 @@ def identify_rate_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfi
                        classifier: Classifier | None = None,
                        config: IdentifyConfig = IdentifyConfig(),  # noqa: B008
                        force_class: int | None = None,
-                       output_rate_hz: float | None = None) -> IdentifiedRateLoop:
+                       output_rate_hz: float | None = None,
+                       stream_rate_hz: float | None = None) -> IdentifiedRateLoop:
     """Identify a closed rate loop from one MRFT run on the body-rate setpoint.
 
     ``y``: the measured Euler angle of the axis (rad, on the relay's grid); ``u``: the relay's
@@ -116,7 +117,8 @@ def identify_rate_loop(y: ArrayLike, u: ArrayLike, dt_s: float, relay: MrftConfi
     clf = classifier or rate_classifier()
     _check_box(clf)
     out = identify_loop(y, u, dt_s, relay, sign=sign, input_bias=input_bias, classifier=clf,
-                        config=config, force_class=force_class, output_rate_hz=output_rate_hz)
+                        config=config, force_class=force_class, output_rate_hz=output_rate_hz,
+                        stream_rate_hz=stream_rate_hz)
     m = out.model
     if not isinstance(m, RateLoopModel) or not (math.isfinite(m.K) and m.K > 0):
         raise IdentificationError(f"gain recovery failed (model {m!r})")

@@ -111,3 +111,45 @@ def test_remove_drift_takes_a_ramp_out_of_the_cycle(run):
     y0, c0 = remove_drift(y, c)
     assert c0.amplitude == pytest.approx(c.amplitude, rel=0.02)
     assert np.array_equal(y0[:c.start], y[:c.start]) and np.array_equal(y0[c.stop:], y[c.stop:])
+
+
+def test_a_held_stream_widens_the_steadiness_by_its_switch_jitter():
+    """An output streamed at 250 Hz and held on the 1 kHz grid: the relay switches up to
+    4 ms late, so the cycles' periods sit on the stream's grid and their amplitudes spread
+    with them. The manifest's tolerances alone refuse runs the widened ones accept; at the
+    grid's rate nothing changes."""
+    from dynest.identification.cycles import held_stream_config, stream_rate_hz
+
+    cfg = CycleConfig(steady_cycles=2, period_tolerance=0.08, amplitude_tolerance=0.15,
+                      skip_cycles=4)
+    assert held_stream_config(cfg, None, 0.17) == cfg
+    assert held_stream_config(cfg, 1000.0, 0.17) == cfg
+    w = held_stream_config(cfg, 250.0, 0.172)
+    q = 2.0 / (250.0 * 0.172)
+    assert w.period_tolerance == pytest.approx(0.08 + q)
+    assert w.amplitude_tolerance == pytest.approx(0.15 + 2 * q)
+    assert stream_rate_hz(np.arange(20) * 4000.0) == pytest.approx(250.0)
+    assert stream_rate_hz([0.0, 1.0]) is None
+    # cycles as small_1kg's loopback pitch relay made them on its 250 Hz attitude: periods
+    # on the stream's 4 ms grid, amplitudes with the square of the period (near a double
+    # integrator), measured 168-184 ms
+    rng = np.random.default_rng(5)
+    periods_ms = rng.choice([168, 172, 176, 180], size=30)
+    y, sign = [], []
+    for p_ms in periods_ms:
+        n = int(p_ms)
+        ph = np.arange(n) / n
+        y.append((p_ms / 176.0) ** 2 * np.sin(2 * np.pi * ph))
+        sign.append(np.where(ph < 0.5, 1.0, -1.0))
+    y, sign = np.concatenate(y), np.concatenate(sign)
+    y, sign = np.r_[np.zeros(5), y], np.r_[-np.ones(5), sign]
+    amp = (periods_ms / 176.0) ** 2
+    assert np.max(np.abs(amp[1:] / amp[:-1] - 1)) > cfg.amplitude_tolerance / 2
+    with pytest.raises(CycleError):  # the manifest's tolerances: never steady
+        detect_steady_cycle(y, sign, 1e-3, CycleConfig(
+            steady_cycles=6, period_tolerance=0.02, amplitude_tolerance=0.04, skip_cycles=4))
+    wide = held_stream_config(CycleConfig(steady_cycles=6, period_tolerance=0.02,
+                                          amplitude_tolerance=0.04, skip_cycles=4),
+                              250.0, 0.176)
+    st = detect_steady_cycle(y, sign, 1e-3, wide)  # steady within the stream's jitter
+    assert st.cycles_to_steady < periods_ms.size

@@ -463,6 +463,17 @@ def test_flight_plan_orders_loops_and_pairs_injections():
     clf = default_classifier()
     assert cfg.relay.beta == clf.beta and cfg.relay.h == 0.07
     assert cfg.rate_hz == clf.sample_rate_hz and cfg.injection == "actuator"
+    # where the service commands the whole attitude, its position hold is the firm one
+    from dynest.identification.plan import POSITION_HOLD
+
+    thrust = experiment_config(stock[0], default_classifier())
+    rate = experiment_config(stock[1], default_classifier())
+    for c in (thrust, rate):
+        assert (c.off_axis_kp, c.off_axis_kd, c.off_axis_max_rad) == (
+            POSITION_HOLD["off_axis_kp"], POSITION_HOLD["off_axis_kd"],
+            POSITION_HOLD["off_axis_max_rad"])
+    assert cfg.off_axis_kp < POSITION_HOLD["off_axis_kp"]  # the autopilot holds it there
+    assert cfg.max_excite_cycles == rate.max_excite_cycles > 40
 
 
 # ---------------------------------------------------------------------------- safety in wind

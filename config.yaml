@@ -29,6 +29,7 @@ service:
     max_altitude_excursion_m: 0.5
     max_lateral_excursion_m: 1.5
     max_flight_s: 120.0
+    retry_failed: 1            # a loop that failed (not a safety abort) is flown again once
 
 # The built-in simulated vehicle (`dynest sim`, benchmarks, tests).
 sim:

@@ -189,8 +189,10 @@ class IdentificationSession:
         self.refine = refine if settings.refine else None
         self.fc_time_us = fc_time_us
         self.inj = Injector(profile, target_system, target_component, refresh_s=settings.refresh_s)
-        self.plan: tuple[LoopPlan, ...] = flight_plan(profile.actuator_override,
-                                                      settings.loops, settings.relay_h.overrides())
+        self._base_plan: tuple[LoopPlan, ...] = flight_plan(
+            profile.actuator_override, settings.loops, settings.relay_h.overrides())
+        self.plan = self._base_plan  # plus the retries of failed loops, in flight
+        self._retries: dict[str, int] = {}
         self.state = "idle"
         self.reason = ""
         self.source = ""
@@ -249,6 +251,8 @@ class IdentificationSession:
         if why:
             return False, why
         self.source = source
+        self.plan = self._base_plan
+        self._retries = {}
         self.outcomes = []
         self.records = {}
         self.result_file = ""
@@ -454,7 +458,7 @@ class IdentificationSession:
         if isinstance(result, BaseException):
             result = LoopOutcome(plan.loop, plan.injection, False,
                                  reason=f"identification failed: {result!r}")
-        self.outcomes.append(result)
+        self._put_outcome(result)
         record = self.records.get(result.loop)
         if self.refine is not None and record is not None and needs_refinement(result):
             self._say(now, f"{result.loop}: classified, refining in the background")
@@ -662,7 +666,48 @@ class IdentificationSession:
         self._advance(now)
         return self.flush()
 
+    def _put_outcome(self, o: LoopOutcome) -> None:
+        """One outcome per loop: a retry's replaces the failed attempt's."""
+        for i, old in enumerate(self.outcomes):
+            if old.loop == o.loop:
+                self.outcomes[i] = o
+                return
+        self.outcomes.append(o)
+
+    def _deciding(self) -> bool:
+        """A background refinement that decides whether its loop failed is running: behind
+        a rate loop the open-loop model is the refinement's only (elsewhere a refinement
+        that fails keeps the class model), and the loop may still be retried."""
+        injection = {p.loop: p.injection for p in self._base_plan}
+        for rec in self._refining.values():
+            lp = getattr(rec, "loop", "")
+            if injection.get(lp) == "rate" and self._retries.get(lp, 0) < self.s.retry_failed:
+                return True
+        return False
+
+    def _retries_due(self) -> list[tuple[LoopPlan, str]]:
+        """The failed loops to fly again (in the sequence's order) and why they failed."""
+        failed = {o.loop: o.reason for o in self.outcomes if not o.ok}
+        out = []
+        for p in self._base_plan:
+            why = failed.get(p.loop)
+            if (why is not None and not why.startswith("cannot run")
+                    and self._retries.get(p.loop, 0) < self.s.retry_failed):
+                out.append((p, why))
+        return out
+
     def _next_loop(self, now: float) -> None:
+        if self._k + 1 >= len(self.plan) and self.s.retry_failed > 0 and self.active:
+            if self._deciding() and now - self._state_s < self.s.refine_timeout_s:
+                if self.state != "hold":
+                    self._to(now, "hold")
+                return  # a background fit still decides whether a loop failed: hold, wait
+            due = self._retries_due()
+            for p, why in due:
+                self._retries[p.loop] = self._retries.get(p.loop, 0) + 1
+                self._say(now, f"{p.loop}: flying it again (attempt "
+                          f"{self._retries[p.loop] + 1}): {why}"[:200], M.MAV_SEVERITY_NOTICE)
+            self.plan = self.plan + tuple(p for p, _ in due)
         self._k += 1
         self._exp = None
         if self._k >= len(self.plan):
@@ -733,8 +778,8 @@ class IdentificationSession:
             cfg = experiment_config(plan, envelope=self._envelope(plan),
                                     **self._altitude_hold(plan))
         except Exception as exc:  # noqa: BLE001 - a missing classifier is a loop failure
-            self.outcomes.append(LoopOutcome(plan.loop, plan.injection, False,
-                                             reason=f"cannot run: {exc}"))
+            self._put_outcome(LoopOutcome(plan.loop, plan.injection, False,
+                                          reason=f"cannot run: {exc}"))
             self._say(now, f"{plan.loop}: cannot run: {exc}"[:200], M.MAV_SEVERITY_WARNING)
             self._to(now, "hold")
             return
@@ -759,9 +804,9 @@ class IdentificationSession:
         self.records[plan.loop] = rec
         self._to(now, "hold")
         if rel.reason:
-            self.outcomes.append(LoopOutcome(plan.loop, plan.injection, False,
-                                             reason=f"aborted: {rel.reason}",
-                                             cycles=rec.cycles if rec else 0))
+            self._put_outcome(LoopOutcome(plan.loop, plan.injection, False,
+                                          reason=f"aborted: {rel.reason}",
+                                          cycles=rec.cycles if rec else 0))
             self._say(now, f"{plan.loop}: released, aborted: {rel.reason}"[:200],
                       M.MAV_SEVERITY_WARNING)
             if rel.safety:
@@ -841,7 +886,7 @@ class IdentificationSession:
         ok = sum(o.ok for o in self.outcomes)
         self._to(now, "aborted" if aborted else "done")
         self._say(now, f"identification {'aborted' if aborted else 'done'}: {ok} of "
-                  f"{len(self.plan)} loops identified"
+                  f"{len(self._base_plan)} loops identified"
                   + (f", parameters in {self.result_file}" if self.result_file else ""),
                   M.MAV_SEVERITY_WARNING if aborted else M.MAV_SEVERITY_NOTICE)
 
@@ -886,8 +931,9 @@ class IdentificationSession:
             "where": self._where(),
             "reason": self.reason,
             "source": self.source,
-            "loops": [p.loop for p in self.plan],
-            "injections": {p.loop: p.injection for p in self.plan},
+            "loops": [p.loop for p in self._base_plan],
+            "injections": {p.loop: p.injection for p in self._base_plan},
+            "retries": dict(self._retries),
             "outcomes": [o.summary() for o in self.outcomes],
             "result_file": self.result_file,
             "max_tilt_deg": round(math.degrees(self.max_tilt_rad), 2),

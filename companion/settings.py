@@ -334,6 +334,10 @@ class IdentificationSettings:
     # the hand-back the results wait for it at most this long (then: the class models)
     refine: bool = True
     refine_timeout_s: float = 120.0
+    # a loop that failed without a safety abort (no steady oscillation, a refused class or
+    # fit) is flown again after the sequence, at most this many times (0: never); the
+    # background refinements are waited for first, in the hold, since they may refuse one
+    retry_failed: int = 1
 
     def __post_init__(self) -> None:
         if not self.loops or any(lp not in _LOOP_NAMES for lp in self.loops):
@@ -348,6 +352,9 @@ class IdentificationSettings:
             _positive(name, getattr(self, name))
         for name in ("min_height_m", "settle_s", "hold_after_s"):
             _nonneg(name, getattr(self, name))
+        if not (isinstance(self.retry_failed, int) and 0 <= self.retry_failed <= 3):
+            raise ValueError(f"retry_failed must be an integer in [0, 3], got "
+                             f"{self.retry_failed!r}")
         if not 0.1 <= self.guided_timeout_s <= 3.0:
             raise ValueError(f"guided_timeout_s must be in [0.1, 3] s, got "
                              f"{self.guided_timeout_s!r}")

@@ -237,6 +237,39 @@ def test_refinement_runs_in_the_background_and_the_results_wait_for_it(tmp_path)
     assert model.roll.K == pytest.approx(ident.outcomes[0].model.K)
 
 
+@pytest.mark.parametrize("retries", [1, 0])
+def test_a_loop_that_failed_is_flown_again_once_after_the_sequence(tmp_path, retries):
+    from dynest.identification.plan import LoopOutcome
+
+    loop = _loop(tmp_path, loops=("roll",), retry_failed=retries)
+    ident = loop.core.ident
+    real, calls = ident.identify, []
+
+    def first_fails(plan, rec):
+        calls.append(plan.loop)
+        if len(calls) == 1:  # as a gust would: no steady run to classify
+            return LoopOutcome(plan.loop, plan.injection, False,
+                               reason="no 4 steady cycles in a row (test)")
+        return real(plan, rec)
+
+    ident.identify = first_fails
+    _start(loop)
+    _run_until(loop, lambda: ident.state in ("done", "aborted"), 90.0)
+    texts = [t for _, t in ident.events]
+    st = loop.core.identification_status()
+    if retries:
+        assert calls == ["roll", "roll"]
+        assert any("roll: flying it again (attempt 2): no 4 steady" in t for t in texts), texts
+        assert [o["ok"] for o in st["outcomes"]] == [True] and st["retries"] == {"roll": 1}
+        assert st["loops"] == ["roll"] and any("1 of 1 loops identified" in t for t in texts)
+        assert load_parameters(tmp_path / "parameters.yaml").source == "identified"
+    else:
+        assert calls == ["roll"] and st["retries"] == {}
+        assert [o["ok"] for o in st["outcomes"]] == [False]
+        assert any("0 of 1 loops identified" in t for t in texts), texts
+    assert loop.world.mode == FlightMode.LOITER  # handed back either way
+
+
 def test_an_abort_while_refining_writes_the_class_models(tmp_path):
     loop = _loop(tmp_path, loops=("roll",))
     loop.held_jobs = []

@@ -91,6 +91,9 @@ STATES = ("idle", "preparing", "entering", "settle", "experiment", "hold", "fini
           "refining", "done", "aborted")
 _THRUST_AS_THRUST_BIT = 8  # ArduCopter GUID_OPTIONS bit 3
 _PARAM_TRIES = 4
+#: the reason of a loop that cannot run for want of the altitude model (it is retried once
+#: that is identified)
+_NEEDS_ALTITUDE = "the altitude loop (whose model holds the height) was not identified"
 _SETTLE_WAIT_S = 10.0  # after settle_s, the vehicle must be quiet within this
 
 
@@ -459,6 +462,7 @@ class IdentificationSession:
             result = LoopOutcome(plan.loop, plan.injection, False,
                                  reason=f"identification failed: {result!r}")
         self._put_outcome(result)
+        self._retry_altitude_now(now, result)
         record = self.records.get(result.loop)
         if self.refine is not None and record is not None and needs_refinement(result):
             self._say(now, f"{result.loop}: classified, refining in the background")
@@ -686,15 +690,33 @@ class IdentificationSession:
         return False
 
     def _retries_due(self) -> list[tuple[LoopPlan, str]]:
-        """The failed loops to fly again (in the sequence's order) and why they failed."""
+        """The failed loops to fly again (in the sequence's order) and why they failed; a
+        loop that could not run for want of the altitude model only once that is there."""
         failed = {o.loop: o.reason for o in self.outcomes if not o.ok}
+        have_altitude = any(o.ok and o.loop == "altitude" for o in self.outcomes)
         out = []
         for p in self._base_plan:
             why = failed.get(p.loop)
-            if (why is not None and not why.startswith("cannot run")
-                    and self._retries.get(p.loop, 0) < self.s.retry_failed):
-                out.append((p, why))
+            if why is None or self._retries.get(p.loop, 0) >= self.s.retry_failed:
+                continue
+            if why.startswith("cannot run") and not (have_altitude and _NEEDS_ALTITUDE in why):
+                continue
+            out.append((p, why))
         return out
+
+    def _retry_altitude_now(self, now: float, outcome: LoopOutcome) -> None:
+        """Where the service holds the height (PX4: every setpoint carries the collective)
+        the later loops cannot run without the altitude model: a failed altitude loop is
+        flown again at once, not after them."""
+        if (outcome.loop != "altitude" or outcome.ok or self.profile.hold_thrust != "required"
+                or self._retries.get("altitude", 0) >= self.s.retry_failed or not self.active):
+            return
+        self._retries["altitude"] = self._retries.get("altitude", 0) + 1
+        self._say(now, f"altitude: flying it again (attempt {self._retries['altitude'] + 1}, "
+                  f"the next loops need it): {outcome.reason}"[:200], M.MAV_SEVERITY_NOTICE)
+        alt = next(p for p in self._base_plan if p.loop == "altitude")
+        k = self._k + 1
+        self.plan = self.plan[:k] + (alt,) + self.plan[k:]
 
     def _next_loop(self, now: float) -> None:
         if self._k + 1 >= len(self.plan) and self.s.retry_failed > 0 and self.active:
@@ -768,8 +790,7 @@ class IdentificationSession:
         model = getattr(alt, "model", None)
         if model is None:
             raise ValueError(f"{self.profile.name} needs the collective with every attitude "
-                             "setpoint, and the altitude loop (whose model holds the "
-                             "height) was not identified")
+                             f"setpoint, and {_NEEDS_ALTITUDE}")
         return {"altitude_hold": AltitudeHold.from_model(model)}
 
     def _start_experiment(self, now: float) -> None:
@@ -807,6 +828,9 @@ class IdentificationSession:
             self._put_outcome(LoopOutcome(plan.loop, plan.injection, False,
                                           reason=f"aborted: {rel.reason}",
                                           cycles=rec.cycles if rec else 0))
+            if not rel.safety:
+                self._retry_altitude_now(now, next(o for o in self.outcomes
+                                                   if o.loop == plan.loop))
             self._say(now, f"{plan.loop}: released, aborted: {rel.reason}"[:200],
                       M.MAV_SEVERITY_WARNING)
             if rel.safety:

@@ -270,6 +270,33 @@ def test_a_loop_that_failed_is_flown_again_once_after_the_sequence(tmp_path, ret
     assert loop.world.mode == FlightMode.LOITER  # handed back either way
 
 
+def test_px4_flies_a_failed_altitude_loop_again_before_the_loops_that_need_it(tmp_path):
+    from dynest.identification.plan import LoopOutcome
+
+    loop = _loop(tmp_path, "px4", loops=("altitude", "x"))
+    ident = loop.core.ident
+    real, calls = ident.identify, []
+
+    def first_fails(plan, rec):
+        calls.append(plan.loop)
+        if len(calls) == 1:
+            return LoopOutcome(plan.loop, plan.injection, False,
+                               reason="ambiguous classification (test)")
+        return real(plan, rec)
+
+    ident.identify = first_fails
+    _start(loop)
+    _run_until(loop, lambda: ident.state in ("done", "aborted"), 120.0)
+    texts = [t for _, t in ident.events]
+    assert calls[:2] == ["altitude", "altitude"], calls
+    assert any("altitude: flying it again (attempt 2, the next loops need it)" in t
+               for t in texts), texts
+    assert not any("x: cannot run" in t for t in texts), texts  # x ran on the retry's model
+    st = loop.core.identification_status()
+    assert {o["loop"]: o["ok"] for o in st["outcomes"]}["altitude"] is True
+    assert st["retries"] == {"altitude": 1}
+
+
 def test_an_abort_while_refining_writes_the_class_models(tmp_path):
     loop = _loop(tmp_path, loops=("roll",))
     loop.held_jobs = []

@@ -272,6 +272,10 @@ class ExperimentConfig:
     # hold as much of them as a fast loop's many short ones
     record_after_steady_s: float = 0.0
     min_cycles_after_steady: int = 3
+    # the relay goes on, once its steady run is complete, until this much excitation is in
+    # (0 = off): the refinement fits every cycle past the start-up, and in gusts a steady
+    # run of a fast loop is over in 1-2 s (identification.plan)
+    min_excite_s: float = 0.0
     settle_min_s: float = 0.5  # quiet window: the output's peak-to-peak over it
     quiet_band: float = 0.02  # output units: max peak-to-peak over the quiet window
     max_settle_s: float = 5.0
@@ -352,6 +356,9 @@ class ExperimentConfig:
             raise ConfigError(f"experiment.trim must be finite or None, got {self.trim!r}")
         if self.cycles_after_steady < 0 or self.max_excite_cycles < 2:
             raise ConfigError("experiment: cycles_after_steady >= 0, max_excite_cycles >= 2")
+        if not (math.isfinite(self.min_excite_s) and self.min_excite_s >= 0):
+            raise ConfigError(f"experiment.min_excite_s must be finite and >= 0, got "
+                              f"{self.min_excite_s!r}")
         if not (math.isfinite(self.record_after_steady_s) and self.record_after_steady_s >= 0
                 and 0 <= self.min_cycles_after_steady <= self.cycles_after_steady):
             raise ConfigError("experiment: record_after_steady_s finite and >= 0, "
@@ -617,6 +624,7 @@ class MrftExperiment:
         self._periods: list[float] = []  # per complete cycle
         self._amps: list[float] = []
         self._win_cycle = 0  # first cycle of the identification window
+        self._run_complete = False  # the window's steady run is in (min_excite_s pending)
         self._band_floor = 0.0
         self._cycles_seen = 0
         self._steady_at: int | None = None
@@ -1058,7 +1066,18 @@ class MrftExperiment:
                 and self._cycles_seen >= c.budget_min_cycles):
             self._end_on_budget()  # at a cycle's end: the fit gets complete cycles
             return
+        if self._run_complete:  # the window is fixed; more cycles for the refinement
+            if self._k * self.dt_s >= c.min_excite_s:
+                self._done_exciting()
+            return
         self._find_window()
+
+    def _done_exciting(self) -> None:
+        """The classified segment is complete: the probe next, if any, else done."""
+        if self.config.probe_beta is not None:
+            self._start_probe()
+        else:
+            self._finish()
 
     def _end_on_budget(self) -> Release:
         """x / y: the excitation budget is spent: done with the whole record as the window
@@ -1109,10 +1128,10 @@ class MrftExperiment:
         if count >= c.cycles_after_steady + 1 or (
                 c.record_after_steady_s > 0 and count >= c.min_cycles_after_steady + 1
                 and span_s >= c.record_after_steady_s):
-            if c.probe_beta is not None:
-                self._start_probe()
+            if self._k * self.dt_s < c.min_excite_s:
+                self._run_complete = True  # keep the window; go on to min_excite_s
                 return
-            self._finish()
+            self._done_exciting()
 
     def _finish(self) -> Release:
         """Done: release (the excitation's end)."""

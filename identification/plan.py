@@ -198,6 +198,8 @@ def experiment_config(plan: LoopPlan, classifier=None, **kw):
         kw.setdefault("probe_beta", RATE_PROBE_BETA)
     if plan.loop in ("roll", "pitch"):
         kw.setdefault("max_excite_cycles", ATTITUDE_MAX_EXCITE_CYCLES)
+        if plan.injection == "actuator":
+            kw.setdefault("min_excite_s", ATTITUDE_MIN_EXCITE_S)
     if plan.injection in ("rate", "thrust"):
         # the whole attitude is the service's: the position hold on the tilt it commands is
         # as firm as the relay axis' drift hold (the default 1.0 / 1.5 / 0.1 rad let a gust
@@ -233,6 +235,12 @@ RATE_PROBE_BETA = 0.3
 #: budget, and in gusts they may take that long to agree (the heavy preset's pitch behind PX4
 #: did not within 40, nor small_1kg's loopback pitch on seed 1)
 ATTITUDE_MAX_EXCITE_CYCLES = 60
+#: roll / pitch through actuator overrides: the relay goes on to this much excitation once
+#: steady, for the refinement (every cycle past the start-up; behind a rate loop the probe
+#: segment adds the second frequency instead). In gusts a steady run can be complete after
+#: 2 s (12 cycles of small_1kg's roll), and its refined K / T_drag then came out -22 % (38
+#: cycles over 6.8 s of the same loop, other gust timing: -1 %)
+ATTITUDE_MIN_EXCITE_S = 5.0
 #: where the service commands the attitude (body rates, thrust injection), the position hold
 #: on the horizontal axes it is not exciting: the drift hold's gains and limit
 #: (identification.experiment.ExperimentConfig)

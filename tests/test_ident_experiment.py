@@ -311,6 +311,22 @@ def test_a_steady_run_that_spans_the_record_time_ends_before_its_cycle_count():
         _config(record_after_steady_s=float("nan"))
 
 
+def test_the_relay_goes_on_to_its_minimum_excitation_once_steady():
+    quick = MrftExperiment(_config(h=0.05))
+    long = MrftExperiment(_config(h=0.05, min_excite_s=3.0))
+    for exp in (quick, long):
+        _run_linear(exp)
+        assert exp.phase == Phase.DONE and exp.setpoint.reason == "", exp.reason
+    rq, rl = quick.record(), long.record()
+    assert rq.y.size * rq.dt_s < 3.0 <= rl.y.size * rl.dt_s < 3.0 + 0.3  # a cycle past it
+    # the identification window is the steady run found first, not moved by later cycles
+    yq, _, sq = rq.window()
+    yl, _, sl = rl.window()
+    assert np.array_equal(yl[:yq.size], yq) and yl.size > yq.size
+    with pytest.raises(ConfigError):
+        _config(min_excite_s=-1.0)
+
+
 def test_non_uniform_samples_are_held_on_the_relay_grid():
     rng = np.random.default_rng(3)
     exp = MrftExperiment(_config(h=0.05))

@@ -276,6 +276,10 @@ class ExperimentConfig:
     # (0 = off): the refinement fits every cycle past the start-up, and in gusts a steady
     # run of a fast loop is over in 1-2 s (identification.plan)
     min_excite_s: float = 0.0
+    # a horizontal drift past this fraction of the envelope's lateral excursion ends the
+    # loop without ending the test (a gust the relay and the holds cannot stem: the loop
+    # can be flown again); 0 = only the envelope's own, safety, abort
+    drift_release_fraction: float = 2.0 / 3.0
     settle_min_s: float = 0.5  # quiet window: the output's peak-to-peak over it
     quiet_band: float = 0.02  # output units: max peak-to-peak over the quiet window
     max_settle_s: float = 5.0
@@ -356,6 +360,9 @@ class ExperimentConfig:
             raise ConfigError(f"experiment.trim must be finite or None, got {self.trim!r}")
         if self.cycles_after_steady < 0 or self.max_excite_cycles < 2:
             raise ConfigError("experiment: cycles_after_steady >= 0, max_excite_cycles >= 2")
+        if not 0.0 <= self.drift_release_fraction < 1.0:
+            raise ConfigError(f"experiment.drift_release_fraction must be in [0, 1), got "
+                              f"{self.drift_release_fraction!r}")
         if not (math.isfinite(self.min_excite_s) and self.min_excite_s >= 0):
             raise ConfigError(f"experiment.min_excite_s must be finite and >= 0, got "
                               f"{self.min_excite_s!r}")
@@ -773,6 +780,11 @@ class MrftExperiment:
             if dxy > env.max_lateral_excursion_m:
                 return self._abort(f"lateral excursion {dxy:.2f} m beyond the envelope "
                                    f"{env.max_lateral_excursion_m:g} m")
+            soft = self.config.drift_release_fraction * env.max_lateral_excursion_m
+            if soft > 0 and dxy > soft and self.phase == Phase.EXCITE:
+                return self._abort(f"drifted {dxy:.2f} m in the wind (the envelope's "
+                                   f"{env.max_lateral_excursion_m:g} m is near): released "
+                                   "before it", safety=False)
             if self.phase == Phase.EXCITE:
                 self._update_holds(int(s.t_us))
         if self.loop == "altitude":

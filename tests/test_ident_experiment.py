@@ -134,6 +134,29 @@ def test_position_envelopes_abort():
         assert isinstance(out, Release) and word in out.reason and out.safety
 
 
+def test_a_drift_near_the_envelope_releases_the_loop_without_ending_the_test():
+    exp = MrftExperiment(_config())  # envelope 3 m: released past 2 m, not a safety abort
+    t = 0
+    exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+    while exp.phase == Phase.SETTLE:
+        exp.step(_att(t))
+        if t % 4000 == 0:
+            exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
+        t += 1000
+    out = None
+    for k in range(1, 1000):  # a gust carries it east at 4 m/s
+        exp.step(_att(t))
+        if t % 4000 == 0:
+            out = exp.step(PositionSample(t, (0.0, 0.001 * k * 4, -1.0)))
+            if isinstance(out, Release):
+                break
+        t += 1000
+    assert isinstance(out, Release) and "drifted 2.0" in out.reason and not out.safety
+    assert exp.phase == Phase.ABORTED
+    with pytest.raises(ConfigError):
+        _config(drift_release_fraction=1.0)
+
+
 @pytest.mark.parametrize("bias", [-0.04, 0.04])
 def test_setpoints_stay_inside_the_relay_envelope_under_large_bias(bias):
     # an input disturbance of 0.8 h: the bias compensation winds up against its limit

@@ -37,8 +37,9 @@ consecutive samples) is flagged and not fused until it moves again, and a streak
 ``accel_rejected``: a fault is reported (:class:`AdaptationStatus`), never learned as
 noise; a position source that repeats its last fused fix while the gate rejects it
 (``position_stuck_fixes``, :class:`PositionStuckCheck`) is refused as ``position_stuck``
-and cannot drive the gate lock-out reset onto a frozen position. Every scale is bounded, so the covariance stays positive definite whatever the
-data (the Q and R stay within fixed positive factors of their priors).
+and cannot drive the gate lock-out reset onto a frozen position. Every scale is bounded,
+so the covariance stays positive definite whatever the data (the Q and R stay within
+fixed positive factors of their priors).
 """
 
 from __future__ import annotations
@@ -90,8 +91,8 @@ def _band(nis: float, dof: int, sigmas: float) -> bool:
 class TiltNoiseAdapter:
     """Windowed covariance matching of the tilt-error PSD from the position fixes."""
 
-    __slots__ = ("status", "accel_q_dt", "_cfg", "_A", "_cache", "_s", "_lo", "_hi", "_win_us", "_min_n",
-                 "_k", "_t0", "_n", "_nis", "_e", "_d", "_r", "_taint")
+    __slots__ = ("status", "accel_q_dt", "_cfg", "_A", "_cache", "_s", "_lo", "_hi",
+                 "_win_us", "_min_n", "_k", "_t0", "_n", "_nis", "_e", "_d", "_r", "_taint")
 
     def __init__(self, vehicle: VehicleModel, cfg: FilterConfig,
                  status: AdaptationStatus) -> None:
@@ -109,6 +110,13 @@ class TiltNoiseAdapter:
         self._min_n = cfg.adapt_min_fixes
         self._k = cfg.adapt_nis_sigmas
         self._reset_window(None)
+
+    def set_vehicle(self, vehicle: VehicleModel) -> None:
+        """A refined model (:mod:`.refinement`): the tilt Q is Van Loan's on its ``A``."""
+        from dynest.filters.translational.model import continuous_A
+
+        self._A = continuous_A(vehicle, self._cfg, np.eye(3))
+        self._cache.clear()
 
     def _reset_window(self, t0: int | None) -> None:
         self._t0 = t0

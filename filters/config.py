@@ -119,6 +119,30 @@ class FilterConfig:
     # them: "position_stuck", refused until one differs (no lock-out reset onto a frozen
     # tracker; repeats the gate accepts are fused as usual)
     position_stuck_fixes: int = 5
+    # -- in-flight model refinement (filters.refinement; issue 13 item 2) -------------------
+    # least squares of the filters' disturbance slots on the signals a wrong drag or gain
+    # leaves there, per window, with a forgetting memory; a parameter moves only where the
+    # fit is significant and pinned, bounded around the identified value
+    refine_translational: bool = True  # lateral / vertical drag, thrust per collective
+    refine_attitude: bool = True  # roll / pitch T_drag, the attitude input delay
+    # the gains the relay does observe (K / T_drag of roll, pitch and altitude: battery
+    # sag, payload); off: on the family's member 1:0 the fit ran the thrust scale to its
+    # bound with the true model (the collective's bias state and the thrust state absorb
+    # the same error)
+    refine_gains: bool = False
+    refine_rate_hz: float = 50.0  # samples collected per second (decimated IMU)
+    refine_window_s: float = 2.0
+    refine_memory_s: float = 20.0  # the fits' forgetting time
+    refine_significance: float = 3.0  # |slope| > this x its standard error
+    refine_rel_se: float = 0.25  # standard error within this of the parameter
+    # x [min, max] of the identified value: a parameter the relay did not observe, one it did
+    refine_bounds_unobserved: tuple[float, float] = (0.1, 10.0)
+    refine_bounds_observed: tuple[float, float] = (0.8, 1.25)
+    # the attitude input delay: the relay's loop delay is not the motor-output-to-gyro delay
+    # the filter needs (the override's path, the attitude's stamp); per window at most, and
+    # around the identified value at most
+    refine_delay_step_s: float = 0.002
+    refine_delay_bound_s: float = 0.015
     # -- initial 1-sigma ------------------------------------------------------------------
     init_angle_std_rad: float = 0.05
     init_omega_std_rad_s: float = 0.1
@@ -157,6 +181,10 @@ class FilterConfig:
                        ("adapt_r_scale_min", "adapt_r_scale_max")):
             if not getattr(self, lo) <= 1.0 <= getattr(self, hi):
                 raise ValueError(f"{lo} must be <= 1 <= {hi}")
+        for name in ("refine_bounds_unobserved", "refine_bounds_observed"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= 1.0 <= hi):
+                raise ValueError(f"{name} must be (min, max) with 0 < min <= 1 <= max")
         if self.accel_stuck_samples < 2:
             raise ValueError("accel_stuck_samples must be >= 2")
         if self.position_stuck_fixes < 2:

@@ -40,6 +40,7 @@ from dynest.filters.layout import Rot, Trans
 from dynest.filters.noise import position_variance_terms
 from dynest.filters.orientation import MahonyOrientation
 from dynest.filters.quat import qexp_mul, qnormalize
+from dynest.filters.refinement import ModelRefiner
 from dynest.filters.resonator import AirframeResonator
 from dynest.filters.rotational.filter import RotationalFilter
 from dynest.filters.status import AidSourceStatus
@@ -146,6 +147,10 @@ class DynamicEstimator:
             if mode is not None and (cfg.airframe_mode_gyro or cfg.airframe_mode_accel)
             else None
         )
+        self.u_attitude = (0.0, 0.0)  # the delayed differential commands of the last step
+        self.u_thrust = hover  # and the delayed collective
+        self._refiner = (ModelRefiner(model, cfg)
+                         if cfg.refine_translational or cfg.refine_attitude else None)
         self._last: Estimate | None = None
         self._a_w: tuple[float, float, float] | None = None  # R a_bs published last tick
         self._status = {
@@ -291,9 +296,11 @@ class DynamicEstimator:
             _, u_r, u_p = c
         else:
             u_r = u_p = 0.0
+        self.u_attitude = (u_r, u_p)
         c = self._thr_cmd.at(mid)
         trans, rot = self.trans, self.rot
         u_t = c[0] if c is not None else trans.x.item(Trans.U_BIAS)
+        self.u_thrust = u_t
         rot.predict(dt_us, u_r, u_p, g2)
         R = rot.R_pred
         trans.predict(dt_us, R, u_t, self._a_w)
@@ -308,6 +315,9 @@ class DynamicEstimator:
                         None if sa.rejected else sa.innovation)
         trans.end_tick(t)
         self._t_us = t
+        ref = self._refiner
+        if ref is not None:
+            ref.sample(self, t, R, (g0, g1), a)
         if self._pending:
             self._fuse_due_positions(t)
         mh = self._mahony
@@ -401,6 +411,31 @@ class DynamicEstimator:
         """What the in-flight noise adaptation learned, its frozen windows and the sensor
         faults it flagged (:class:`dynest.filters.adaptation.AdaptationStatus`)."""
         return self.trans.adaptation
+
+    @property
+    def refinement(self):
+        """What the in-flight model refinement changed (:class:`dynest.filters.refinement.
+        RefinementStatus`; None when it is off)."""
+        return None if self._refiner is None else self._refiner.status
+
+    @property
+    def attitude_delay_s(self) -> float:
+        """The attitude loops' input delay the RDEKF reads its commands at."""
+        return self._rot_cmd.delay_us * 1e-6
+
+    @attitude_delay_s.setter
+    def attitude_delay_s(self, value: float) -> None:
+        self._rot_cmd.delay_us = int(round(value * 1e6))
+
+    def set_vehicle(self, model: VehicleModel, *, trans: bool = True, rot: bool = True
+                    ) -> None:
+        """Continue on a refined model (:mod:`dynest.filters.refinement`): the filters are
+        re-discretised, their states kept."""
+        self.model = model
+        if trans:
+            self.trans.set_vehicle(model)
+        if rot:
+            self.rot.set_vehicle(model)
 
     @property
     def reset_counter(self) -> int:

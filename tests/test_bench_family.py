@@ -19,7 +19,8 @@ from dynest.tools.bench.family import (
 
 @pytest.fixture(scope="module")
 def result():
-    return bench_family(1, seed=1, rates=(300.0,), duration_s=4.0, hover_imu=False)
+    return bench_family(1, seed=1, rates=(300.0,), duration_s=4.0, hover_imu=False,
+                        identify=False)
 
 
 def test_keys_and_finite_figures(result):

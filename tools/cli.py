@@ -507,7 +507,8 @@ def _cmd_bench_accuracy(args: argparse.Namespace) -> int:
         from dynest.tools.bench.family import bench_family, format_family_report
 
         result = bench_family(args.family, seed=args.seed if args.seed is not None else cfg.seed,
-                              oracle=not args.no_oracle, base_config=cfg)
+                              oracle=not args.no_oracle, base_config=cfg,
+                              identify=not args.true_params)
         if args.json:
             print(json.dumps(result, sort_keys=True, default=float))
         else:
@@ -915,10 +916,15 @@ def build_parser() -> argparse.ArgumentParser:
     p_bacc.add_argument(
         "--family", type=positive_int, nargs="?", const=12, metavar="N",
         help="instead: the seeded vehicle family (--seed is the family's), N members (default "
-             "12): dynest with each member's true parameters vs the kinematic EKF and an oracle "
-             "(Q / R grid-tuned on the member's truth), 300 and 10 Hz position")
+             "12): dynest with the parameters identified in flight on each member and with its "
+             "true ones vs the kinematic EKF and an oracle (Q / R grid-tuned on the member's "
+             "truth), 300 and 10 Hz position")
     p_bacc.add_argument("--no-oracle", action="store_true", dest="no_oracle",
                         help="with --family: skip the oracle grid")
+    p_bacc.add_argument("--true-params", "--no-identify", action="store_true",
+                        dest="true_params",
+                        help="with --family: do not fly the in-flight identification on each "
+                             "member (dynest with the true parameters only; faster)")
     p_bacc.add_argument("--json", action="store_true", help="print one JSON object")
     p_bacc.set_defaults(func=_cmd_bench_accuracy)
     p_bflt = bench_sub.add_parser(

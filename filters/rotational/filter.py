@@ -54,7 +54,17 @@ class RotationalFilter:
         self.att_G = np.zeros((4, 3))  # attitude block update: [L^-1; e^T L^-1] -> [Y; dx^T]
         self.att_Y4 = np.zeros((4, Rot.N))
         self.R_pred = rotmat(q0)
+        self.inv_t_drag = (1.0 / vehicle.roll.T_drag_s, 1.0 / vehicle.pitch.T_drag_s)
         self.set_step(int(round(cfg.imu_dt_s * 1e6)))
+        self._bind()
+
+    def set_vehicle(self, vehicle: VehicleModel) -> None:
+        """Re-discretise on a refined model (:mod:`dynest.filters.refinement`); the state
+        (``alpha`` included) is kept, only its dynamics change."""
+        self.vehicle = vehicle
+        self.inv_t_drag = (1.0 / vehicle.roll.T_drag_s, 1.0 / vehicle.pitch.T_drag_s)
+        self._models.clear()
+        self.set_step(self.dt_us)
         self._bind()
 
     def _bind(self) -> None:

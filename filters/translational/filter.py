@@ -27,6 +27,7 @@ from dynest.filters.translational.accel import fuse_accel, set_accel_rows
 from dynest.filters.translational.model import (
     GRAVITY_M_S2,
     TranslationalModel,
+    drag_rates,
     thrust_integrals,
 )
 from dynest.filters.translational.position import fuse_position
@@ -188,6 +189,27 @@ class TranslationalFilter:
         v[Trans.U_BIAS] = c.init_u_t_bias_std**2
         v[Trans.TILT] = c.init_tilt_std_rad**2
         return v
+
+    def set_vehicle(self, vehicle: VehicleModel) -> None:
+        """Re-discretise on a refined model (:mod:`dynest.filters.refinement`); the slot
+        ``d`` moves by the drag change so that ``a_bs = model + d`` stays continuous (the
+        next step's ``R``, close to the last one, is taken as that of ``x``'s velocity)."""
+        old = drag_rates(self.vehicle)
+        new = drag_rates(vehicle)
+        R = self.rows_R
+        if R is not None:
+            v = self.x[Trans.VEL]
+            for j in range(3):
+                vb = R[0][j] * v[0] + R[1][j] * v[1] + R[2][j] * v[2]
+                self.x[Trans.DIST_X + j] += (new[j] - old[j]) * vb
+        self.vehicle = vehicle
+        self._models.clear()
+        ta = self.tilt_adapter
+        if ta is not None:
+            ta.set_vehicle(vehicle)
+        dt_us, self.dt_us = self.dt_us, 0
+        self.set_step(dt_us)
+        self.rows_R = None
 
     def set_step(self, dt_us: int) -> None:
         """Select (building and caching if new) the discretisation for ``dt_us``."""

@@ -76,6 +76,24 @@ def _grid_point(model, config, q: float, r: float):
     return model, cfg
 
 
+def _keeping(factory):
+    """``factory`` that also keeps the last estimator it made (``last[0]``)."""
+    last: list = []
+
+    def make():
+        e = factory()
+        last[:] = [e]
+        return e
+
+    make.__name__ = getattr(factory, "__name__", "dynest")
+    return make, last
+
+
+def _finite_dict(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in d.items()}
+
+
 def _rmse(est, rec, warmup_s: float) -> dict[str, float]:
     acc = M.accuracy(est, rec, warmup_s)
     return {q: float(acc[q]["mean"]) for q in QUANTITIES}
@@ -86,14 +104,16 @@ def _ratio(a: float, b: float) -> float | None:
 
 
 def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
-                  hover_imu: bool, duration_s: float | None) -> dict[str, Any]:
+                  hover_imu: bool, duration_s: float | None, identify: bool = False,
+                  filter_config=None) -> dict[str, Any]:
     from dynest.filters.baselines import KinematicEkf, KinematicEkfConfig
     from dynest.filters.config import FilterConfig
     from dynest.tools.bench.accuracy import dynest_factory
 
     t0 = time.perf_counter()
     cfg = member.config
-    fcfg = FilterConfig(imu_rate_hz=cfg.imu.rate_hz)
+    fcfg = (FilterConfig(imu_rate_hz=cfg.imu.rate_hz) if filter_config is None
+            else dataclasses.replace(filter_config, imu_rate_hz=cfg.imu.rate_hz))
     mode = noise = pos_noise = None
     hover_info: dict[str, Any] = {"used": False}
     if hover_imu:
@@ -106,6 +126,17 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
             hover_info = {"used": False, "error": f"{type(exc).__name__}: {exc}"}
     from dynest.tools.bench.accuracy import _disturbances_on
 
+    ident_model = None
+    ident_info: dict[str, Any] = {"used": False, "reason": "not asked (--true-params)"}
+    if identify:
+        from dynest.identification.parameters import VehicleModel
+        from dynest.tools.bench.family_identify import identify_member
+
+        true_model = VehicleModel.from_simulator_truth(member.lumped.to_mapping())
+        try:
+            ident_model, ident_info = identify_member(cfg, true_model)
+        except Exception as exc:  # noqa: BLE001 - reported, the bench goes on with the truth
+            ident_info = {"used": False, "error": f"{type(exc).__name__}: {exc}"}
     kin_cfg = KinematicEkfConfig()
     per_rate: dict[str, Any] = {}
     disturbances: list[str] = []
@@ -123,6 +154,22 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
             "dynest": dyn, "kinematic": kin,
             "kinematic_ratio": {q: _ratio(dyn[q], kin[q]) for q in QUANTITIES},
         }
+        if ident_model is not None:
+            im = dataclasses.replace(ident_model, airframe_mode=mode, imu_noise=noise,
+                                     position_noise=pos_noise)
+            fac, last = _keeping(dynest_factory(im, fcfg))
+            idn = _rmse(replay(rec, fac, "dynest"), rec, warmup_s)
+            row["dynest_identified"] = idn
+            ref = last[0].refinement if last else None
+            row["refinement_identified"] = (None if ref is None else
+                                            _finite_dict(dataclasses.asdict(ref)))
+            if fcfg.refine_translational or fcfg.refine_attitude:  # before the refinement
+                off = dataclasses.replace(fcfg, refine_translational=False,
+                                          refine_attitude=False)
+                nr = _rmse(replay(rec, dynest_factory(im, off), "dynest"), rec, warmup_s)
+                row["dynest_identified_unrefined"] = nr
+            row["kinematic_ratio_identified"] = {q: _ratio(idn[q], kin[q]) for q in QUANTITIES}
+            row["identified_true_ratio"] = {q: _ratio(idn[q], dyn[q]) for q in QUANTITIES}
         if oracle:
             grid = []
             for qs in ORACLE_Q_SCALES:
@@ -138,10 +185,18 @@ def _bench_member(member, rates: Sequence[float], warmup_s: float, oracle: bool,
             row["oracle_at"] = {q: {"q_scale": best[q][0][0], "r_scale": best[q][0][1]}
                                 for q in QUANTITIES}
             row["oracle_ratio"] = {q: _ratio(dyn[q], row["oracle"][q]) for q in QUANTITIES}
+            if ident_model is not None:
+                row["oracle_ratio_identified"] = {
+                    q: _ratio(row["dynest_identified"][q], row["oracle"][q]) for q in QUANTITIES}
+                if "dynest_identified_unrefined" in row:
+                    row["oracle_ratio_identified_unrefined"] = {
+                        q: _ratio(row["dynest_identified_unrefined"][q], row["oracle"][q])
+                        for q in QUANTITIES}
         per_rate[_rate_label(rate)] = row
     return {
         **member.summary(),
         "hover_identification": hover_info,
+        "flight_identification": ident_info,
         "disturbances_on": disturbances,
         "rates": per_rate,
         "wall_s": round(time.perf_counter() - t0, 2),
@@ -164,10 +219,14 @@ def _aggregate(members: list[dict[str, Any]], rates: Sequence[float], key: str
 
 def bench_family(n: int = 12, seed: int = 1, rates: Sequence[float] = (300.0, 10.0), *,
                  warmup_s: float = 0.25, oracle: bool = True, hover_imu: bool = True,
-                 base_config=None, duration_s: float | None = None) -> dict[str, Any]:
+                 base_config=None, duration_s: float | None = None, identify: bool = True,
+                 filter_config=None) -> dict[str, Any]:
     """Run the family bench (module docstring); a JSON-ready dict. ``duration_s`` None
     flies the whole figure-eight (plus the scenario's tail); ``base_config``: the
-    :class:`SimConfig` the members keep their other sections from."""
+    :class:`SimConfig` the members keep their other sections from; ``identify``: fly the
+    in-flight identification against each member and replay dynest on what it identified
+    too (False: the true parameters only, faster); ``filter_config``: the
+    :class:`FilterConfig` (its ``imu_rate_hz`` set per member; None: the default)."""
     from dynest.tools.sim.family import family_member
 
     t0 = time.perf_counter()
@@ -177,17 +236,34 @@ def bench_family(n: int = 12, seed: int = 1, rates: Sequence[float] = (300.0, 10
         t1 = time.perf_counter()
         m = family_member(seed, k, base=base_config)
         draw_s += time.perf_counter() - t1
-        members.append(_bench_member(m, rates, warmup_s, oracle, hover_imu, duration_s))
+        members.append(_bench_member(m, rates, warmup_s, oracle, hover_imu, duration_s,
+                                     identify=identify, filter_config=filter_config))
+    identified = any(m["flight_identification"].get("used") for m in members)
     ratios = {"kinematic_ratio": _aggregate(members, rates, "kinematic_ratio")}
     if oracle:
         ratios["oracle_ratio"] = _aggregate(members, rates, "oracle_ratio")
+    if identified:
+        ratios["kinematic_ratio_identified"] = _aggregate(members, rates,
+                                                          "kinematic_ratio_identified")
+        ratios["identified_true_ratio"] = _aggregate(members, rates, "identified_true_ratio")
+        if oracle:
+            ratios["oracle_ratio_identified"] = _aggregate(members, rates,
+                                                           "oracle_ratio_identified")
+            if any("oracle_ratio_identified_unrefined" in m["rates"][_rate_label(r)]
+                   for m in members for r in rates):
+                ratios["oracle_ratio_identified_unrefined"] = _aggregate(
+                    members, rates, "oracle_ratio_identified_unrefined")
     labels = [_rate_label(r) for r in rates]
     out: dict[str, Any] = {
         "family_seed": seed,
         "family_n": n,
         "rates_hz": [float(r) for r in rates],
-        "parameters": ("TRUE lumped parameters of each member (sim_lumped_parameters); "
-                       "parameters identified in flight are not used yet"),
+        "parameters": ("TRUE lumped parameters of each member (sim_lumped_parameters)"
+                       + ("; and, as *_identified, the parameters the service identified in "
+                          "flight on the member (loopback personality, its own world, a first "
+                          "flight), the true model for the loops it did not identify "
+                          "(members[].flight_identification)" if identify else
+                          "; in-flight identification not flown (--true-params)")),
         "hover_imu": ("airframe mode and IMU noise identified from a separate 10 s hover of "
                       "each member" if hover_imu else "not used (FilterConfig defaults)"),
         "disturbances_on": members[0]["disturbances_on"] if members else [],
@@ -212,10 +288,33 @@ def bench_family(n: int = 12, seed: int = 1, rates: Sequence[float] = (300.0, 10
         out[f"{q}_kinematic_ratio_max"] = max(
             ratios["kinematic_ratio"][lab][q]["max"] for lab in labels
             if ratios["kinematic_ratio"][lab][q] is not None)
+    if identified:
+        if "oracle_ratio_identified_unrefined" in ratios:
+            for q in QUANTITIES:
+                v = [ratios["oracle_ratio_identified_unrefined"][lab][q]["max"]
+                     for lab in labels
+                     if ratios["oracle_ratio_identified_unrefined"][lab][q] is not None]
+                out[f"{q}_oracle_ratio_max_identified_unrefined"] = max(v) if v else None
+        for key in ("oracle_ratio", "kinematic_ratio", "identified_true_ratio"):
+            src = key + "_identified" if key != "identified_true_ratio" else key
+            if src not in ratios:
+                continue
+            for q in QUANTITIES:
+                v = [ratios[src][lab][q]["max"] for lab in labels
+                     if ratios[src][lab][q] is not None]
+                name = (f"{q}_{key}_max_identified" if key != "identified_true_ratio"
+                        else f"{q}_identified_true_ratio_max")
+                out[name] = max(v) if v else None
+        out["loops_identified"] = {m["member"]: m["flight_identification"].get(
+            "loops_identified", 0) for m in members}
     low = _rate_label(min(rates))
     for q in ("vel", "pos"):
         v = ratios["kinematic_ratio"][low][q]
         out[f"{q}_kinematic_ratio_max_{low.replace(' ', '').lower()}"] = v["max"] if v else None
+        if identified:
+            v = ratios["kinematic_ratio_identified"][low][q]
+            out[f"{q}_kinematic_ratio_max_{low.replace(' ', '').lower()}_identified"] = (
+                v["max"] if v else None)
     return out
 
 
@@ -239,11 +338,16 @@ def format_family_report(result: dict[str, Any]) -> str:
                              + (f"{o * s:7.4g}" if o is not None else "    n/a")
                              + f" /{row['kinematic'][q] * s:7.4g}")
             lines.append(f"{m['member']:>6}  {lab:<6}" + "".join(f"{c:>26}" for c in cells))
-    for key in ("oracle_ratio", "kinematic_ratio"):
+            if row.get("dynest_identified"):
+                lines.append(f"{'ident.':>6}  {lab:<6}" + "".join(
+                    f"{row['dynest_identified'][q] * scale[q]:>26.4g}" for q in QUANTITIES))
+    for key in ("oracle_ratio", "kinematic_ratio", "oracle_ratio_identified",
+                "oracle_ratio_identified_unrefined", "kinematic_ratio_identified",
+                "identified_true_ratio"):
         agg = result["aggregate"].get(key)
         if not agg:
             continue
-        lines.append(f"dynest / {key.split('_')[0]}: median (max) over members")
+        lines.append(f"{key}: median (max) over members")
         for lab, by_q in agg.items():
             lines.append(f"  {lab:<6}" + "".join(
                 f"  {q} {v['median']:.3f} ({v['max']:.3f})" for q, v in by_q.items() if v))

@@ -65,3 +65,31 @@ def test_oracle_is_reproduced_at_its_grid_point(result):
                               at["q_scale"], at["r_scale"])
     r = _rmse(replay(rec, dynest_factory(model, fcfg), "dynest"), rec, 0.25)
     assert r[q] == pytest.approx(row["oracle"][q], rel=1e-12)
+
+
+def test_identified_model_takes_the_truth_only_for_the_loops_not_identified():
+    """The family bench's model with identified parameters (tools/bench/family_identify.py):
+    what a first flight writes for the identified loops (the lateral stand-in included, its
+    T_s flagged as not observed), the true model for the others, said so per loop."""
+    from dynest.identification.parameters import FoiptdModel, SoiptdModel, VehicleModel
+    from dynest.identification.plan import LoopOutcome
+    from dynest.tools.bench.family_identify import compose_identified_model
+    from dynest.tools.sim.family import family_member
+
+    m = family_member(1, 0, check=False)
+    true = VehicleModel.from_simulator_truth(m.lumped.to_mapping())
+    roll = SoiptdModel(K=300.0, T_prop_s=0.012, T_drag_s=0.5, tau_s=0.008)
+    x = FoiptdModel(K=-58.8, T_s=6.0, tau_s=0.03)
+    outs = [LoopOutcome("roll", "actuator", True, model=roll),
+            LoopOutcome("pitch", "actuator", False, reason="no candidate class"),
+            LoopOutcome("x", "attitude", True, model=x)]
+    model, report = compose_identified_model(outs, true)
+    assert model.roll == roll and model.x == x
+    assert model.pitch == true.pitch and model.altitude == true.altitude and model.y == true.y
+    assert model.hover_command is None and model.source == "identified"
+    assert report["roll"]["source"] == "identified"
+    assert report["pitch"]["source"].startswith("true") and "class" in report["pitch"]["reason"]
+    assert report["altitude"]["reason"] == "not run"
+    assert "T_s" in report["x"]["unobserved"]
+    loops = model.provenance.loops
+    assert loops.x.observed.T_s is False and loops.pitch is None

@@ -9,8 +9,15 @@ Per member (every disturbance on, the member's own wind, vibration, sensors and 
    :func:`~dynest.tools.bench.scenario.record_scenario` with the member as base config);
 3. replayed into dynest's filters (``DynamicEstimator``, default ``FilterConfig`` at the
    member's IMU rate) with the member's TRUE lumped parameters
-   (``sim_lumped_parameters``; parameters identified in flight are not used yet), and into the
-   kinematic EKF (default configuration) on the same data;
+   (``sim_lumped_parameters``), and into the kinematic EKF (default configuration) on the
+   same data;
+3b. unless ``identify`` is False (``--true-params``): the service's in-flight identification
+   flown against the member (:mod:`~dynest.tools.bench.family_identify`: loopback, the
+   member's own world, a first flight) and dynest replayed on the parameters it identified
+   (the true model for a loop it did not identify, said so in
+   ``members[].flight_identification``), with the in-flight refinement
+   (:mod:`dynest.filters.refinement`, ``refinement_identified``: what it changed) and
+   without it (``dynest_identified_unrefined``); keys ``*_identified``;
 4. the oracle: the same filters and model with their process noise (every ``*_psd`` of
    ``FilterConfig``) scaled by ``ORACLE_Q_SCALES`` and the measured IMU noise (accelerometer
    and gyro stds; the configured ones when none was measured) by ``ORACLE_R_SCALES``, a

@@ -4,37 +4,44 @@ item 2): bounded, excitation-gated, reported (``DynamicEstimator.refinement``).
 The relay test sees each loop near its oscillation frequency. There the drag pole is
 invisible: the attitude loops give ``K / T_drag`` (the angular acceleration per command)
 but not ``T_drag`` apart, the lateral loops ``K / T`` (= g) but not the drag time constant
-``T``, and the altitude loop's drag pole is at the edge of what its cycles see
-(``observed`` flags in the parameters file's provenance). Both filters carry a slot for
-what the model misses: the TDEKF's body specific-force deviation ``d_B`` (``a_bs = model +
-d``, :mod:`.translational.model`) and the RDEKF's unmodelled angular acceleration ``d_i =
-alpha_i - alpha_t_i + omega_i / T_drag_i`` (:mod:`.rotational.model`). A wrong drag
-rate ``c = 1 / T`` leaves ``d = -(c_true - c) v`` in the slot (``v`` the body velocity or
-the body rate), a wrong gain a term in the modelled input. So, beside the filters, on
-signals they already hold (every ``refine_decimation``-th IMU sample):
+``T``, and the altitude loop's drag pole is at the edge of what its cycles see (the
+``observed`` flags of the parameters file's provenance). Its delay is the loop's (the
+override's path included), not the motor-output-to-gyro delay the RDEKF reads its commands
+at. Beside the filters, on signals they already hold, least-squares fits (with an
+intercept, which takes a constant: the mean wind's drag, an accelerometer bias, a command
+bias) of the model's equation error, per interval of IMU samples (``refine_rate_hz``):
 
-- **lateral drag** (x, y): ``d_x ~ b v_Bx + a`` (least squares with an intercept, which
-  takes the mean wind's drag and an accelerometer bias, so that neither reads as drag);
-- **vertical drag and thrust per collective** (battery sag, payload): ``d_z ~ b_1 v_Bz + b_2
-  (a_T - g) + a``; ``a_T - g`` is the thrust deviation the model attributes to the
-  collective, so ``-b_2`` is the relative error of ``K_acc_z = K_z / T_drag_z``;
-- **attitude drag and effectiveness** (roll, pitch): ``d_i ~ b_1 omega_i + b_2 alpha_t_i +
-  a`` (``-b_1`` the error of ``1 / T_drag``, ``b_2`` the relative error of ``K / T_drag``).
+- **lateral drag** (x, y): the TDEKF's body specific-force slot ``d_B`` (``a_bs = model +
+  d``, :mod:`.translational.model`; with the velocity pinned by the fixes it is the only
+  state that explains the accelerometer there) on the body velocity: ``d = -(c_true - c)
+  v_B`` for a drag rate ``c = 1 / T`` in error;
+- **vertical drag**: the measured z specific force minus the model's (drag and the
+  open-loop thrust deviation ``psi_z``, the collective through the propulsion lag) on
+  ``v_Bz`` (the slot is not used on z: the filter splits an error between it and the
+  thrust state);
+- **attitude drag and input delay** (roll, pitch): the change of the measured rate over
+  the interval minus the open-loop model's (``psi_i``: the delayed differential command
+  through the propulsion lag, minus ``omega / T_drag``; trapezoid) on ``h omega``, ``h psi``
+  and the change of ``psi`` (``-(tau_true - tau)`` per unit of it); the delay is the
+  inverse-variance mean of both axes' fits;
+- the gains the relay observes (``K / T_drag``: battery sag, payload) only with
+  ``refine_gains`` (off: biased, see ``FilterConfig``).
 
 The sums are collected per window of ``refine_window_s`` and merged into a memory that
 forgets with ``refine_memory_s``. A window holding an accelerometer or gyro gate rejection,
 a position reset or a flagged sensor fault (:mod:`.adaptation`) is discarded (``frozen``).
-At each window's close the memory's least-squares fit is tested: its standard errors use
-an effective sample count of ``memory / (2 T_d)`` (``T_d`` the slot's own correlation time,
-the filters' Gauss-Markov model of it: the samples are not independent) and a parameter
-moves only where its fit is significant (``|b| > refine_significance`` standard errors) and
-pinned (the standard error within ``refine_rel_se`` of the parameter): a flight without
-excitation leaves it where identification put it. The step is the fit itself (``c <- c -
-b``; the slot tracks the missing term), limited to x 1/2 .. x 2 per window and to
-``refine_bounds_unobserved`` (``refine_bounds_observed`` for a parameter the relay did
-observe) of the identified value; then the channel's memory restarts (its sums were taken
-on the old model). The filters are re-discretised on the new parameters (``set_vehicle``;
-a few hundred microseconds, at most once per window) and the TDEKF's slot is moved by the
+At each window's close the memory's fit is tested: its standard errors use an effective
+sample count of (interval / 2 ``T_d``) per collected sample (``T_d`` the slot's
+correlation time, the filters' own Gauss-Markov model of it), and a parameter moves only
+where its fit is significant (``|b| > refine_significance`` standard errors) and pinned
+(the standard error within ``refine_rel_se`` of the parameter): a flight without
+excitation leaves it where identification put it. The step is the fit itself, limited to
+x 1/2 .. x 2 per window (the delay to ``refine_delay_step_s``) and to
+``refine_bounds_unobserved`` (``refine_bounds_observed`` for a parameter the relay
+observed, or a model without provenance) of the identified value (the delay within
+``refine_delay_bound_s``); the channel's memory then restarts (its sums were taken on the
+old model). The filters are re-discretised on the new parameters (``set_vehicle``, a few
+tenths of a millisecond, at most once per window); the TDEKF's slot moves by the drag
 change so that the published specific force stays continuous.
 """
 
@@ -288,6 +295,9 @@ class ModelRefiner:
         self._start(est, t_us)
 
     def _test(self, name: str, b: float, se: float, scale: float) -> bool:
+        """Significant and pinned; ``scale``: the parameter (a drag rate: the larger of the
+        current and the fitted one, so that a rate far too small in the model is not held
+        there by its own smallness)."""
         cfg = self._cfg
         rel = se / scale if scale > 0.0 else math.inf
         ok = abs(b) > cfg.refine_significance * se and rel <= cfg.refine_rel_se
@@ -312,7 +322,7 @@ class ModelRefiner:
                 continue
             c = 1.0 / m.T_s
             b, se = float(r[0][0]), float(r[1][0])
-            if self._test(f"{ax}.T_s", b, se, c):
+            if self._test(f"{ax}.T_s", b, se, max(c, c - b)):
                 c_new = self._bound_rate(f"{ax}.T_s", c - b, c, 1.0 / getattr(base, ax).T_s)
                 out[f"{ax}.T_s"] = 1.0 / c_new
         r = self._mem["z"].fit(n_eff)
@@ -320,7 +330,7 @@ class ModelRefiner:
             (b1, b2), (se1, se2) = r
             alt = veh.altitude
             c = 1.0 / alt.T_drag_s
-            if self._test("altitude.T_drag_s", float(b1), float(se1), c):
+            if self._test("altitude.T_drag_s", float(b1), float(se1), max(c, c - float(b1))):
                 out["altitude.T_drag_s"] = 1.0 / self._bound_rate(
                     "altitude.T_drag_s", c - float(b1), c, 1.0 / base.altitude.T_drag_s)
             # d_z = -(s_true / s - 1)(a_T - g): the scale of K_acc_z
@@ -351,7 +361,7 @@ class ModelRefiner:
                 wsum += 1.0 / float(se3) ** 2
             m = getattr(veh, ax)
             ig = 1.0 / m.T_drag_s
-            if self._test(f"{ax}.T_drag_s", float(b1), float(se1), ig):
+            if self._test(f"{ax}.T_drag_s", float(b1), float(se1), max(ig, ig - float(b1))):
                 out[f"{ax}.T_drag_s"] = 1.0 / self._bound_rate(
                     f"{ax}.T_drag_s", ig - float(b1), ig, 1.0 / getattr(base, ax).T_drag_s)
             # d = (s_true / s - 1) alpha_t: the scale of K / T_drag

@@ -30,10 +30,18 @@ from dynest.identification.processes import DiscreteBatch
 __all__ = ["closed_loop_matrix", "step_ise", "simulate_step"]
 
 
-def closed_loop_matrix(process, kc: ArrayLike, td: ArrayLike, dt_s: float
+def closed_loop_matrix(process, kc: ArrayLike, td: ArrayLike, dt_s: float,
+                       discrete: DiscreteBatch | None = None
                        ) -> tuple[NDArray[np.float64], NDArray[np.float64], DiscreteBatch]:
-    """Closed-loop ``A (P, m, m)`` and output row ``C (P, m)`` in deviation coordinates."""
-    d = DiscreteBatch(process, dt_s)
+    """Closed-loop ``A (P, m, m)`` and output row ``C (P, m)`` in deviation coordinates.
+
+    ``discrete``: ``DiscreteBatch(process, dt_s)`` if the caller has it already (a grid of
+    gains over the same processes: :meth:`DiscreteBatch.take` of one discretisation)."""
+    d = DiscreteBatch(process, dt_s) if discrete is None else discrete
+    if d.dt_s != dt_s:
+        raise ValueError(f"discrete was made at dt {d.dt_s!r}, not {dt_s!r}")
+    if d.c.shape[0] != len(process):
+        raise ValueError(f"discrete has {d.c.shape[0]} processes, not {len(process)}")
     p, nx = d.c.shape
     kc = np.broadcast_to(np.asarray(kc, dtype=float), (p,))
     td = np.broadcast_to(np.asarray(td, dtype=float), (p,))
@@ -57,10 +65,11 @@ def closed_loop_matrix(process, kc: ArrayLike, td: ArrayLike, dt_s: float
     return a, c, d
 
 
-def step_ise(process, kc: ArrayLike, td: ArrayLike, dt_s: float, horizon_s: ArrayLike
-             ) -> NDArray[np.float64]:
-    """ISE of the unit-step response, ``int (1 - y)^2 dt`` (rectangle rule), per process."""
-    a, c, d = closed_loop_matrix(process, kc, td, dt_s)
+def step_ise(process, kc: ArrayLike, td: ArrayLike, dt_s: float, horizon_s: ArrayLike,
+             discrete: DiscreteBatch | None = None) -> NDArray[np.float64]:
+    """ISE of the unit-step response, ``int (1 - y)^2 dt`` (rectangle rule), per process
+    (``discrete``: see :func:`closed_loop_matrix`)."""
+    a, c, d = closed_loop_matrix(process, kc, td, dt_s, discrete)
     p = a.shape[0]
     horizon = np.broadcast_to(np.asarray(horizon_s, dtype=float), (p,))
     steps = int(np.max(np.ceil(np.log2(np.maximum(horizon / dt_s, 2.0)))))

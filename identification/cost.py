@@ -27,21 +27,46 @@ as above; ``inf`` when the identified controller destabilises the true process.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from dynest.identification.closed_loop import step_ise
+from dynest.identification.processes import DiscreteBatch
 from dynest.identification.tuning import OptimalPd, TuningConfig, horizon, normalise
 
-__all__ = ["directed_cost", "joint_cost", "joint_cost_matrix", "take", "physical_to_normalised",
-           "honest_cost"]
+__all__ = ["Normalised", "directed_cost", "joint_cost", "joint_cost_matrix", "take",
+           "physical_to_normalised", "honest_cost"]
+
+
+@dataclass(frozen=True)
+class Normalised:
+    """Processes normalised at the distinguishing MRFT, discretised at the tuning ``dt``,
+    with their ISE horizons: what every cost of them needs, computed once per process
+    (``take`` gathers rows; each row is computed on its own, so the numbers are those of
+    normalising ``process.take(idx)``)."""
+
+    process: object  # the normalised batch
+    discrete: DiscreteBatch
+    horizon: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, process, config: TuningConfig) -> Normalised:
+        norm, _, _ = normalise(process, config.beta_distinguishing)
+        return cls(norm, DiscreteBatch(norm, config.dt), horizon(norm, config))
+
+    def take(self, idx: ArrayLike) -> Normalised:
+        return Normalised(self.process.take(idx), self.discrete.take(idx), self.horizon[idx])
 
 
 def directed_cost(process, own: OptimalPd, kc_n: NDArray, td_n: NDArray,
-                  config: TuningConfig = TuningConfig()) -> NDArray[np.float64]:  # noqa: B008
-    """``J(i <- j)`` for each process ``i`` of ``process`` under the normalised gains given."""
-    norm, _, _ = normalise(process, config.beta_distinguishing)
-    q = step_ise(norm, kc_n, td_n, config.dt, horizon(norm, config))
+                  config: TuningConfig = TuningConfig(),  # noqa: B008
+                  prepared: Normalised | None = None) -> NDArray[np.float64]:
+    """``J(i <- j)`` for each process ``i`` of ``process`` under the normalised gains given
+    (``prepared``: ``Normalised.of(process, config)`` if the caller has it)."""
+    n = Normalised.of(process, config) if prepared is None else prepared
+    q = step_ise(n.process, kc_n, td_n, config.dt, n.horizon, n.discrete)
     best = np.minimum(own.ise_n, q)
     return q / best
 
@@ -52,10 +77,12 @@ def take(pd: OptimalPd, idx) -> OptimalPd:
 
 
 def joint_cost(proc_a, pd_a: OptimalPd, proc_b, pd_b: OptimalPd,
-               config: TuningConfig = TuningConfig()) -> NDArray[np.float64]:  # noqa: B008
+               config: TuningConfig = TuningConfig(),  # noqa: B008
+               prepared_a: Normalised | None = None, prepared_b: Normalised | None = None
+               ) -> NDArray[np.float64]:
     """Symmetric ``J`` between ``proc_a[k]`` and ``proc_b[k]``, elementwise (pairs)."""
-    j_ab = directed_cost(proc_a, pd_a, pd_b.kc_n, pd_b.td_n, config)
-    j_ba = directed_cost(proc_b, pd_b, pd_a.kc_n, pd_a.td_n, config)
+    j_ab = directed_cost(proc_a, pd_a, pd_b.kc_n, pd_b.td_n, config, prepared_a)
+    j_ba = directed_cost(proc_b, pd_b, pd_a.kc_n, pd_a.td_n, config, prepared_b)
     return np.maximum(j_ab, j_ba)
 
 

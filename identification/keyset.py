@@ -44,8 +44,8 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from dynest.identification.cost import joint_cost, take
-from dynest.identification.processes import FoiptdBatch, RateLoopBatch, SoiptdBatch
+from dynest.identification.cost import Normalised, joint_cost, take
+from dynest.identification.processes import DiscreteBatch, FoiptdBatch, RateLoopBatch, SoiptdBatch
 from dynest.identification.tuning import OptimalPd, TuningConfig, normalise, optimal_pd, rule_ise
 
 __all__ = [
@@ -312,15 +312,16 @@ def cross_cost(proc_a, pd_a: OptimalPd, proc_b, pd_b: OptimalPd,
     """``J`` between every ``proc_a[i]`` and ``proc_b[j]``, shape ``(A, B)`` (chunked pairs)."""
     na, nb = len(proc_a), len(proc_b)
     i, j = (a.ravel() for a in np.meshgrid(np.arange(na), np.arange(nb), indexing="ij"))
-    da = _delay_key(proc_a, tuning.beta_distinguishing)
-    db = _delay_key(proc_b, tuning.beta_distinguishing)
+    # normalised and discretised once per process, not once per pair
+    prep_a, prep_b = Normalised.of(proc_a, tuning), Normalised.of(proc_b, tuning)
+    da, db = prep_a.process.tau, prep_b.process.tau  # normalised delays: the matrix sizes
     order = np.argsort(np.maximum(da[i], db[j]), kind="stable")  # similar buffers together
     out = np.empty(i.size)
     for s in range(0, i.size, chunk):
         sel = order[s:s + chunk]
         ii, jj = i[sel], j[sel]
         out[sel] = joint_cost(proc_a.take(ii), take(pd_a, ii), proc_b.take(jj),
-                              take(pd_b, jj), tuning)
+                              take(pd_b, jj), tuning, prep_a.take(ii), prep_b.take(jj))
     return out.reshape(na, nb)
 
 
@@ -336,12 +337,15 @@ def distinguishing_beta(processes, candidates, tuning: TuningConfig = TuningConf
     pms = np.radians(np.arange(5.0, 80.0, 2.5) if phase_margins_deg is None
                      else np.asarray(phase_margins_deg, dtype=float))
     n = len(norm)
+    disc = DiscreteBatch(norm, tuning.dt)  # once: shared by every rule of the grid
     worst: dict[float, float] = {}
     for beta in candidates:
         psi = math.asin(beta)
         ok = pms - psi < 0.5 * math.pi - 1e-3
         pm = pms[ok]
-        q = rule_ise(norm.repeat(pm.size), beta, np.tile(pm, n), tuning).reshape(n, pm.size)
+        grid = np.repeat(np.arange(n), pm.size)
+        q = rule_ise(norm.take(grid), beta, np.tile(pm, n), tuning,
+                     disc.take(grid)).reshape(n, pm.size)
         ratio = q / pd.ise_n[:, None]
         worst[float(beta)] = float(np.min(np.max(ratio, axis=0)))
     best = min(worst, key=lambda b: worst[b])

@@ -464,6 +464,19 @@ class DiscreteBatch:
         self._rows = np.arange(len(tau))
         self.reset()
 
+    def take(self, idx: ArrayLike) -> DiscreteBatch:
+        """The discretisation of ``process.take(idx)`` without recomputing it (the matrix
+        exponentials are per process, so gathering them gives the same numbers)."""
+        idx = np.asarray(idx)
+        out = object.__new__(DiscreteBatch)
+        out.dt_s = self.dt_s
+        for name in ("phi", "b_now", "b_prev", "c", "rate", "n_delay"):
+            setattr(out, name, getattr(self, name)[idx])
+        out._len = int(out.n_delay.max()) + 2 if out.n_delay.size else 2
+        out._rows = np.arange(out.n_delay.size)
+        out.reset()
+        return out
+
     def reset(self, x0: FloatArray | None = None) -> None:
         p, n = self.c.shape
         self.x = np.zeros((p, n)) if x0 is None else np.array(x0, dtype=float)

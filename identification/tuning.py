@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dynest.identification.closed_loop import step_ise
-from dynest.identification.processes import FoiptdBatch, SoiptdBatch, mrft_point
+from dynest.identification.processes import DiscreteBatch, FoiptdBatch, SoiptdBatch, mrft_point
 
 __all__ = [
     "TuningConfig",
@@ -120,11 +120,12 @@ def horizon(normalised, cfg: TuningConfig) -> NDArray[np.float64]:
                       cfg.horizon_min_periods * 2 * np.pi)
 
 
-def rule_ise(normalised, beta: ArrayLike, phase_margin_rad: ArrayLike, cfg: TuningConfig
-             ) -> NDArray[np.float64]:
-    """ISE of each normalised process under the tuning rule ``(beta, phi_m)``."""
+def rule_ise(normalised, beta: ArrayLike, phase_margin_rad: ArrayLike, cfg: TuningConfig,
+             discrete: DiscreteBatch | None = None) -> NDArray[np.float64]:
+    """ISE of each normalised process under the tuning rule ``(beta, phi_m)``
+    (``discrete``: ``DiscreteBatch(normalised, cfg.dt)`` if the caller has it)."""
     kc, td = rule_gains(normalised, beta, phase_margin_rad)
-    return step_ise(normalised, kc, td, cfg.dt, horizon(normalised, cfg))
+    return step_ise(normalised, kc, td, cfg.dt, horizon(normalised, cfg), discrete)
 
 
 @dataclass(frozen=True)
@@ -151,6 +152,7 @@ def _search(norm, cfg: TuningConfig) -> tuple[NDArray, NDArray, NDArray]:
     half_b, half_m = 0.5 * (hi_b - lo_b), 0.5 * (hi_m - lo_m)
     best_q = np.full(p, np.inf)
     best_b, best_m = centre_b.copy(), centre_m.copy()
+    disc = DiscreteBatch(norm, cfg.dt)  # once: every grid point shares its process's
     for rnd in range(cfg.refine_rounds + 1):
         g = cfg.grid if rnd == 0 else cfg.refine_grid
         off = np.linspace(-1, 1, g)
@@ -159,7 +161,9 @@ def _search(norm, cfg: TuningConfig) -> tuple[NDArray, NDArray, NDArray]:
         m = np.clip(centre_m[:, None] + half_m * om[None, :], lo_m, hi_m)
         # the rule needs 0 < phi_m - psi < pi/2 (a positive, finite derivative time)
         m = np.minimum(m, np.arcsin(b) + 0.5 * np.pi - 1e-3)
-        q = rule_ise(norm.repeat(ob.size), b.ravel(), m.ravel(), cfg).reshape(p, -1)
+        grid = np.repeat(np.arange(p), ob.size)
+        q = rule_ise(norm.take(grid), b.ravel(), m.ravel(), cfg,
+                     disc.take(grid)).reshape(p, -1)
         i = np.argmin(q, axis=1)
         qi = q[np.arange(p), i]
         better = qi < best_q

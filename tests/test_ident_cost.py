@@ -48,3 +48,31 @@ def test_physical_to_normalised_keeps_the_loop():
     phys = kc * (1 + 1j * w_d[0] * td) * true.frequency_response(w_d)[0, 0]
     unit = kc_n[0] * (1 + 1j * td_n[0]) * norm.frequency_response([1.0])[0, 0]
     assert abs(phys / unit - 1) < 1e-9
+
+
+def test_shared_discretisation_gives_the_per_pair_numbers():
+    """cross_cost and the optimal-PD grid discretise each process once and gather the rows
+    (``DiscreteBatch.take``, ``Normalised.take``): the same J, bit for bit, as normalising
+    and discretising every pair on its own (the unshared path)."""
+    from dynest.identification.cost import Normalised, directed_cost, take
+    from dynest.identification.keyset import AltitudeBox, cross_cost
+    from dynest.identification.processes import DiscreteBatch
+
+    tun = TuningConfig(beta_distinguishing=-0.3)
+    procs = AltitudeBox().sample(6, np.random.default_rng(3), log=True)
+    pd = optimal_pd(procs, tun)
+    idx = np.array([4, 0, 0, 5, 2])
+    norm, _, _ = normalise(procs, tun.beta_distinguishing)
+    whole, part = DiscreteBatch(norm, tun.dt).take(idx), DiscreteBatch(norm.take(idx), tun.dt)
+    for name in ("phi", "b_now", "b_prev", "c", "rate", "n_delay"):
+        np.testing.assert_array_equal(getattr(whole, name), getattr(part, name))
+    j = cross_cost(procs, pd, procs, pd, tun)
+    i, k = (a.ravel() for a in np.meshgrid(np.arange(6), np.arange(6), indexing="ij"))
+    alone = np.maximum(directed_cost(procs.take(i), take(pd, i), pd.kc_n[k], pd.td_n[k], tun),
+                       directed_cost(procs.take(k), take(pd, k), pd.kc_n[i], pd.td_n[i], tun))
+    np.testing.assert_array_equal(j.ravel(), alone)
+    prep = Normalised.of(procs, tun).take(i)
+    np.testing.assert_array_equal(
+        directed_cost(procs.take(i), take(pd, i), pd.kc_n[k], pd.td_n[k], tun, prep),
+        directed_cost(procs.take(i), take(pd, i), pd.kc_n[k], pd.td_n[k], tun))
+    assert np.all(np.diag(j) == 1.0) and np.all(j >= 1.0)

@@ -237,11 +237,13 @@ def output_sample_ticks(n_samples: int, dt_s: float, output_rate_hz: float,
 def simulate_mrft(process, config: MrftConfig, dt_s: float, n_samples: int, *,
                   input_bias: ArrayLike = 0.0, noise_std: ArrayLike = 0.0,
                   reference: float = 0.0, rng: np.random.Generator | None = None,
-                  output_rate_hz: float | None = None, output_phase: float = 0.0
-                  ) -> MrftTrace:
+                  output_rate_hz: float | None = None, output_phase: float = 0.0,
+                  input_disturbance: ArrayLike | None = None) -> MrftTrace:
     """Run the MRFT in closed loop with a batch of processes (exact discrete simulation).
 
     ``input_bias`` is a constant disturbance added to the plant input (a trim error);
+    ``input_disturbance`` (``(P, n_samples)``, optional) a time-varying one added on top, one
+    value per grid tick (a gust's force in input units);
     ``noise_std`` white noise on the measured output (per process or scalar); ``y`` is
     the measured (noisy) output.
 
@@ -258,6 +260,14 @@ def simulate_mrft(process, config: MrftConfig, dt_s: float, n_samples: int, *,
     relay = MrftBatch(config, p, dt_s)
     bias = np.broadcast_to(np.asarray(input_bias, dtype=float), (p,))
     sd = np.broadcast_to(np.asarray(noise_std, dtype=float), (p,))
+    if input_disturbance is not None:
+        dist = np.asarray(input_disturbance, dtype=float)
+        if dist.shape != (p, n_samples):
+            raise ValueError(f"input_disturbance must have shape {(p, n_samples)}, "
+                             f"got {dist.shape}")
+        dist = dist + bias[:, None]
+    else:
+        dist = None
     noisy = bool(np.any(sd > 0))
     if noisy and rng is None:
         raise ValueError("noise_std > 0 needs an rng (determinism)")
@@ -271,7 +281,7 @@ def simulate_mrft(process, config: MrftConfig, dt_s: float, n_samples: int, *,
             if noise is not None:
                 yk = yk + noise[:, k]
             uk = relay.step(reference - yk)
-            sim.advance(uk + bias)
+            sim.advance(uk + (bias if dist is None else dist[:, k]))
             y[:, k], u[:, k], sign[:, k] = yk, uk, relay.sign
         return MrftTrace(dt_s, y, u, sign, relay.abort_reasons, relay.bias_estimate.copy())
     ticks = output_sample_ticks(n_samples, dt_s, float(output_rate_hz), output_phase)
@@ -281,7 +291,7 @@ def simulate_mrft(process, config: MrftConfig, dt_s: float, n_samples: int, *,
     first = 0  # first grid tick not yet processed by the relay
     for m, tick in enumerate(ticks):
         while k < tick:
-            sim.advance(u_applied + bias)
+            sim.advance(u_applied + (bias if dist is None or k >= n_samples else dist[:, k]))
             k += 1
         ym = sim.output()
         if noise is not None:

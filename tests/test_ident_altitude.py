@@ -64,9 +64,10 @@ def test_shipped_model_classifies_its_held_out_sample(clf):
     held = np.load(MODELS / "altitude_heldout_sample.npz")
     pred = np.argmax(clf.classify(held["x"]), axis=1)
     j = held["j"][np.arange(len(pred)), pred]
-    # the shipped trial model (500 training processes): 0.72 per cycle on its 100 held-out
-    # processes, 51/64 on this sample; a cycle's class within J <= 1.10 far above chance
-    assert np.mean(j <= clf.j_max) >= 0.75
+    # the shipped model (8000 training processes, gusty runs): 0.73 per cycle on its 1600
+    # held-out processes, 49/64 on this sample (spread over the held-out cycles); a random
+    # class is within J <= 1.10 for 0.16 of these cycles
+    assert np.mean(j <= clf.j_max) >= 0.7
 
 
 def test_beta_puts_the_vehicles_oscillation_well_above_the_attitude_betas(clf):
@@ -82,9 +83,6 @@ def test_beta_puts_the_vehicles_oscillation_well_above_the_attitude_betas(clf):
         assert amp[clf.beta] > 0.02  # m, with h = 0.1: 60x the motion-capture noise
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped altitude model is a trial (500 training "
-                   "processes, held-out J-accuracy 0.72 per cycle): J 1.104 on both loops; a "
-                   "full training run is needed (identification/models/README.md)")
 @pytest.mark.parametrize("truth", [SMALL_1KG, HEAVY_4KG], ids=["small_1kg", "heavy_4kg"])
 def test_identifies_the_vehicles_altitude_loops_with_honest_j(clf, truth):
     """The simulator's true altitude SOIPTDs under the classifier's relay (input bias 0.2 h,
@@ -105,3 +103,39 @@ def test_identifies_the_vehicles_altitude_loops_with_honest_j(clf, truth):
     j, _ = j_both_vs_true(got, proc, clf.beta)
     assert float(j[0]) <= 1.10
     assert m.K / m.T_drag_s == pytest.approx(k / t2, rel=0.3)
+
+
+@pytest.mark.parametrize("truth", [SMALL_1KG, HEAVY_4KG], ids=["small_1kg", "heavy_4kg"])
+def test_identifies_the_vehicles_altitude_loops_in_gusts(clf, truth):
+    """As above with a vertical gust: a first-order random input disturbance of 0.1 h,
+    time constant 3 MRFT periods (the default world's cycle-to-cycle spread: period CV
+    4-5 %, amplitude CV 6-9 %), eight runs in one seeded batch: at least five within
+    J <= 1.10 (a refusal, ambiguous cycles, counts as a miss). Measured: 5 / 8 on small_1kg
+    (2 unstable, 1 refused), 6 / 8 on heavy_4kg (2 refused); the 500-process trial model
+    3 / 8 on small_1kg (3 unstable). Not yet robust: see identification/models/README.md."""
+    from dynest.identification.classifier import IdentificationError
+    from dynest.tools.train.data import _gusts
+
+    k, t1, t2, tau = truth
+    proc = SoiptdBatch.of(k, t1, t2, tau)
+    w0, mag = mrft_point(proc, clf.beta)
+    h = 0.1
+    a0 = 4 * h / math.pi * float(mag[0])
+    period = 2 * math.pi / float(w0[0])
+    relay = replace(clf.relay, h=h, peak_noise_band=clf.peak_band_fraction * a0)
+    n = int(16 * period / DT)
+    runs = 8  # one batch, one seed
+    rng = np.random.default_rng(0)
+    gust = _gusts(np.full(runs, 0.1 * h), np.full(runs, 3.0 * period), DT, n, rng)
+    tr = simulate_mrft(proc.take(np.zeros(runs, dtype=int)), relay, DT, n,
+                       input_bias=0.2 * h, noise_std=0.005 * a0, rng=rng,
+                       input_disturbance=gust)
+    models = []
+    for r in range(runs):
+        try:
+            models.append(identify_loop(tr.y[r], tr.u[r], DT, relay, classifier=clf).model)
+        except IdentificationError:
+            continue
+    got = SoiptdBatch.from_models(models)
+    js = j_both_vs_true(got, proc.take(np.zeros(len(models), dtype=int)), clf.beta)[0]
+    assert np.sum(js <= 1.10) >= 5, js

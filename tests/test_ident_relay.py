@@ -134,3 +134,23 @@ def test_config_is_buildable_from_a_mapping():
     assert cfg.peak_confirm_samples == 10
     with pytest.raises(ValueError):
         MrftConfig(beta=1.2)
+
+
+@pytest.mark.parametrize("rate", [None, 250.0])
+def test_input_disturbance_adds_to_the_plant_input(rate):
+    """A constant ``input_disturbance`` is the ``input_bias`` path exactly (grid-rate and
+    held output streams); a time-varying one moves the cycles; a wrong shape is refused."""
+    h, n = 0.1, 3000
+    cfg = MrftConfig(beta=BETA, h=h, bias_compensation=True)
+    p = SoiptdBatch.of([100.0, 120.0], 0.03, 0.3, 0.002)
+    ref = simulate_mrft(p, cfg, DT, n, input_bias=0.2 * h, output_rate_hz=rate)
+    const = simulate_mrft(p, cfg, DT, n, input_disturbance=np.full((2, n), 0.2 * h),
+                          output_rate_hz=rate)
+    np.testing.assert_array_equal(ref.y, const.y)
+    np.testing.assert_array_equal(ref.u, const.u)
+    wave = 0.3 * h * np.sin(np.arange(n) * DT * 2 * np.pi / 0.4)
+    moved = simulate_mrft(p, cfg, DT, n, input_bias=0.2 * h,
+                          input_disturbance=np.tile(wave, (2, 1)), output_rate_hz=rate)
+    assert np.max(np.abs(moved.y - ref.y)) > 0.01 * np.ptp(ref.y)
+    with pytest.raises(ValueError, match="input_disturbance must have shape"):
+        simulate_mrft(p, cfg, DT, n, input_disturbance=np.zeros((1, n)))

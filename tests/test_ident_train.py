@@ -193,3 +193,32 @@ def test_training_runs_cover_held_output_streams():
     got = np.unique(data.output_rate_hz)
     assert np.all(np.min(np.abs(got[:, None] - cfg.output_rates()[None]), axis=1) < 1e-9)
     assert got.size >= 2 and len(data.x) >= 8
+
+
+def test_gusty_training_runs_vary_their_cycles_and_stay_deterministic(toy):
+    """``gust_max`` adds a first-order random input disturbance (the altitude box's data):
+    successive cycles of a run differ more than without it, the same seed gives the same
+    data, and the other boxes' data (``gust_max`` 0) are those of the seed as before."""
+    from dynest.identification.keyset import AltitudeBox
+    from dynest.tools.train.data import _gusts
+    from dynest.tools.train.run import TrainPlan
+
+    assert TrainPlan().data_for(AltitudeBox()).gust_max > 0 == DataConfig().gust_max
+    keys, calm = toy
+    cfg = replace(DATA_CFG, gust_max=0.3, gust_periods=(1.0, 2.0))
+    gusty = _generate(keys, cfg)
+    np.testing.assert_array_equal(_generate(keys, cfg).x, gusty.x)
+
+    def spread(d):  # per run, the RMS difference between its successive cycles' outputs
+        return np.median([np.sqrt(np.mean(np.diff(d.x[d.process == p, 0], axis=0) ** 2))
+                          for p in np.unique(d.process) if np.sum(d.process == p) > 1])
+
+    assert spread(gusty) > 2 * spread(calm)
+    g = _gusts(np.array([0.1, 0.2]), np.array([0.05, 0.5]), 0.001, 200000,
+               np.random.default_rng(0))
+    np.testing.assert_allclose(g.std(axis=1), [0.1, 0.2], rtol=0.15)
+    lag = 50  # one time constant of the first row: correlation e^-1
+    r = np.corrcoef(g[0, :-lag], g[0, lag:])[0, 1]
+    assert r == pytest.approx(np.exp(-1.0), abs=0.05)
+    with pytest.raises(ValueError, match="gust_max"):
+        DataConfig(gust_max=1.5)

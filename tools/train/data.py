@@ -101,6 +101,12 @@ class DataConfig:
     # (the top one the grid rate itself), each run measured at one, with a random phase
     output_rate_hz: tuple[float, float] = (100.0, 1000.0)
     rate_groups: int = 6
+    # a gust: a low-pass (first-order) random input disturbance, its std uniform in
+    # [0, gust_max] h per process, its time constant log-uniform over gust_periods MRFT
+    # periods (0: none, the other boxes' default; drawn only when > 0, so their data keep
+    # their seeds' numbers)
+    gust_max: float = 0.0
+    gust_periods: tuple[float, float] = (1.0, 8.0)
     cycles_per_run: int = 3  # steady cycles taken from each simulated run
     chunk: int = 500  # processes simulated together
     seed: int = 0
@@ -119,6 +125,9 @@ class DataConfig:
             raise ValueError("processes >= 2 and 0 < holdout_fraction < 1 required")
         if not (0 <= self.bias_max < 1 and 0 <= self.noise_max < 1 and 0 <= self.jitter < 0.5):
             raise ValueError("bias_max, noise_max in [0, 1), jitter in [0, 0.5) required")
+        if not (0 <= self.gust_max < 1 and 0 < self.gust_periods[0] <= self.gust_periods[1]):
+            raise ValueError("gust_max in [0, 1) and 0 < gust_periods[0] <= gust_periods[1] "
+                             "required")
         lo, hi = self.output_rate_hz
         if not (0 < lo <= hi <= 1.0 / self.dt_s * (1 + 1e-9)) or self.rate_groups < 1:
             raise ValueError("need 0 < output_rate_hz[0] <= output_rate_hz[1] <= 1 / dt_s and "
@@ -244,6 +253,10 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
     # scale: simulate at unit relay amplitude with the gain that gives a describing-function
     # amplitude of 1, which makes the relay's peak band and the noise fractions of it
     phys_h = _with_gain(procs, np.pi / (4.0 * mag))
+    gusty = cfg.gust_max > 0
+    if gusty:
+        gust_std = rng.uniform(0.0, cfg.gust_max, n)  # fraction of h (h = 1 here)
+        gust_tc = period * np.exp(rng.uniform(*np.log(cfg.gust_periods), n))
     a_df = np.ones(n)
     need = cfg.features.skip_cycles + cfg.features.steady_cycles + cfg.cycles_per_run + 4
     order = np.lexsort((period, group))
@@ -263,11 +276,13 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
             # a held output lengthens the period (up to ~2 output samples of extra lag)
             cycle_s = 1.3 * period[idx].max() + (4.0 / rate if held else 0.0)
             n_samples = int(math.ceil(need * cycle_s / dt_true))
+            gust = (_gusts(gust_std[idx], gust_tc[idx], dt_true, n_samples, rng) if gusty
+                    else None)
             trace = simulate_mrft(phys_h.take(idx), relay, dt_true, n_samples,
                                   input_bias=bias[idx] / h[idx],
                                   noise_std=noise_frac[idx] * a_df[idx], rng=rng,
                                   output_rate_hz=rate if held else None,
-                                  output_phase=float(phase[g]))
+                                  output_phase=float(phase[g]), input_disturbance=gust)
             for row, p in enumerate(idx):
                 try:
                     cyc = steady_cycles(trace.y[row], trace.sign[row], cfg.dt_s, cfg.features,
@@ -294,6 +309,21 @@ def generate(keys: KeySet, cfg: DataConfig = DataConfig(),  # noqa: B008
                     output_rate_hz=np.asarray(run_rates, dtype=float),
                     j=j, holdout=holdout, processes=procs, gain=gain, failed=failed,
                     seconds=time.perf_counter() - t0)
+
+
+def _gusts(std: NDArray, tc_s: NDArray, dt_s: float, n_samples: int,
+           rng: np.random.Generator) -> NDArray[np.float64]:
+    """Stationary first-order (AR(1)) random sequences, ``(P, n_samples)``, std ``std``,
+    time constant ``tc_s``: the wind's gust model seen as an input disturbance."""
+    from scipy.signal import lfilter
+
+    w = rng.standard_normal((std.size, n_samples + 1))
+    out = np.empty((std.size, n_samples))
+    for r in range(std.size):
+        a = math.exp(-dt_s / tc_s[r])
+        seq, _ = lfilter([math.sqrt(1.0 - a * a)], [1.0, -a], w[r, 1:], zi=[a * w[r, 0]])
+        out[r] = std[r] * seq
+    return out
 
 
 def _fields(cfg) -> dict:

@@ -70,7 +70,11 @@ _RATE_DATA = {"gain_range": (0.5, 2.0), "h_range": (0.2, 1.0)}
 # 0.2-0.8 of full thrust); collective relays 0.04-0.15. Units only, as for lateral
 # Steadiness looser than soiptd's (vertical gusts move a cycle's period and amplitude by
 # 5-10 % on the simulated vehicles): the identification averages the steady cycles instead
+# Gusts: an input disturbance of 0.1 h (time constant 2-4 periods) gives the cycles' period
+# and amplitude CVs measured in the default world (4-5 %, 6-9 %; harmonic balance on the two
+# presets' true loops, 0.5 % noise): trained over 0-0.15 h, 1-8 periods
 _ALTITUDE_DATA = {"gain_range": (5.0, 100.0), "h_range": (0.04, 0.15), "noise_max": 0.03,
+                  "gust_max": 0.15, "gust_periods": (1.0, 8.0),
                   "features": CycleConfig(steady_cycles=2, period_tolerance=0.12,
                                           amplitude_tolerance=0.25, skip_cycles=3,
                                           length=200, per_cycle=True)}
@@ -234,7 +238,10 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
     onnx_path = out_dir / f"{box.kind}.onnx"
     export_onnx(net, data.x.shape[1:], onnx_path)
     check = _onnx_check(onnx_path, data.x[ho], prob_ho)
-    held = {"x": data.x[ho[:64]], "label": data.label[ho[:64]], "j": jrows[ho[:64]]}
+    # spread over the held-out cycles (they come ordered by output rate and period: the
+    # first 64 would be the slowest stream's fastest processes only)
+    sample = ho[np.unique(np.linspace(0, ho.size - 1, min(64, ho.size)).round().astype(int))]
+    held = {"x": data.x[sample], "label": data.label[sample], "j": jrows[sample]}
     np.savez_compressed(out_dir / f"{box.kind}_heldout_sample.npz", **held)
     save_keyset(keys, out_dir / f"{box.kind}_keyset.npz", kcfg)
     feats = data.features if hasattr(data, "features") else dcfg.features
@@ -256,6 +263,8 @@ def train_box(box, plan: TrainPlan, out_dir: Path, cache_dir: Path | None,
         "training_ranges": {"box": keys.summary()["box"],
                             "gain": list(dcfg.gain_range), "h": list(dcfg.h_range),
                             "bias_max_h": dcfg.bias_max, "noise_max": dcfg.noise_max,
+                            "gust_max_h": dcfg.gust_max,
+                            "gust_time_constant_periods": list(dcfg.gust_periods),
                             "sample_time_jitter": dcfg.jitter,
                             # output stream rates the cycles were recorded at (held onto
                             # the grid at sample_rate_hz), the rates of the runs

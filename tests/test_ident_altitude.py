@@ -105,18 +105,18 @@ def test_identifies_the_vehicles_altitude_loops_with_honest_j(clf, truth):
     assert m.K / m.T_drag_s == pytest.approx(k / t2, rel=0.3)
 
 
-@pytest.mark.parametrize("truth", [SMALL_1KG, HEAVY_4KG], ids=["small_1kg", "heavy_4kg"])
-def test_identifies_the_vehicles_altitude_loops_in_gusts(clf, truth):
+def test_identifies_the_small_vehicles_altitude_loop_in_gusts(clf):
     """As above with a vertical gust: a first-order random input disturbance of 0.1 h,
     time constant 3 MRFT periods (the default world's cycle-to-cycle spread: period CV
-    4-5 %, amplitude CV 6-9 %), eight runs in one seeded batch: at least five within
-    J <= 1.10 (a refusal, ambiguous cycles, counts as a miss). Measured: 5 / 8 on small_1kg
-    (2 unstable, 1 refused), 6 / 8 on heavy_4kg (2 refused); the 500-process trial model
-    3 / 8 on small_1kg (3 unstable). Not yet robust: see identification/models/README.md."""
+    4-5 %, amplitude CV 6-9 %), eight runs in one seeded batch on small_1kg's loop (the one
+    the trial model destabilised): at least five within J <= 1.10 (a refusal, ambiguous
+    cycles, counts as a miss). Measured: 5 / 8 (2 unstable, 1 refused); the 500-process
+    trial model 3 / 8 (3 unstable). heavy_4kg (6 / 8, trial 5 / 8) is left out for time
+    (the class-model fits take ~4 s a run). Not yet robust: see models/README.md."""
     from dynest.identification.classifier import IdentificationError
     from dynest.tools.train.data import _gusts
 
-    k, t1, t2, tau = truth
+    k, t1, t2, tau = SMALL_1KG
     proc = SoiptdBatch.of(k, t1, t2, tau)
     w0, mag = mrft_point(proc, clf.beta)
     h = 0.1

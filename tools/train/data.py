@@ -12,7 +12,8 @@ Numpy only (no torch). For one key-process set:
    process, scaled to a describing-function amplitude of 1 (the loop is linear and the
    features amplitude-normalised, so the drawn ``K`` and ``h`` only set units), with a
    constant input bias ``|b| <= bias_max h`` (two-sided; the relay's bias compensation on),
-   white measurement noise (two-sided, ``2 sigma`` up to ``noise_max`` of the amplitude), the
+   white measurement noise (two-sided, ``2 sigma`` up to ``noise_max`` of the amplitude),
+   optionally a gust (``gust_max``: a first-order random input disturbance), the
    relay's peak band at ``peak_band`` of the amplitude, a sample-rate error (the loop
    runs at ``dt (1 + jitter)`` while the features are computed with the nominal ``dt``), and
    an output stream slower than the relay's grid: the output is measured at a rate of the

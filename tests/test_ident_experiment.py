@@ -120,22 +120,9 @@ def test_sample_beyond_envelope_aborts_and_releases_at_once():
     assert isinstance(exp.step(_att(t + 2000)), Release)  # stays released
 
 
-def test_position_envelopes_abort():
-    for pos, word in (((0.0, 0.0, -1.0 - 0.6), "altitude"), ((2.0, 2.5, -1.0), "lateral")):
-        exp = MrftExperiment(_config())
-        t = 0
-        exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
-        while exp.phase == Phase.SETTLE:
-            exp.step(_att(t))
-            if t % 4000 == 0:
-                exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
-            t += 1000
-        out = exp.step(PositionSample(t, pos))
-        assert isinstance(out, Release) and word in out.reason and out.safety
-
-
-def test_a_drift_near_the_envelope_releases_the_loop_without_ending_the_test():
-    exp = MrftExperiment(_config())  # envelope 3 m: released past 2 m, not a safety abort
+def _settled_at_one_metre(exp: MrftExperiment) -> int:
+    """Level attitude and a 250 Hz position at 1 m height until the relay starts; the next
+    time (us)."""
     t = 0
     exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
     while exp.phase == Phase.SETTLE:
@@ -143,6 +130,20 @@ def test_a_drift_near_the_envelope_releases_the_loop_without_ending_the_test():
         if t % 4000 == 0:
             exp.step(PositionSample(t, (0.0, 0.0, -1.0)))
         t += 1000
+    return t
+
+
+def test_position_envelopes_abort():
+    for pos, word in (((0.0, 0.0, -1.0 - 0.6), "altitude"), ((2.0, 2.5, -1.0), "lateral")):
+        exp = MrftExperiment(_config())
+        t = _settled_at_one_metre(exp)
+        out = exp.step(PositionSample(t, pos))
+        assert isinstance(out, Release) and word in out.reason and out.safety
+
+
+def test_a_drift_near_the_envelope_releases_the_loop_without_ending_the_test():
+    exp = MrftExperiment(_config())  # envelope 3 m: released past 2 m, not a safety abort
+    t = _settled_at_one_metre(exp)
     out = None
     for k in range(1, 1000):  # a gust carries it east at 4 m/s
         exp.step(_att(t))

@@ -237,22 +237,28 @@ def test_refinement_runs_in_the_background_and_the_results_wait_for_it(tmp_path)
     assert model.roll.K == pytest.approx(ident.outcomes[0].model.K)
 
 
-@pytest.mark.parametrize("retries", [1, 0])
-def test_a_loop_that_failed_is_flown_again_once_after_the_sequence(tmp_path, retries):
+def _first_attempt_fails(ident, reason: str) -> list[str]:
+    """The session's first identification fails with ``reason`` (as a gust would make it),
+    the later ones run; returns the loops identified, in order, as they come."""
     from dynest.identification.plan import LoopOutcome
 
-    loop = _loop(tmp_path, loops=("roll",), retry_failed=retries)
-    ident = loop.core.ident
     real, calls = ident.identify, []
 
     def first_fails(plan, rec):
         calls.append(plan.loop)
-        if len(calls) == 1:  # as a gust would: no steady run to classify
-            return LoopOutcome(plan.loop, plan.injection, False,
-                               reason="no 4 steady cycles in a row (test)")
+        if len(calls) == 1:
+            return LoopOutcome(plan.loop, plan.injection, False, reason=reason)
         return real(plan, rec)
 
     ident.identify = first_fails
+    return calls
+
+
+@pytest.mark.parametrize("retries", [1, 0])
+def test_a_loop_that_failed_is_flown_again_once_after_the_sequence(tmp_path, retries):
+    loop = _loop(tmp_path, loops=("roll",), retry_failed=retries)
+    ident = loop.core.ident
+    calls = _first_attempt_fails(ident, "no 4 steady cycles in a row (test)")
     _start(loop)
     _run_until(loop, lambda: ident.state in ("done", "aborted"), 90.0)
     texts = [t for _, t in ident.events]
@@ -271,20 +277,9 @@ def test_a_loop_that_failed_is_flown_again_once_after_the_sequence(tmp_path, ret
 
 
 def test_px4_flies_a_failed_altitude_loop_again_before_the_loops_that_need_it(tmp_path):
-    from dynest.identification.plan import LoopOutcome
-
     loop = _loop(tmp_path, "px4", loops=("altitude", "x"))
     ident = loop.core.ident
-    real, calls = ident.identify, []
-
-    def first_fails(plan, rec):
-        calls.append(plan.loop)
-        if len(calls) == 1:
-            return LoopOutcome(plan.loop, plan.injection, False,
-                               reason="ambiguous classification (test)")
-        return real(plan, rec)
-
-    ident.identify = first_fails
+    calls = _first_attempt_fails(ident, "ambiguous classification (test)")
     _start(loop)
     _run_until(loop, lambda: ident.state in ("done", "aborted"), 120.0)
     texts = [t for _, t in ident.events]

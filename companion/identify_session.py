@@ -825,12 +825,12 @@ class IdentificationSession:
         self.records[plan.loop] = rec
         self._to(now, "hold")
         if rel.reason:
-            self._put_outcome(LoopOutcome(plan.loop, plan.injection, False,
-                                          reason=f"aborted: {rel.reason}",
-                                          cycles=rec.cycles if rec else 0))
+            failed = LoopOutcome(plan.loop, plan.injection, False,
+                                 reason=f"aborted: {rel.reason}",
+                                 cycles=rec.cycles if rec else 0)
+            self._put_outcome(failed)
             if not rel.safety:
-                self._retry_altitude_now(now, next(o for o in self.outcomes
-                                                   if o.loop == plan.loop))
+                self._retry_altitude_now(now, failed)
             self._say(now, f"{plan.loop}: released, aborted: {rel.reason}"[:200],
                       M.MAV_SEVERITY_WARNING)
             if rel.safety:

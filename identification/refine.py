@@ -525,20 +525,9 @@ def fit_soiptd(resp: HarmonicResponse, start: SoiptdModel | None = None, *,
     jac = best.jac
     try:
         cov = np.linalg.pinv(jac.T @ jac) * max(1.0, chi2)
-        se_free = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except np.linalg.LinAlgError:  # pragma: no cover - pinv does not fail on finite input
-        cov = np.full((len(free), len(free)), np.nan)
-        se_free = np.full(len(free), np.inf)
-    se = {k: math.nan for k in PARAMETERS}
-    for j, i in enumerate(free):
-        se[PARAMETERS[i]] = float(se_free[j])
-    t1, t2 = math.exp(th[1]), math.exp(th[2])
-    swapped = t1 > t2
-    if swapped:  # T_prop is the faster pole
-        t1, t2 = t2, t1
-        se["T_prop_s"], se["T_drag_s"] = se["T_drag_s"], se["T_prop_s"]
-    corr = _correlations(cov, free, swapped)
-    model = SoiptdModel(K=math.exp(th[0]), T_prop_s=t1, T_drag_s=t2, tau_s=float(th[3]))
+        cov = np.diag(np.full(len(free), np.inf))
+    model, se, corr = _model_and_errors(th, cov, free)
     d = _log_model(th, w) - lg
     dph = np.angle(np.exp(1j * d.imag))
     return SoiptdFit(model=model, std_errors=se,
@@ -547,21 +536,29 @@ def fit_soiptd(resp: HarmonicResponse, start: SoiptdModel | None = None, *,
                      residual_mag=d.real, residual_phase_rad=dph, correlation=corr)
 
 
-def _correlations(cov: NDArray[np.float64], free: list[int], swapped: bool
-                  ) -> dict[tuple[str, str], float]:
-    """Named correlations of the free parameters from their covariance (the two lags'
-    names exchanged where the fit's poles came out in the other order)."""
+def _model_and_errors(th: NDArray[np.float64], cov: NDArray[np.float64], free: list[int]
+                      ) -> tuple[SoiptdModel, dict[str, float], dict[tuple[str, str], float]]:
+    """The model of the fitted ``(log K, log T_a, log T_b, tau)``, T_prop the faster pole;
+    the standard errors (nan where fixed) and the named correlations of the free
+    parameters from their covariance (the two lags' names exchanged with the poles)."""
+    t1, t2 = math.exp(th[1]), math.exp(th[2])
+    swapped = t1 > t2
     names = [PARAMETERS[i] for i in free]
     if swapped:
+        t1, t2 = t2, t1
         ex = {"T_prop_s": "T_drag_s", "T_drag_s": "T_prop_s"}
         names = [ex.get(n, n) for n in names]
+    model = SoiptdModel(K=math.exp(th[0]), T_prop_s=t1, T_drag_s=t2, tau_s=float(th[3]))
     d = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    out: dict[tuple[str, str], float] = {}
+    se = {k: math.nan for k in PARAMETERS}
+    for j, n in enumerate(names):
+        se[n] = float(d[j])
+    corr: dict[tuple[str, str], float] = {}
     for a in range(len(names)):
         for b in range(len(names)):
-            if a != b and d[a] > 0 and d[b] > 0 and np.isfinite(cov[a, b]):
-                out[(names[a], names[b])] = float(np.clip(cov[a, b] / (d[a] * d[b]), -1, 1))
-    return out
+            if a != b and 0 < d[a] < np.inf and 0 < d[b] < np.inf and np.isfinite(cov[a, b]):
+                corr[(names[a], names[b])] = float(np.clip(cov[a, b] / (d[a] * d[b]), -1, 1))
+    return model, se, corr
 
 
 # ---------------------------------------------------------------------------- time domain
@@ -707,18 +704,8 @@ def fit_time_domain(series: _Series, starts: list[SoiptdModel], *,
     factor = _correlation_factor(res)
     s2 = float(res @ res) / dof * factor
     cov = np.linalg.pinv(best.jac.T @ best.jac) * s2
-    se_free = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    se = {k: math.nan for k in PARAMETERS}
-    for j, i in enumerate(free):
-        se[PARAMETERS[i]] = float(se_free[j])
-    t1, t2 = math.exp(th[1]), math.exp(th[2])
-    swapped = t1 > t2
-    if swapped:
-        t1, t2 = t2, t1
-        se["T_prop_s"], se["T_drag_s"] = se["T_drag_s"], se["T_prop_s"]
-    model = SoiptdModel(K=math.exp(th[0]), T_prop_s=t1, T_drag_s=t2, tau_s=float(th[3]))
-    return (model, se, float(np.sqrt(np.mean(res**2))), factor,
-            _correlations(cov, free, swapped))
+    model, se, corr = _model_and_errors(th, cov, free)
+    return model, se, float(np.sqrt(np.mean(res**2))), factor, corr
 
 
 #: a time constant this close to the fit's bounds (1e-4 .. 100 s) is where the data left
